@@ -1,0 +1,1 @@
+"""Plants, references, faults, scenarios and the closed-loop simulator."""

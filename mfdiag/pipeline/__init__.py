@@ -1,0 +1,1 @@
+"""Diagnosis algorithms as streaming stages (one algorithm per module)."""

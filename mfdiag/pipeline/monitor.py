@@ -1,0 +1,144 @@
+"""The composed diagnosis monitor: PPD (3), MF-DSMO (29)–(42), FDT (7)/(68)/(43), estimator.
+
+The monitor sees one sample of every agent at a time, (k, u(k), y(k)), and nothing else:
+no reference, no ground truth. Per step it returns each agent's residual, threshold, alarm
+flag and fault estimate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from mfdiag.pipeline.estimator import MFDFOSME, MFDFOSMEParams, Ref28, Ref28Params
+from mfdiag.pipeline.observer import MFDSMO, MFDSMOParams
+from mfdiag.pipeline.ppd import PPDParams, PPDState, ppd_init, ppd_step
+from mfdiag.pipeline.threshold import FDT, FDTParams
+from mfdiag.pipeline.topology import Topology
+
+__all__ = ["ESTIMATORS", "Monitor", "MonitorParams", "MonitorResult", "MonitorTrace", "run_monitor"]
+
+Array = NDArray[np.float64]
+EstimatorName = Literal["mf-dfosme", "ref28"]
+ESTIMATORS: tuple[EstimatorName, ...] = ("mf-dfosme", "ref28")
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class MonitorParams:
+    """Everything the monitor needs; defaults are the paper's Section 6 values."""
+
+    ppd: PPDParams = field(default_factory=PPDParams)
+    observer: MFDSMOParams = field(default_factory=MFDSMOParams)
+    threshold: FDTParams = field(default_factory=FDTParams)
+    estimator: EstimatorName = "mf-dfosme"
+    mf_dfosme: MFDFOSMEParams = field(default_factory=MFDFOSMEParams)
+    ref28: Ref28Params = field(default_factory=Ref28Params)
+
+    def __post_init__(self) -> None:
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(f"estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class MonitorResult:
+    k: int
+    residual: Array
+    """r(k) = y(k) - Ô(k) (42)."""
+    threshold: float
+    """δ(k) (7), common to all agents."""
+    alarm: NDArray[np.bool_]
+    """|r(k)| > δ(k) (43); always False while not ready."""
+    fault_estimate: Array
+    """F̂(k)."""
+    ready: bool
+    """False for the first sample: nothing was predicted for it yet."""
+
+
+class Monitor:
+    """Streaming fault detector and estimator for all agents.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> mon = Monitor(MonitorParams(), Topology.paper())
+    >>> res = mon.step(0, np.zeros(3), np.array([-1.0, 1.0, 2.0]))
+    >>> res.ready, res.alarm.tolist()
+    (False, [False, False, False])
+    """
+
+    def __init__(self, params: MonitorParams, topology: Topology) -> None:
+        self.params = params
+        self.topology = topology
+        self.observer = MFDSMO(params.observer, topology)
+        self.threshold = FDT(params.threshold)
+        self.estimator: MFDFOSME | Ref28 = (
+            MFDFOSME(params.mf_dfosme, topology)
+            if params.estimator == "mf-dfosme"
+            else Ref28(params.ref28, topology)
+        )
+        self.reset()
+
+    @property
+    def n_agents(self) -> int:
+        return self.topology.n_agents
+
+    def reset(self) -> None:
+        n = self.n_agents
+        self._ppd: PPDState = ppd_init(self.params.ppd, n)
+        self._u_prev = np.zeros(n)  # u(k-1); u(-1) = 0
+        self._du_prev = np.zeros(n)  # Δu(k-1)
+        self._k = 0
+        self.observer.reset()
+        self.threshold.reset()
+        self.estimator.reset()
+
+    def step(self, k: int, u: ArrayLike, y: ArrayLike) -> MonitorResult:
+        """Feed (k, u(k), y(k)) of every agent; k must be the next step, from 0."""
+        if k != self._k:
+            raise ValueError(f"expected step k={self._k}, got k={k}")
+        u_k = np.asarray(u, dtype=np.float64)
+        y_k = np.asarray(y, dtype=np.float64)
+        self._ppd = ppd_step(self.params.ppd, self._ppd, y_k, self._du_prev)
+        theta = self._ppd.theta
+        du = u_k - self._u_prev
+        r = self.observer.step(y_k, theta, du)
+        delta = self.threshold.step()
+        f_hat = self.estimator.step(y_k, theta, du)
+        self._u_prev = u_k
+        self._du_prev = du
+        self._k = k + 1
+        ready = k > 0
+        return MonitorResult(k, r, delta, (np.abs(r) > delta) & ready, f_hat, ready)
+
+
+@dataclass(frozen=True, slots=True)
+class MonitorTrace:
+    """A whole run of the monitor, arrays of shape (n_steps, n_agents)."""
+
+    residual: Array
+    threshold: Array
+    """δ(k), shape (n_steps,)."""
+    alarm: NDArray[np.bool_]
+    fault_estimate: Array
+
+
+def run_monitor(monitor: Monitor, u: Array, y: Array) -> MonitorTrace:
+    """Reset ``monitor`` and feed it ``u``, ``y`` (n_steps, n_agents) sample by sample."""
+    monitor.reset()
+    n_steps = u.shape[0]
+    res = np.empty((n_steps, monitor.n_agents))
+    est = np.empty_like(res)
+    alarm = np.empty(res.shape, dtype=bool)
+    delta = np.empty(n_steps)
+    for k in range(n_steps):
+        out = monitor.step(k, u[k], y[k])
+        res[k], est[k], alarm[k], delta[k] = (
+            out.residual,
+            out.fault_estimate,
+            out.alarm,
+            out.threshold,
+        )
+    return MonitorTrace(res, delta, alarm, est)

@@ -1,0 +1,103 @@
+"""Model-free distributed sliding mode observer MF-DSMO (29)–(41) and residual (42).
+
+Each agent predicts its next output from its own data and the CFDL model (4), corrected by
+the sliding surface (34) of the distributed estimation error (32):
+
+    q(k) = y(k) - Ô(k)                                      (30), (42)
+    σ_p(k) = M [λ5 q(k) + (λ4 - λ5) q(k-1)]                 (32)–(34), M = L + I (D6)
+    Ô(k+1) = y(k) + θ̂(k) Δu(k) + c q(k)
+             - (1 - q_r) [q(k) + c q(k-1)] + λ6 sign(σ_p(k))  (38), (41), c = (λ4 - λ5)/λ5
+
+from the reaching law σ_p(k+1) = (1 - q_r) σ_p(k) - λ6 sign(σ_p(k)) (D3). With a perfect
+model the error obeys q(k+1) = -c q(k) for q_r = 1 (|c| < 1: it converges), while the
+paper's q_r = 0 leaves a unit root (D7).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mfdiag.pipeline._check import check_positive, check_range
+from mfdiag.pipeline.topology import Topology
+
+__all__ = ["MFDSMO", "MFDSMOParams"]
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class MFDSMOParams:
+    """Observer parameters (Section 6.2: λ4 = 0.84, λ5 = 0.47, λ6 = 0.005).
+
+    ``lam4`` and ``lam5`` must satisfy |λ4 - λ5| < λ5 (that is 0 < λ4 < 2 λ5) so that the
+    error recursion q(k+1) = -(λ4 - λ5)/λ5 q(k) is stable.
+    """
+
+    lam4: float = 0.84
+    lam5: float = 0.47
+    lam6: float = 0.005
+    reach: float = 1.0
+
+    def __post_init__(self) -> None:
+        check_positive("lam4", self.lam4)
+        check_positive("lam5", self.lam5)
+        check_positive("lam6", self.lam6, allow_zero=True)
+        check_range("reach", self.reach, 0.0, 1.0, open_low=True)
+        if not self.lam4 < 2 * self.lam5:
+            raise ValueError(
+                f"lam4 must be < 2*lam5 for a stable observer, got lam4={self.lam4}, "
+                f"lam5={self.lam5}"
+            )
+
+
+@dataclass(frozen=True, slots=True)
+class ObserverState:
+    o_hat: Array
+    """Ô(k) predicted at k-1 (NaN before the first sample)."""
+    q_prev: Array
+    """q(k-1)."""
+
+
+class MFDSMO:
+    """Streaming MF-DSMO. ``step`` takes y(k), θ̂(k), Δu(k) and returns the residual r(k).
+
+    The residual of the first sample is 0 and not ready: nothing was predicted for it.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> obs = MFDSMO(MFDSMOParams(), Topology.paper())
+    >>> obs.step(np.ones(3), np.full(3, 1.5), np.zeros(3)).tolist()
+    [0.0, 0.0, 0.0]
+    >>> obs.step(np.full(3, 1.1), np.full(3, 1.5), np.zeros(3)).round(6).tolist()
+    [0.1, 0.1, 0.1]
+    """
+
+    def __init__(self, params: MFDSMOParams, topology: Topology) -> None:
+        self.params = params
+        self.topology = topology
+        self._m = topology.observer_matrix()
+        p = params
+        self._c = (p.lam4 - p.lam5) / p.lam5
+        self.reset()
+
+    def reset(self) -> None:
+        n = self.topology.n_agents
+        self.state = ObserverState(np.full(n, np.nan), np.zeros(n))
+
+    def step(self, y: Array, theta: Array, du: Array) -> Array:
+        p, s, c = self.params, self.state, self._c
+        o_hat = s.o_hat if not np.isnan(s.o_hat[0]) else y
+        # (42): r(k) = y(k) - Ô(k)
+        q = y - o_hat
+        # (34) with (32)-(33): σ_p(k) = M [λ4 q(k-1) + λ5 Δq(k)]
+        sigma = self._m @ (p.lam5 * q + (p.lam4 - p.lam5) * s.q_prev)
+        # (38)/(41) as derived (D3, D7): one-step CFDL prediction plus sliding correction
+        nxt = (
+            y + theta * du + c * q - (1.0 - p.reach) * (q + c * s.q_prev) + p.lam6 * np.sign(sigma)
+        )
+        self.state = ObserverState(nxt, q)
+        return q

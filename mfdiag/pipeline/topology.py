@@ -1,0 +1,175 @@
+"""Communication topology of the multi-agent system, equations (16)–(17).
+
+``adjacency[i, j] = a_ij > 0`` means agent *i* receives information from agent *j*.
+``pinning[i] = B_i > 0`` means agent *i* receives the reference. The Laplacian is
+``L = D - A`` with ``D = diag(sum_j a_ij)`` and ``L_B = L + B`` (17).
+
+Matrices are held as ``scipy.sparse.csr_array`` so that N = 10,000 agents on a sparse
+graph costs O(edges) memory and time per step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import ArrayLike, NDArray
+from scipy.sparse.csgraph import breadth_first_order
+
+__all__ = ["Topology"]
+
+
+@dataclass(frozen=True, eq=False)
+class Topology:
+    """A weighted directed graph with pinned agents.
+
+    Parameters
+    ----------
+    adjacency
+        ``(N, N)`` non-negative weights, dense or sparse; the diagonal must be zero.
+    pinning
+        ``(N,)`` non-negative pinning gains ``B_i``; at least one must be positive.
+
+    Raises
+    ------
+    ValueError
+        If the shapes disagree, a weight is negative or not finite, the diagonal is not
+        zero, or no spanning tree is rooted at a pinned agent (Lemma 1: then ``L_B`` is
+        singular and the distributed errors cannot drive every agent).
+
+    Examples
+    --------
+    >>> topo = Topology.paper()
+    >>> topo.laplacian_pinned.toarray().tolist()
+    [[3.0, -1.0, -1.0], [-1.0, 2.0, -1.0], [-1.0, -1.0, 2.0]]
+    """
+
+    adjacency: sp.csr_array
+    pinning: NDArray[np.float64]
+    degree: NDArray[np.float64] = field(init=False)
+    laplacian_pinned: sp.csr_array = field(init=False)
+
+    def __init__(self, adjacency: ArrayLike | sp.sparray, pinning: ArrayLike) -> None:
+        a = sp.csr_array(adjacency, dtype=np.float64)
+        a.eliminate_zeros()
+        b = np.asarray(pinning, dtype=np.float64)
+        n = a.shape[0]
+        if a.shape != (n, n):
+            raise ValueError(f"adjacency must be square, got shape {a.shape}")
+        if b.shape != (n,):
+            raise ValueError(f"pinning must have shape ({n},), got {b.shape}")
+        if n == 0:
+            raise ValueError("adjacency must have at least one agent")
+        if not np.all(np.isfinite(a.data)) or np.any(a.data < 0):
+            raise ValueError("adjacency weights must be finite and non-negative")
+        if np.any(a.diagonal() != 0):
+            raise ValueError("adjacency must have a zero diagonal (no self-loops)")
+        if not np.all(np.isfinite(b)) or np.any(b < 0):
+            raise ValueError("pinning gains must be finite and non-negative")
+        if not np.any(b > 0):
+            raise ValueError("no agent is pinned to the reference: set pinning[i] > 0 for one")
+        _check_spanning_tree(a, b)
+        deg = np.asarray(a.sum(axis=1)).ravel()
+        lap = sp.csr_array(sp.diags_array(deg + b) - a)
+        object.__setattr__(self, "adjacency", a)
+        object.__setattr__(self, "pinning", b)
+        object.__setattr__(self, "degree", deg)
+        object.__setattr__(self, "laplacian_pinned", lap)
+
+    @property
+    def n_agents(self) -> int:
+        return int(self.adjacency.shape[0])
+
+    @property
+    def laplacian(self) -> sp.csr_array:
+        """``L = D - A`` (16)."""
+        return sp.csr_array(sp.diags_array(self.degree) - self.adjacency)
+
+    @property
+    def diagonal_pinned(self) -> NDArray[np.float64]:
+        """``d_i + B_i``: the diagonal of ``L_B``, what agent *i* knows of it locally."""
+        return self.degree + self.pinning
+
+    def observer_matrix(self) -> sp.csr_array:
+        """``L + I``: the matrix of the observer's and estimator's distributed errors.
+
+        In (31) and (50) every agent's own measured output plays the leader, so every
+        agent is "pinned" with weight 1 (see docs/paper.md, decision D6).
+        """
+        return sp.csr_array(sp.diags_array(self.degree + 1.0) - self.adjacency)
+
+    def distributed_error(
+        self, y: NDArray[np.float64], reference: float | NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """``E(k) = sum_j a_ij (y_j - y_i) + B_i (O_d - y_i)`` (16), that is ``L_B e`` (17)."""
+        return self.pinning * reference - self.laplacian_pinned @ y
+
+    def permuted(self, perm: ArrayLike) -> Topology:
+        """The same graph with agents renumbered: new agent ``i`` is old ``perm[i]``."""
+        p = np.asarray(perm)
+        return Topology(self.adjacency[p][:, p], self.pinning[p])
+
+    # ----- named graphs -------------------------------------------------------------
+    @classmethod
+    def paper(cls) -> Topology:
+        """Section 6: complete graph on three agents, agent 1 pinned, giving (65)."""
+        return cls(np.ones((3, 3)) - np.eye(3), [1.0, 0.0, 0.0])
+
+    @classmethod
+    def ring(cls, n: int, pinned: tuple[int, ...] = (0,)) -> Topology:
+        """Undirected ring of ``n`` agents (``n >= 3``), the listed agents pinned."""
+        if n < 3:
+            raise ValueError(f"a ring needs n >= 3 agents, got {n}")
+        i = np.arange(n)
+        rows = np.r_[i, i]
+        cols = np.r_[(i + 1) % n, (i - 1) % n]
+        a = sp.csr_array((np.ones(2 * n), (rows, cols)), shape=(n, n))
+        b = np.zeros(n)
+        b[list(pinned)] = 1.0
+        return cls(a, b)
+
+    @classmethod
+    def from_laplacian(cls, laplacian_pinned: ArrayLike) -> Topology:
+        """Split a given ``L_B`` such as (65) into adjacency and pinning.
+
+        Off-diagonal entries must be non-positive; row sums give the pinning gains.
+        """
+        lb = np.asarray(laplacian_pinned, dtype=np.float64)
+        if lb.ndim != 2 or lb.shape[0] != lb.shape[1]:
+            raise ValueError(f"L_B must be square, got shape {lb.shape}")
+        a = -lb.copy()
+        np.fill_diagonal(a, 0.0)
+        if np.any(a < 0):
+            raise ValueError("L_B off-diagonal entries must be <= 0")
+        b = lb.sum(axis=1)
+        b[np.abs(b) < 1e-12] = 0.0
+        return cls(a, b)
+
+
+def _check_spanning_tree(a: sp.csr_array, b: NDArray[np.float64]) -> None:
+    """Lemma 1: every agent must be reachable from a pinned agent along information flow.
+
+    Information flows j -> i when a_ij > 0, so search the transposed adjacency from a
+    virtual root joined to every pinned agent.
+    """
+    n = a.shape[0]
+    root = n
+    at = sp.csr_array(a.T)
+    pinned = np.flatnonzero(b > 0)
+    ext = sp.block_array(
+        [
+            [at, sp.csr_array((n, 1))],
+            [sp.csr_array((np.ones(pinned.size), (np.zeros(pinned.size), pinned)), (1, n)), None],
+        ],
+        format="csr",
+    )
+    reached = breadth_first_order(ext, root, directed=True, return_predecessors=False)
+    missing = np.setdiff1d(np.arange(n), reached)
+    if missing.size:
+        shown = ", ".join(str(int(m)) for m in missing[:5])
+        more = "" if missing.size <= 5 else f" and {missing.size - 5} more"
+        raise ValueError(
+            f"no spanning tree rooted at a pinned agent: agent(s) {shown}{more} receive no "
+            "information from any pinned agent (Lemma 1); add edges or pin them"
+        )

@@ -1,0 +1,1 @@
+"""Log replay and metrics."""

@@ -1,0 +1,188 @@
+"""``mfdiag reproduce``: the Section 6 experiment, Table I and Figures 2–6.
+
+Definitions (docs/metrics.md): tracking RMSE is taken over every step k = 0 … K-1 and
+every agent of O_d(k) - O_i(k), O the true plant output; estimation RMSE over every step
+and agent of F̂_i(k) - F_i(k), with F̂ = 0 wherever the estimator gives zero.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mfdiag import __version__
+from mfdiag.datasets.scenario import Scenario, SimResult, simulate
+from mfdiag.pipeline.monitor import Monitor, MonitorParams, MonitorTrace, run_monitor
+from mfdiag.replay.metrics import first_alarm_steps, rmse
+
+__all__ = ["PAPER_TABLE1", "reproduce", "write_figures"]
+
+#: Table I of the paper
+PAPER_TABLE1 = {
+    "tracking_rmse": {"mf_dsmc": 0.1272, "mfac": 0.1517},
+    "estimation_rmse": {"mf_dfosme": 0.0039, "ref28": 0.0053},
+}
+#: the paper's healthy window for "no false alarm", and the detection deadline
+HEALTHY_WINDOW = (10, 150)
+DETECTION_DEADLINE = 5
+
+
+@dataclasses.dataclass(frozen=True)
+class Reproduction:
+    scenario: Scenario
+    runs: dict[str, SimResult]
+    traces: dict[str, MonitorTrace]
+    table: dict[str, Any]
+
+
+def reproduce(
+    scenario: Scenario | None = None, monitor: MonitorParams | None = None
+) -> Reproduction:
+    """Run both controllers, then both estimators on the MF-DSMC run's data."""
+    sc = scenario or Scenario.paper()
+    mp = monitor or MonitorParams()
+    runs = {c: simulate(sc, c) for c in ("mf-dsmc", "mfac")}
+    data = runs["mf-dsmc"]
+    traces = {
+        est: run_monitor(
+            Monitor(dataclasses.replace(mp, estimator=est), sc.topology), data.u, data.y
+        )
+        for est in ("mf-dfosme", "ref28")
+    }
+    alarm = traces["mf-dfosme"].alarm
+    onset = sc.fault_onset
+    lo, hi = HEALTHY_WINDOW
+    first = first_alarm_steps(alarm, onset) if onset is not None else []
+    detection: dict[str, Any] = {
+        "onset": onset,
+        "first_alarm_step": first,
+        "delay_steps": [None if f is None else f - onset for f in first] if onset else [],
+        "alarms_in_healthy_window": [int(v) for v in alarm[lo : hi + 1].sum(axis=0)],
+        "healthy_window": [lo, hi],
+        "alarms_before_onset": [int(v) for v in alarm[: onset or len(alarm)].sum(axis=0)],
+        "alarm_rate_after_onset": (
+            [round(float(v), 4) for v in alarm[onset:].mean(axis=0)] if onset else []
+        ),
+    }
+    detection["all_detected_within_deadline"] = bool(
+        onset is not None
+        and all(d is not None and d <= DETECTION_DEADLINE for d in detection["delay_steps"])
+    )
+    ref = data.reference[:, None]
+    table = {
+        "mfdiag_version": __version__,
+        "scenario": sc.name,
+        "fault_entry": sc.fault_entry,
+        "n_steps": sc.n_steps,
+        "tracking_rmse": {
+            "mf_dsmc": rmse(runs["mf-dsmc"].o, ref),
+            "mfac": rmse(runs["mfac"].o, runs["mfac"].reference[:, None]),
+        },
+        "estimation_rmse": {
+            "mf_dfosme": rmse(traces["mf-dfosme"].fault_estimate, data.fault),
+            "ref28": rmse(traces["ref28"].fault_estimate, data.fault),
+            "zero_estimate": rmse(np.zeros_like(data.fault), data.fault),
+        },
+        "detection": detection,
+        "paper": PAPER_TABLE1,
+    }
+    return Reproduction(sc, runs, traces, table)
+
+
+def format_table(table: dict[str, Any]) -> str:
+    """Table I beside the paper's values, and the detection figures, as text."""
+    tr, er, det = table["tracking_rmse"], table["estimation_rmse"], table["detection"]
+    paper = table["paper"]
+    rows = [
+        f"Table I (RMSE), scenario {table['scenario']!r}, {table['fault_entry']} fault",
+        f"{'method':<22}{'mfdiag':>10}{'paper':>10}",
+        f"{'MF-DSMC':<22}{tr['mf_dsmc']:>10.4f}{paper['tracking_rmse']['mf_dsmc']:>10.4f}",
+        f"{'MFAC (66)':<22}{tr['mfac']:>10.4f}{paper['tracking_rmse']['mfac']:>10.4f}",
+        f"{'MF-DFOSME':<22}{er['mf_dfosme']:>10.4f}{paper['estimation_rmse']['mf_dfosme']:>10.4f}",
+        f"{'method [28] (69)':<22}{er['ref28']:>10.4f}{paper['estimation_rmse']['ref28']:>10.4f}",
+        f"{'zero estimate':<22}{er['zero_estimate']:>10.4f}{'-':>10}",
+        "",
+        f"MF-DSMO detection (onset k={det['onset']}):",
+        f"  first alarm step per agent: {det['first_alarm_step']}",
+        f"  delay (steps):              {det['delay_steps']}",
+        f"  alarms in k={det['healthy_window']}: {det['alarms_in_healthy_window']}",
+        f"  alarms before onset:        {det['alarms_before_onset']}",
+        f"  alarm rate after onset:     {det['alarm_rate_after_onset']}",
+        f"  every agent within {DETECTION_DEADLINE} steps: {det['all_detected_within_deadline']}",
+    ]
+    return "\n".join(rows)
+
+
+def write_figures(rep: Reproduction, out: Path) -> list[Path]:
+    """Figures 2–6 as PNG files in ``out``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    k = np.arange(rep.scenario.n_steps)
+    names = {"mf-dsmc": "MF-DSMC", "mfac": "MFAC"}
+    paths: list[Path] = []
+
+    def save(fig: Any, name: str) -> None:
+        path = out / name
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+
+    for fname, title, series in (
+        ("fig2_outputs.png", "Outputs and reference", lambda r: r.o),
+        (
+            "fig3_tracking_errors.png",
+            "Tracking errors O_d - O",
+            lambda r: r.reference[:, None] - r.o,
+        ),
+        ("fig4_control.png", "Control signals u", lambda r: r.u),
+    ):
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+        for ax, (key, run) in zip(axes, rep.runs.items(), strict=True):
+            ax.plot(k, series(run), lw=1)
+            if fname == "fig2_outputs.png":
+                ax.plot(k, run.reference, "k--", lw=1.2, label="O_d")
+                ax.legend(["agent 1", "agent 2", "agent 3", "O_d"], fontsize=8)
+            ax.set_title(f"{title}: {names[key]}")
+            ax.set_xlabel("k")
+        save(fig, fname)
+
+    tr = rep.traces["mf-dfosme"]
+    fig, axes = plt.subplots(rep.scenario.topology.n_agents, 1, figsize=(9, 7), sharex=True)
+    for i, ax in enumerate(np.atleast_1d(axes)):
+        ax.plot(k, np.abs(tr.residual[:, i]), lw=1, label="|r|")
+        ax.plot(k, tr.threshold, "r--", lw=1, label="δ")
+        ax.set_ylim(0, 0.3)
+        ax.set_ylabel(f"agent {i + 1}")
+        ax.legend(fontsize=8, loc="upper right")
+    fig.suptitle("Fig. 5: MF-DSMO residual vs threshold")
+    save(fig, "fig5_residuals.png")
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    truth = rep.runs["mf-dsmc"].fault
+    for ax, (key, label) in zip(
+        axes, (("mf-dfosme", "MF-DFOSME"), ("ref28", "method [28]")), strict=True
+    ):
+        ax.plot(k, rep.traces[key].fault_estimate, lw=1)
+        ax.plot(k, truth[:, 0], "k--", lw=1.2)
+        ax.set_title(f"Fig. 6: fault estimate, {label}")
+        ax.set_xlabel("k")
+    save(fig, "fig6_fault_estimates.png")
+    return paths
+
+
+def write_table(table: dict[str, Any], out: Path) -> Path:
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "table1.json"
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(table, indent=2) + "\n")
+    tmp.replace(path)
+    return path

@@ -1,0 +1,148 @@
+"""One contract battery over every streaming stage.
+
+reset restores the initial state, the same inputs give the same outputs, nothing looks
+ahead, and renumbering the agents renumbers the outputs.
+"""
+
+from collections.abc import Callable
+from dataclasses import fields, is_dataclass
+from typing import Any
+
+import numpy as np
+import pytest
+
+from mfdiag.pipeline.controller import MFAC, MFDSMC, MFACParams, MFDSMCParams
+from mfdiag.pipeline.estimator import MFDFOSME, MFDFOSMEParams, Ref28, Ref28Params
+from mfdiag.pipeline.fractional import GLDifference
+from mfdiag.pipeline.monitor import Monitor, MonitorParams
+from mfdiag.pipeline.observer import MFDSMO, MFDSMOParams
+from mfdiag.pipeline.ppd import PPD, PPDParams
+from mfdiag.pipeline.topology import Topology
+
+N_STEPS = 40
+N = 4
+
+
+def _topology() -> Topology:
+    a = np.array([[0, 1, 0, 1], [1, 0, 1, 0], [0, 1, 0, 1], [1, 0, 1, 0]], dtype=float)
+    return Topology(a, [1.0, 0.0, 0.0, 0.5])
+
+
+def _signals(seed: int) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    k = np.arange(N_STEPS)[:, None]
+    return {
+        "y": 0.5 + 0.3 * np.sin(0.2 * k + np.arange(N)) + 0.05 * rng.standard_normal((N_STEPS, N)),
+        "u": np.cumsum(0.1 * rng.standard_normal((N_STEPS, N)), axis=0),
+        "theta": 1.0 + 0.5 * rng.random((N_STEPS, N)),
+        "ref": 0.5 + 0.2 * np.cos(0.1 * np.arange(N_STEPS + 1)),
+    }
+
+
+# each entry: build(topology) -> stage, and call(stage, signals, k) -> output
+Stage = tuple[Callable[[Topology], Any], Callable[[Any, dict[str, np.ndarray], int], Any]]
+
+
+def _du(s: dict[str, np.ndarray], k: int) -> np.ndarray:
+    return s["u"][k] - (s["u"][k - 1] if k else 0.0)
+
+
+STAGES: dict[str, Stage] = {
+    "ppd": (
+        lambda t: PPD(PPDParams(), t.n_agents),
+        lambda st, s, k: st.step(s["y"][k], _du(s, k - 1) if k else np.zeros(N)),
+    ),
+    "gl": (
+        lambda t: GLDifference(0.14, 10, t.n_agents),
+        lambda st, s, k: st.step(s["y"][k]),
+    ),
+    "mf-dsmo": (
+        lambda t: MFDSMO(MFDSMOParams(), t),
+        lambda st, s, k: st.step(s["y"][k], s["theta"][k], _du(s, k)),
+    ),
+    "mf-dfosme": (
+        lambda t: MFDFOSME(MFDFOSMEParams(warmup=3), t),
+        lambda st, s, k: st.step(s["y"][k], s["theta"][k], _du(s, k)),
+    ),
+    "ref28": (
+        lambda t: Ref28(Ref28Params(warmup=3), t),
+        lambda st, s, k: st.step(s["y"][k], s["theta"][k], _du(s, k)),
+    ),
+    "mf-dsmc": (
+        lambda t: MFDSMC(MFDSMCParams(), t),
+        lambda st, s, k: st.step(s["y"][k], float(s["ref"][k]), float(s["ref"][k + 1])),
+    ),
+    "mfac": (
+        lambda t: MFAC(MFACParams(), t),
+        lambda st, s, k: st.step(s["y"][k], float(s["ref"][k]), float(s["ref"][k + 1])),
+    ),
+    "monitor": (
+        lambda t: Monitor(MonitorParams(), t),
+        lambda st, s, k: st.step(k, s["u"][k], s["y"][k]),
+    ),
+    "monitor-ref28": (
+        lambda t: Monitor(MonitorParams(estimator="ref28"), t),
+        lambda st, s, k: st.step(k, s["u"][k], s["y"][k]),
+    ),
+}
+
+
+def _per_agent(out: Any) -> np.ndarray:
+    """Stack every per-agent field of a result (or the array itself) into (fields, N)."""
+    if is_dataclass(out):
+        cols = [np.asarray(getattr(out, f.name), dtype=float) for f in fields(out)]
+        return np.array([c for c in cols if c.shape == (N,)])
+    return np.atleast_2d(np.asarray(out, dtype=float))
+
+
+def _run(name: str, topo: Topology, sig: dict[str, np.ndarray], stage: Any = None) -> np.ndarray:
+    build, call = STAGES[name]
+    st = stage if stage is not None else build(topo)
+    return np.array([_per_agent(call(st, sig, k)) for k in range(N_STEPS)])
+
+
+@pytest.fixture(params=sorted(STAGES))
+def name(request: pytest.FixtureRequest) -> str:
+    return request.param
+
+
+def test_reset_restores_initial_state(name):
+    topo, sig = _topology(), _signals(1)
+    stage = STAGES[name][0](topo)
+    first = _run(name, topo, sig, stage)
+    stage.reset()
+    np.testing.assert_array_equal(_run(name, topo, sig, stage), first)
+
+
+def test_deterministic(name):
+    topo = _topology()
+    np.testing.assert_array_equal(_run(name, topo, _signals(2)), _run(name, topo, _signals(2)))
+
+
+@pytest.mark.parametrize("cut", [5, 17, 30])
+def test_no_look_ahead(name, cut):
+    topo, sig = _topology(), _signals(3)
+    changed = {key: v.copy() for key, v in sig.items()}
+    rng = np.random.default_rng(99)
+    for key in ("y", "u", "theta"):
+        changed[key][cut + 1 :] += rng.standard_normal(changed[key][cut + 1 :].shape)
+    changed["ref"][cut + 2 :] += 1.0  # O_d(k+1) is used at step k
+    a, b = _run(name, topo, sig), _run(name, topo, changed)
+    np.testing.assert_array_equal(a[: cut + 1], b[: cut + 1])
+    assert not np.array_equal(a[cut + 1 :], b[cut + 1 :]), "later inputs must matter"
+
+
+def test_agent_permutation_equivariance(name):
+    topo, sig = _topology(), _signals(4)
+    perm = np.array([2, 0, 3, 1])
+    psig = {key: (v[:, perm] if v.ndim == 2 else v) for key, v in sig.items()}
+    base = _run(name, topo, sig)
+    permuted = _run(name, topo.permuted(perm), psig)
+    np.testing.assert_allclose(permuted, base[:, :, perm], rtol=1e-12, atol=1e-12)
+
+
+def test_monitor_rejects_skipped_step():
+    mon = Monitor(MonitorParams(), _topology())
+    mon.step(0, np.zeros(N), np.zeros(N))
+    with pytest.raises(ValueError, match="expected step k=1"):
+        mon.step(2, np.zeros(N), np.zeros(N))
