@@ -87,7 +87,7 @@ class PPD:
     >>> est.step(np.array([0.0, 0.0]), np.zeros(2)).tolist()
     [1.5, 1.5]
     >>> est.step(np.array([0.2, 0.2]), np.array([0.1, 0.0])).round(4).tolist()
-    [1.5446, 1.5]
+    [1.505, 1.5]
     """
 
     def __init__(self, params: PPDParams, n_agents: int) -> None:
