@@ -24,7 +24,7 @@ def test_fdt_first_values():
 def test_ppd_update_is_3():
     p = PPDParams()
     s = PPDState(np.array([1.5]), np.array([0.0]))
-    s = ppd_step(p, s, np.array([0.3]), np.array([0.1]))
+    s, _ = ppd_step(p, s, np.array([0.3]), np.array([0.1]))
     assert s.theta[0] == pytest.approx(1.5 + 0.1 / 1.01 * (0.3 - 0.15))
 
 
@@ -39,8 +39,9 @@ def test_ppd_update_is_3():
 def test_ppd_reset(theta, dy, du, why):
     p = PPDParams(theta0=1.5, eps=1e-5)
     s = PPDState(np.array([theta]), np.array([0.0]))
-    out = ppd_step(p, s, np.array([dy]), np.array([du]))
+    out, res = ppd_step(p, s, np.array([dy]), np.array([du]))
     assert out.theta[0] == 1.5, why
+    assert res.reset[0]
 
 
 def test_ppd_reset_near_zero_magnitude():
@@ -49,12 +50,14 @@ def test_ppd_reset_near_zero_magnitude():
     th, du = 1.0, 1.0
     target = 0.005
     dy = (target - th) * (1 + du * du) / du + th * du
-    out = ppd_step(p, PPDState(np.array([th]), np.array([0.0])), np.array([dy]), np.array([du]))
+    out, _ = ppd_step(p, PPDState(np.array([th]), np.array([0.0])), np.array([dy]), np.array([du]))
     assert out.theta[0] == 1.5
 
 
 def test_ppd_first_sample_keeps_initial():
-    s = ppd_step(PPDParams(), ppd_init(PPDParams(), 2), np.array([5.0, -5.0]), np.array([1.0, 1.0]))
+    s, _ = ppd_step(
+        PPDParams(), ppd_init(PPDParams(), 2), np.array([5.0, -5.0]), np.array([1.0, 1.0])
+    )
     assert s.theta.tolist() == [1.5, 1.5]
 
 
@@ -84,8 +87,7 @@ def _observer_error_trace(reach: float, n: int = 60) -> np.ndarray:
     theta = np.full(3, 1.5)
     for k in range(n):
         du = np.full(3, 0.1 * np.sin(0.3 * k))
-        r = obs.step(y, theta, du)
-        rs.append(r.copy())
+        rs.append(obs.step(y, theta, du).residual)
         if k == 0:
             # an output step the observer did not predict
             obs.state = dataclasses.replace(obs.state, o_hat=obs.state.o_hat - 0.5)
@@ -112,7 +114,7 @@ def test_observer_switching_band_D7():
     # with λ6 > 0 and a perfect model the residual chatters in a band λ6 / (1 - c)
     obs = MFDSMO(MFDSMOParams(), Topology.paper())
     ys = [np.ones(3)] + [np.full(3, 1.01)] * 199
-    r = [obs.step(y, np.full(3, 1.5), np.zeros(3)) for y in ys]
+    r = [obs.step(y, np.full(3, 1.5), np.zeros(3)).residual for y in ys]
     c = (0.84 - 0.47) / 0.47
     assert np.abs(r[-1]) == pytest.approx(0.005 / (1 - c), rel=1e-3)
 

@@ -123,7 +123,7 @@ class _DistributedController:
     def step(self, y: Array, reference: float, reference_next: float) -> ControlResult:
         """Take y(k), O_d(k) and O_d(k+1); return u(k)."""
         s = self.state
-        ppd = ppd_step(self.params.ppd, s.ppd, y, s.du)
+        ppd, _ = ppd_step(self.params.ppd, s.ppd, y, s.du)
         e = self.topology.distributed_error(y, reference)
         if s.started:
             du = self._law(s, e, ppd.theta, reference_next - reference)

@@ -28,7 +28,7 @@ from mfdiag.pipeline._check import check_positive, check_range
 from mfdiag.pipeline.fractional import GLDifference
 from mfdiag.pipeline.topology import Topology
 
-__all__ = ["MFDFOSME", "MFDFOSMEParams", "Ref28", "Ref28Params"]
+__all__ = ["MFDFOSME", "EstimateResult", "MFDFOSMEParams", "Ref28", "Ref28Params"]
 
 Array = NDArray[np.float64]
 
@@ -86,6 +86,16 @@ def _check_common(anchor: float, warmup: int) -> None:
         raise ValueError(f"warmup must be an integer >= 1, got {warmup!r}")
 
 
+@dataclass(frozen=True, slots=True)
+class EstimateResult:
+    fault_estimate: Array
+    """F̂(k); zero during warm-up."""
+    error: Array
+    """Q(k) (52'), what F̂(k-1) and the data model did not explain."""
+    ready: bool
+    """False during warm-up (D13)."""
+
+
 class _FaultEstimator:
     """Fault-free output model (47'), (52') shared by both estimators."""
 
@@ -106,7 +116,7 @@ class _FaultEstimator:
     def _update(self, q: Array, theta: Array) -> Array:
         raise NotImplementedError
 
-    def step(self, y: Array, theta: Array, du: Array) -> Array:
+    def step(self, y: Array, theta: Array, du: Array) -> EstimateResult:
         """Take y(k), θ̂(k), Δu(k); return F̂(k)."""
         warm = self._k < self.params.warmup
         self._k += 1
@@ -118,7 +128,7 @@ class _FaultEstimator:
         # (47') for k+1: CFDL propagation, slowly anchored to y(k)
         self._x_hat = x_hat + theta * du + self.params.anchor * (y - x_hat)
         self._f_hat = f_hat
-        return f_hat
+        return EstimateResult(f_hat, q, not warm)
 
 
 class MFDFOSME(_FaultEstimator):
@@ -128,9 +138,9 @@ class MFDFOSME(_FaultEstimator):
     --------
     >>> import numpy as np
     >>> est = MFDFOSME(MFDFOSMEParams(warmup=1), Topology.paper())
-    >>> est.step(np.zeros(3), np.full(3, 1.5), np.zeros(3)).tolist()
+    >>> est.step(np.zeros(3), np.full(3, 1.5), np.zeros(3)).fault_estimate.tolist()
     [0.0, 0.0, 0.0]
-    >>> est.step(np.full(3, 0.1), np.full(3, 1.5), np.zeros(3)).round(4).tolist()
+    >>> est.step(np.full(3, 0.1), np.full(3, 1.5), np.zeros(3)).fault_estimate.round(4).tolist()
     [0.1357, 0.1357, 0.1357]
     """
 
@@ -160,9 +170,9 @@ class Ref28(_FaultEstimator):
     --------
     >>> import numpy as np
     >>> est = Ref28(Ref28Params(warmup=1), Topology.paper())
-    >>> est.step(np.zeros(3), np.full(3, 1.5), np.zeros(3)).tolist()
+    >>> est.step(np.zeros(3), np.full(3, 1.5), np.zeros(3)).fault_estimate.tolist()
     [0.0, 0.0, 0.0]
-    >>> est.step(np.full(3, 0.1), np.full(3, 1.5), np.zeros(3)).round(4).tolist()
+    >>> est.step(np.full(3, 0.1), np.full(3, 1.5), np.zeros(3)).fault_estimate.round(4).tolist()
     [0.0225, 0.0225, 0.0225]
     """
 

@@ -101,12 +101,11 @@ class Monitor:
             raise ValueError(f"expected step k={self._k}, got k={k}")
         u_k = np.asarray(u, dtype=np.float64)
         y_k = np.asarray(y, dtype=np.float64)
-        self._ppd = ppd_step(self.params.ppd, self._ppd, y_k, self._du_prev)
-        theta = self._ppd.theta
+        self._ppd, ppd = ppd_step(self.params.ppd, self._ppd, y_k, self._du_prev)
         du = u_k - self._u_prev
-        r = self.observer.step(y_k, theta, du)
+        r = self.observer.step(y_k, ppd.theta, du).residual
         delta = self.threshold.step()
-        f_hat = self.estimator.step(y_k, theta, du)
+        f_hat = self.estimator.step(y_k, ppd.theta, du).fault_estimate
         self._u_prev = u_k
         self._du_prev = du
         self._k = k + 1

@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from mfdiag.pipeline._check import check_positive, check_range
 from mfdiag.pipeline.topology import Topology
 
-__all__ = ["MFDSMO", "MFDSMOParams"]
+__all__ = ["MFDSMO", "MFDSMOParams", "ObserverResult"]
 
 Array = NDArray[np.float64]
 
@@ -61,6 +61,16 @@ class ObserverState:
     """q(k-1)."""
 
 
+@dataclass(frozen=True, slots=True)
+class ObserverResult:
+    residual: Array
+    """r(k) = y(k) - Ô(k) (42); zero for the first sample."""
+    sigma: Array
+    """σ_p(k) (34)."""
+    prediction: Array
+    """Ô(k+1) (41')."""
+
+
 class MFDSMO:
     """Streaming MF-DSMO. ``step`` takes y(k), θ̂(k), Δu(k) and returns the residual r(k).
 
@@ -70,9 +80,9 @@ class MFDSMO:
     --------
     >>> import numpy as np
     >>> obs = MFDSMO(MFDSMOParams(), Topology.paper())
-    >>> obs.step(np.ones(3), np.full(3, 1.5), np.zeros(3)).tolist()
+    >>> obs.step(np.ones(3), np.full(3, 1.5), np.zeros(3)).residual.tolist()
     [0.0, 0.0, 0.0]
-    >>> obs.step(np.full(3, 1.1), np.full(3, 1.5), np.zeros(3)).round(6).tolist()
+    >>> obs.step(np.full(3, 1.1), np.full(3, 1.5), np.zeros(3)).residual.round(6).tolist()
     [0.1, 0.1, 0.1]
     """
 
@@ -88,7 +98,7 @@ class MFDSMO:
         n = self.topology.n_agents
         self.state = ObserverState(np.full(n, np.nan), np.zeros(n))
 
-    def step(self, y: Array, theta: Array, du: Array) -> Array:
+    def step(self, y: Array, theta: Array, du: Array) -> ObserverResult:
         p, s, c = self.params, self.state, self._c
         o_hat = s.o_hat if not np.isnan(s.o_hat[0]) else y
         # (42): r(k) = y(k) - Ô(k)
@@ -100,4 +110,4 @@ class MFDSMO:
             y + theta * du + c * q - (1.0 - p.reach) * (q + c * s.q_prev) + p.lam6 * np.sign(sigma)
         )
         self.state = ObserverState(nxt, q)
-        return q
+        return ObserverResult(q, sigma, nxt)

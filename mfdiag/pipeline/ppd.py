@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 
 from mfdiag.pipeline._check import check_positive
 
-__all__ = ["PPD", "PPDParams", "PPDState", "ppd_init", "ppd_step"]
+__all__ = ["PPD", "PPDParams", "PPDResult", "PPDState", "ppd_init", "ppd_step"]
 
 Array = NDArray[np.float64]
 
@@ -57,15 +57,25 @@ class PPDState:
     """y(k-1); NaN before the first sample."""
 
 
+@dataclass(frozen=True, slots=True)
+class PPDResult:
+    theta: Array
+    """θ̂(k)."""
+    reset: NDArray[np.bool_]
+    """Where θ̂(k) was reset to θ̂(0) at this step."""
+
+
 def ppd_init(params: PPDParams, n_agents: int) -> PPDState:
     return PPDState(np.full(n_agents, params.theta0), np.full(n_agents, np.nan))
 
 
-def ppd_step(params: PPDParams, state: PPDState, y: Array, du_prev: Array) -> PPDState:
-    """One step of (3) with the MFAC reset; returns the state holding θ̂(k)."""
+def ppd_step(
+    params: PPDParams, state: PPDState, y: Array, du_prev: Array
+) -> tuple[PPDState, PPDResult]:
+    """One step of (3) with the MFAC reset; the new state holds θ̂(k)."""
     th = state.theta
     if np.isnan(state.y_prev[0]):
-        return PPDState(th, y)
+        return PPDState(th, y), PPDResult(th, np.zeros(th.shape, dtype=bool))
     dy = y - state.y_prev
     # (3): θ̂(k) = θ̂(k-1) + ν Δu(k-1) / (ρ + Δu(k-1)²) · [ΔO(k) - θ̂(k-1) Δu(k-1)]
     new = th + params.nu * du_prev / (params.rho + du_prev * du_prev) * (dy - th * du_prev)
@@ -74,7 +84,8 @@ def ppd_step(params: PPDParams, state: PPDState, y: Array, du_prev: Array) -> PP
         | (np.abs(du_prev) <= params.eps)
         | (np.sign(new) != np.sign(params.theta0))
     )
-    return PPDState(np.where(reset, params.theta0, new), y)
+    theta = np.where(reset, params.theta0, new)
+    return PPDState(theta, y), PPDResult(theta, reset)
 
 
 class PPD:
@@ -84,10 +95,11 @@ class PPD:
     --------
     >>> import numpy as np
     >>> est = PPD(PPDParams(), n_agents=2)
-    >>> est.step(np.array([0.0, 0.0]), np.zeros(2)).tolist()
+    >>> est.step(np.array([0.0, 0.0]), np.zeros(2)).theta.tolist()
     [1.5, 1.5]
-    >>> est.step(np.array([0.2, 0.2]), np.array([0.1, 0.0])).round(4).tolist()
-    [1.505, 1.5]
+    >>> res = est.step(np.array([0.2, 0.2]), np.array([0.1, 0.0]))
+    >>> res.theta.round(4).tolist(), res.reset.tolist()
+    ([1.505, 1.5], [False, True])
     """
 
     def __init__(self, params: PPDParams, n_agents: int) -> None:
@@ -98,6 +110,7 @@ class PPD:
     def reset(self) -> None:
         self.state = ppd_init(self.params, self.n_agents)
 
-    def step(self, y: Array, du_prev: Array) -> Array:
-        self.state = ppd_step(self.params, self.state, y, du_prev)
-        return self.state.theta
+    def step(self, y: Array, du_prev: Array) -> PPDResult:
+        """Take y(k) and Δu(k-1); return θ̂(k)."""
+        self.state, out = ppd_step(self.params, self.state, y, du_prev)
+        return out
