@@ -38,7 +38,7 @@ def reproduce(
         figs = write_figures(rep, out)
     except OSError as exc:
         typer.echo(
-            f"mfdiag reproduce: cannot write to {out}: {exc.strerror}; choose another --out",
+            f"mfdiag reproduce: cannot write to {out}: {exc.strerror or exc}; choose another --out",
             err=True,
         )
         raise typer.Exit(EXIT_BAD_INPUT) from None

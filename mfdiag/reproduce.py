@@ -80,7 +80,7 @@ def reproduce(
         "n_steps": sc.n_steps,
         "tracking_rmse": {
             "mf_dsmc": rmse(runs["mf-dsmc"].o, ref),
-            "mfac": rmse(runs["mfac"].o, runs["mfac"].reference[:, None]),
+            "mfac": rmse(runs["mfac"].o, ref),
         },
         "estimation_rmse": {
             "mf_dfosme": rmse(traces["mf-dfosme"].fault_estimate, data.fault),
