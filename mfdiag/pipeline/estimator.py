@@ -117,7 +117,7 @@ class _FaultEstimator:
         raise NotImplementedError
 
     def step(self, y: Array, theta: Array, du: Array) -> EstimateResult:
-        """Take y(k), θ̂(k), Δu(k); return F̂(k)."""
+        """Take y(k), θ̂(k), Δu(k); the result holds F̂(k)."""
         warm = self._k < self.params.warmup
         self._k += 1
         # during warm-up the data model is still being identified (D13): x̂ follows y

@@ -72,7 +72,7 @@ class ObserverResult:
 
 
 class MFDSMO:
-    """Streaming MF-DSMO. ``step`` takes y(k), θ̂(k), Δu(k) and returns the residual r(k).
+    """Streaming MF-DSMO. ``step`` takes y(k), θ̂(k), Δu(k); its result holds r(k).
 
     The residual of the first sample is 0 and not ready: nothing was predicted for it.
 

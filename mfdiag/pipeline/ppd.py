@@ -111,6 +111,6 @@ class PPD:
         self.state = ppd_init(self.params, self.n_agents)
 
     def step(self, y: Array, du_prev: Array) -> PPDResult:
-        """Take y(k) and Δu(k-1); return θ̂(k)."""
+        """Take y(k) and Δu(k-1); the result holds θ̂(k)."""
         self.state, out = ppd_step(self.params, self.state, y, du_prev)
         return out
