@@ -1,6 +1,9 @@
 """The ``mfdiag`` command line. Thin typer commands; heavy imports inside each command.
 
-Exit codes: 0 success; 2 usage error (typer); 3 an input that cannot be read or used.
+Exit codes: 0 success; 2 usage error (typer); 3 an input that cannot be read or used at all
+(missing file, not a log, bad scenario or mapping); 4 a log damaged part-way (cut, bad CRC,
+steps out of order or repeated, NaN, missing samples): the outputs hold every step before
+the damage; 130 interrupted by Ctrl-C: the outputs are valid and hold every step replayed.
 """
 
 from __future__ import annotations
@@ -8,13 +11,25 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
+
+if TYPE_CHECKING:
+    from mfdiag.datasets.scenario import Scenario
+    from mfdiag.replay.engine import ReplayResult
+    from mfdiag.replay.logs import Mapping
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
 
 EXIT_BAD_INPUT = 3
+EXIT_DAMAGED_LOG = 4
+EXIT_INTERRUPTED = 130
+
+
+def _fail(command: str, message: str, code: int = EXIT_BAD_INPUT) -> typer.Exit:
+    typer.echo(f"mfdiag {command}: {message}", err=True)
+    return typer.Exit(code)
 
 
 @app.callback()
@@ -37,16 +52,251 @@ def reproduce(
         path = write_table(rep.table, out)
         figs = write_figures(rep, out)
     except OSError as exc:
-        typer.echo(
-            f"mfdiag reproduce: cannot write to {out}: {exc.strerror or exc}; choose another --out",
-            err=True,
-        )
-        raise typer.Exit(EXIT_BAD_INPUT) from None
+        raise _fail(
+            "reproduce", f"cannot write to {out}: {exc.strerror or exc}; choose another --out"
+        ) from None
     if as_json:
         sys.stdout.write(json.dumps(rep.table, indent=2) + "\n")
     else:
         typer.echo(format_table(rep.table))
         typer.echo(f"\nwrote {path} and {len(figs)} figures in {out}")
+
+
+def _scenario(spec: str, steps: int | None, seed: int | None, period: float | None) -> Scenario:
+    import dataclasses
+
+    from mfdiag._config import ConfigError
+    from mfdiag.datasets.scenario import Scenario, load_scenario
+
+    try:
+        sc = Scenario.paper() if spec == "paper" else load_scenario(Path(spec))
+        changes: dict[str, Any] = {
+            k: v
+            for k, v in (("n_steps", steps), ("seed", seed), ("period", period))
+            if v is not None
+        }
+        return dataclasses.replace(sc, **changes) if changes else sc
+    except (ConfigError, ValueError) as exc:
+        raise _fail("simulate", str(exc)) from None
+
+
+@app.command()
+def simulate(
+    out: Annotated[Path, typer.Option(help="Directory for log.mcap and log.parquet.")],
+    scenario: Annotated[
+        str, typer.Option(help="'paper' or a scenario TOML file (docs/files.md).")
+    ] = "paper",
+    controller: Annotated[str, typer.Option(help="mf-dsmc or mfac.")] = "mf-dsmc",
+    steps: Annotated[
+        int | None, typer.Option(help="Number of steps K (default: the scenario's).")
+    ] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed of the sensor noise.")] = None,
+    period: Annotated[float | None, typer.Option(help="Sampling period in seconds.")] = None,
+    realtime: Annotated[
+        bool, typer.Option(help="Write one step per period, flushing the MCAP log as it goes.")
+    ] = False,
+    chunk_size: Annotated[
+        int, typer.Option(help="MCAP chunk size in bytes (a cut log loses at most one chunk).")
+    ] = 256 * 1024,
+) -> None:
+    """Run the closed loop and write its log as MCAP and Parquet, ground truth included."""
+    import time
+
+    from mfdiag.datasets.scenario import CONTROLLERS, closed_loop
+    from mfdiag.replay.logs import LogWriter
+
+    if controller not in CONTROLLERS:
+        raise _fail(
+            "simulate", f"unknown controller {controller!r}; use one of {', '.join(CONTROLLERS)}", 2
+        )
+    sc = _scenario(scenario, steps, seed, period)
+    try:
+        writer = LogWriter(out, sc, controller, live=realtime, chunk_size=chunk_size)
+    except OSError as exc:
+        raise _fail(
+            "simulate", f"cannot write to {out}: {exc.strerror or exc}; choose another --out"
+        ) from None
+    t0 = time.monotonic()
+    try:
+        for s in closed_loop(sc, controller):
+            if realtime:
+                delay = t0 + s.k * sc.period - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+            writer.write(s)
+        writer.close()
+    except KeyboardInterrupt:
+        writer.abort()
+        raise _fail("simulate", "interrupted; no log written", EXIT_INTERRUPTED) from None
+    except OSError as exc:
+        writer.abort()
+        raise _fail("simulate", f"cannot write to {out}: {exc.strerror or exc}") from None
+    except ValueError as exc:  # the closed loop diverged
+        writer.abort()
+        raise _fail("simulate", f"{exc}; no log written") from None
+    typer.echo(
+        f"wrote {writer.mcap_path} and {writer.parquet_path} "
+        f"({sc.n_steps} steps, {sc.topology.n_agents} agents)",
+        err=True,
+    )
+
+
+def _mapping(
+    mapping: Path | None,
+    u: list[str] | None,
+    y: list[str] | None,
+    reference: str | None,
+    agents: int | None,
+    topology: Path | None,
+    columns: dict[str, str | None],
+) -> Mapping:
+    import dataclasses
+    import tomllib
+
+    from mfdiag._config import ConfigError
+    from mfdiag.pipeline.topology import Topology
+    from mfdiag.replay.logs import Mapping
+
+    try:
+        m = Mapping.load(mapping) if mapping else Mapping()
+        changes: dict[str, Any] = {k: v for k, v in columns.items() if v is not None}
+        if u or y:
+            changes.update(u=tuple(u or ()), y=tuple(y or ()))
+        if reference:
+            changes["reference"] = reference
+        if agents is not None:
+            changes["n_agents"] = agents
+        if topology is not None:
+            try:
+                data = tomllib.loads(topology.read_text(encoding="utf-8"))
+            except OSError as exc:
+                raise ConfigError(f"{topology}: cannot read: {exc.strerror or exc}") from None
+            except tomllib.TOMLDecodeError as exc:
+                raise ConfigError(f"{topology}: not valid TOML: {exc}") from None
+            changes["topology"] = Topology.from_dict(data.get("topology", data), str(topology))
+        return dataclasses.replace(m, **changes) if changes else m
+    except ConfigError as exc:
+        raise _fail("replay", str(exc)) from None
+
+
+@app.command()
+def replay(
+    log: Annotated[Path, typer.Argument(help="An MCAP, Parquet or CSV log.")],
+    out: Annotated[Path, typer.Option(help="Directory for the diagnosis files.")] = Path(
+        "replay-out"
+    ),
+    detector: Annotated[str, typer.Option(help="mf-dsmo.")] = "mf-dsmo",
+    estimator: Annotated[str, typer.Option(help="mf-dfosme or ref28.")] = "mf-dfosme",
+    start: Annotated[int, typer.Option(help="First step of the log to diagnose.")] = 0,
+    end: Annotated[int | None, typer.Option(help="Stop before this step.")] = None,
+    rate: Annotated[
+        float | None, typer.Option(help="Pace at R x log time (default: as fast as possible).")
+    ] = None,
+    follow: Annotated[bool, typer.Option(help="Diagnose an MCAP log still being written.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print metrics.json on stdout.")] = False,
+    quiet: Annotated[bool, typer.Option(help="No progress bar or summary.")] = False,
+    mapping: Annotated[
+        Path | None, typer.Option(help="Mapping TOML for logs mfdiag did not write.")
+    ] = None,
+    u: Annotated[
+        list[str] | None, typer.Option("--u", help="MCAP TOPIC:FIELD of u (repeat per agent).")
+    ] = None,
+    y: Annotated[
+        list[str] | None, typer.Option("--y", help="MCAP TOPIC:FIELD of y (repeat per agent).")
+    ] = None,
+    reference: Annotated[
+        str | None, typer.Option(help="MCAP TOPIC:FIELD of the reference.")
+    ] = None,
+    agents: Annotated[
+        int | None, typer.Option(help="Number of agents, where the log does not say.")
+    ] = None,
+    topology: Annotated[Path | None, typer.Option(help="Topology TOML (docs/files.md).")] = None,
+    time_col: Annotated[str | None, typer.Option(help="Parquet/CSV time column.")] = None,
+    time_unit: Annotated[
+        str | None, typer.Option(help="Unit of the time column: ns, us, ms, s.")
+    ] = None,
+    agent_col: Annotated[str | None, typer.Option(help="Parquet/CSV agent column.")] = None,
+    u_col: Annotated[str | None, typer.Option(help="Parquet/CSV input column.")] = None,
+    y_col: Annotated[str | None, typer.Option(help="Parquet/CSV output column.")] = None,
+) -> None:
+    """Diagnose a log sample by sample: alarms, fault estimates and metrics."""
+    from mfdiag.replay.engine import ReplayOptions
+    from mfdiag.replay.engine import replay as run_replay
+    from mfdiag.replay.logs import LogError, open_log
+
+    try:
+        opts = ReplayOptions(
+            detector=detector,  # type: ignore[arg-type]  # checked by ReplayOptions
+            estimator=estimator,  # type: ignore[arg-type]
+            start=start,
+            end=end,
+            rate=rate,
+        )
+    except ValueError as exc:
+        raise _fail("replay", str(exc), 2) from None
+    cols = {
+        "time_column": time_col, "time_unit": time_unit, "agent_column": agent_col,
+        "u_column": u_col, "y_column": y_col,
+    }  # fmt: skip
+    mp = _mapping(mapping, u, y, reference, agents, topology, cols)
+    show = not quiet and sys.stderr.isatty()
+    try:
+        source = open_log(log, mp, follow=follow)
+    except LogError as exc:
+        raise _fail("replay", str(exc), exc.exit_code) from None
+    except KeyboardInterrupt:
+        raise _fail("replay", "interrupted before the first step", EXIT_INTERRUPTED) from None
+    try:
+        if show:
+            from rich.console import Console
+            from rich.progress import Progress
+
+            with Progress(console=Console(stderr=True), transient=True) as bar:
+                task = bar.add_task(f"replay {log.name}", total=source.progress()[1])
+
+                def tick(_: int) -> None:
+                    done, total = source.progress()
+                    bar.update(task, completed=done, total=total)
+
+                result = run_replay(source, out, opts, tick)
+        else:
+            result = run_replay(source, out, opts)
+    except OSError as exc:
+        raise _fail(
+            "replay", f"cannot write to {out}: {exc.strerror or exc}; choose another --out"
+        ) from None
+    if show:
+        _summary(result)
+    if as_json:
+        sys.stdout.write(json.dumps(result.metrics, indent=2) + "\n")
+    if result.error is not None:
+        raise _fail(
+            "replay",
+            f"{result.error} (outputs in {out} cover steps before it)",
+            result.error.exit_code,
+        )
+    if result.interrupted:
+        raise _fail(
+            "replay",
+            f"interrupted after {result.steps} steps; outputs in {out} are complete up to there",
+            EXIT_INTERRUPTED,
+        )
+
+
+def _summary(result: ReplayResult) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    m = result.metrics
+    table = Table(title=f"mfdiag replay: {m['steps']} steps, {m['n_agents']} agents")
+    table.add_column("method")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for method, figures in m["methods"].items():
+        for name, value in figures.items():
+            table.add_row(method, name, "-" if value is None else str(value))
+    table.add_row("log", "tracking_rmse", str(m["tracking_rmse"]))
+    Console(stderr=True).print(table)
 
 
 def main() -> None:

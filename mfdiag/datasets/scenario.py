@@ -6,22 +6,36 @@ Axis convention (docs/conventions.md): one step of all agents is an array of sha
 
 from __future__ import annotations
 
+import tomllib
+from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Literal
+from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
+from mfdiag._config import ConfigError, from_dict, to_dict
 from mfdiag.datasets.plant import PlantParams, paper_fault, paper_reference, plant_step
 from mfdiag.pipeline.controller import MFAC, MFDSMC, MFACParams, MFDSMCParams
 from mfdiag.pipeline.topology import Topology
 
-__all__ = ["CONTROLLERS", "Scenario", "SimResult", "simulate"]
+__all__ = [
+    "CONTROLLERS",
+    "Scenario",
+    "SimResult",
+    "SimStep",
+    "closed_loop",
+    "load_scenario",
+    "simulate",
+]
 
 Array = NDArray[np.float64]
 FaultEntry = Literal["sensor", "plant"]
 ControllerName = Literal["mf-dsmc", "mfac"]
 CONTROLLERS: tuple[ControllerName, ...] = ("mf-dsmc", "mfac")
+#: a plant output beyond this (or not finite) means the closed loop has diverged
+DIVERGED = 1e6
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -31,6 +45,9 @@ class Scenario:
     The fault is (67) from ``fault_onset`` on every agent listed in ``fault_agents``
     (all agents when empty), entering at ``fault_entry``: ``"sensor"`` adds it to the
     measured output (y = O + F), ``"plant"`` inside the recursion as (62) prints it (D11).
+    ``noise_std`` adds Gaussian sensor noise of that σ to y, drawn from
+    ``numpy.random.default_rng(seed)``. ``period`` is the sampling period in seconds: log
+    time of step k is ``k * period``. The file form is in docs/files.md.
     """
 
     name: str
@@ -41,6 +58,9 @@ class Scenario:
     fault_onset: int | None = 151
     fault_entry: FaultEntry = "sensor"
     fault_agents: tuple[int, ...] = ()
+    noise_std: float = 0.0
+    seed: int = 0
+    period: float = 0.01
     mf_dsmc: MFDSMCParams = field(default_factory=MFDSMCParams)
     mfac: MFACParams = field(default_factory=MFACParams)
 
@@ -57,6 +77,10 @@ class Scenario:
             raise ValueError(f"fault_entry must be 'sensor' or 'plant', got {self.fault_entry!r}")
         if self.fault_onset is not None and self.fault_onset < 1:
             raise ValueError(f"fault_onset must be >= 1 or None, got {self.fault_onset}")
+        if not (np.isfinite(self.noise_std) and self.noise_std >= 0):
+            raise ValueError(f"noise_std must be finite and >= 0, got {self.noise_std}")
+        if not (np.isfinite(self.period) and self.period > 0):
+            raise ValueError(f"period must be finite and > 0 seconds, got {self.period}")
         if any(not 0 <= a < n for a in self.fault_agents):
             raise ValueError(
                 f"fault_agents must be agent indices in [0, {n}), got {self.fault_agents}"
@@ -72,6 +96,77 @@ class Scenario:
             o0=(-1.0, 1.0, 2.0),
         )
 
+    @property
+    def period_ns(self) -> int:
+        return round(self.period * 1e9)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The scenario as a plain dict, the inverse of :meth:`from_dict`."""
+        return {
+            "name": self.name,
+            "n_steps": self.n_steps,
+            "o0": list(self.o0),
+            "noise_std": self.noise_std,
+            "seed": self.seed,
+            "period": self.period,
+            "topology": self.topology.to_dict(),
+            "plant": to_dict(self.plant),
+            "fault": {
+                "onset": self.fault_onset,
+                "entry": self.fault_entry,
+                "agents": list(self.fault_agents),
+            },
+            "mf_dsmc": to_dict(self.mf_dsmc),
+            "mfac": to_dict(self.mfac),
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], where: str = "scenario") -> Scenario:
+        """A scenario from the table of docs/files.md; a bad key or value raises
+        :class:`~mfdiag._config.ConfigError` naming it. ``fault.onset`` absent or
+        ``false`` means no fault."""
+        known = {"name", "n_steps", "o0", "noise_std", "seed", "period"}
+        known |= {"topology", "plant", "fault", "mf_dsmc", "mfac"}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"{where}: unknown key {unknown[0]!r}; known: {sorted(known)}")
+        topo = Topology.from_dict(data.get("topology", {"preset": "paper"}), f"{where}.topology")
+        n = topo.n_agents
+        plant = dict(data.get("plant", {}))
+        for key in ("vartheta", "beta"):  # a scalar applies to every agent
+            if isinstance(plant.get(key), int | float):
+                plant[key] = [plant[key]] * n
+        plant.setdefault("vartheta", [1.0] * n)
+        plant.setdefault("beta", [2.0] * n)
+        fault = dict(data.get("fault", {}))
+        bad = sorted(set(fault) - {"onset", "entry", "agents"})
+        if bad:
+            raise ConfigError(f"{where}.fault: unknown key {bad[0]!r}; known: agents, entry, onset")
+        onset = fault.get("onset")
+        if "o0" not in data:
+            raise ConfigError(f"{where}: missing key 'o0' (initial output of each agent)")
+        checks = {"name": str, "n_steps": int, "seed": int, "noise_std": float, "period": float}
+        scalars = {
+            k: _check_scalar(f"{where}.{k}", data[k], t) for k, t in checks.items() if k in data
+        }
+        try:
+            return cls(
+                name=scalars.pop("name", "scenario"),
+                topology=topo,
+                plant=from_dict(PlantParams, plant, f"{where}.plant"),
+                o0=tuple(float(v) for v in data["o0"]),
+                fault_onset=None if onset is False else onset,
+                fault_entry=fault.get("entry", "sensor"),
+                fault_agents=tuple(fault.get("agents", ())),
+                mf_dsmc=from_dict(MFDSMCParams, data.get("mf_dsmc", {}), f"{where}.mf_dsmc"),
+                mfac=from_dict(MFACParams, data.get("mfac", {}), f"{where}.mfac"),
+                **scalars,
+            )
+        except (TypeError, ValueError) as exc:
+            if isinstance(exc, ConfigError):
+                raise
+            raise ConfigError(f"{where}: {exc}") from None
+
     def reference(self) -> Array:
         """O_d(0) … O_d(K) (one beyond the horizon, for the controller's O_d(k+1))."""
         return paper_reference(np.arange(self.n_steps + 1))
@@ -84,6 +179,34 @@ class Scenario:
             agents = list(self.fault_agents) if self.fault_agents else list(range(n))
             f[:, agents] = paper_fault(self.n_steps, self.fault_onset)[:, None]
         return f
+
+    def faulty(self) -> NDArray[np.bool_]:
+        """Ground-truth fault flag, shape (n_steps, n_agents): the fault is active."""
+        n = self.topology.n_agents
+        flag = np.zeros((self.n_steps, n), dtype=bool)
+        if self.fault_onset is not None:
+            agents = list(self.fault_agents) if self.fault_agents else list(range(n))
+            flag[self.fault_onset :, agents] = True
+        return flag
+
+
+def _check_scalar(where: str, v: Any, kind: type) -> Any:
+    ok = isinstance(v, kind) or (kind is float and isinstance(v, int))
+    if not ok or isinstance(v, bool):
+        raise ConfigError(f"{where}: expected {kind.__name__}, got {v!r}")
+    return float(v) if kind is float else v
+
+
+def load_scenario(path: Path | str) -> Scenario:
+    """Read a scenario TOML file (docs/files.md); problems raise ConfigError naming the file."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read scenario file: {exc.strerror or exc}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    return Scenario.from_dict(data, where=str(p))
 
 
 @dataclass(frozen=True, slots=True)
@@ -103,28 +226,61 @@ class SimResult:
     """The controller's PPD θ̂(k)."""
 
 
-def simulate(scenario: Scenario, controller: ControllerName = "mf-dsmc") -> SimResult:
-    """Run the closed loop of ``scenario`` under ``controller``; deterministic."""
+@dataclass(frozen=True, slots=True)
+class SimStep:
+    """One step of the closed loop, every array ``(n_agents,)``."""
+
+    k: int
+    u: Array
+    y: Array
+    """Measured output, noise and sensor fault included: what the monitor sees."""
+    o: Array
+    """True plant output O(k)."""
+    reference: float
+    fault: Array
+    """Ground truth F(k)."""
+    faulty: NDArray[np.bool_]
+    """Ground truth: the agent is under fault at k (from onset on, even where F(k) = 0)."""
+    theta: Array
+
+
+def closed_loop(scenario: Scenario, controller: ControllerName = "mf-dsmc") -> Iterator[SimStep]:
+    """Run the closed loop of ``scenario`` under ``controller`` one step at a time.
+
+    Deterministic: the only randomness is the sensor noise, from ``default_rng(seed)``.
+    """
     if controller not in CONTROLLERS:
         raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
     topo = scenario.topology
     ctl: MFDSMC | MFAC = (
         MFDSMC(scenario.mf_dsmc, topo) if controller == "mf-dsmc" else MFAC(scenario.mfac, topo)
     )
-    k_n, n = scenario.n_steps, topo.n_agents
+    n = topo.n_agents
     ref = scenario.reference()
     fault = scenario.fault()
+    faulty = scenario.faulty()
     sensor = scenario.fault_entry == "sensor"
-    u = np.zeros((k_n, n))
-    y = np.zeros((k_n, n))
-    o = np.zeros((k_n, n))
-    theta = np.zeros((k_n, n))
+    rng = np.random.default_rng(scenario.seed)
     o_k = np.asarray(scenario.o0, dtype=np.float64)
-    for k in range(k_n):
-        o[k] = o_k
-        y[k] = o_k + fault[k] if sensor else o_k
-        res = ctl.step(y[k], float(ref[k]), float(ref[k + 1]))
-        u[k] = res.u
-        theta[k] = res.theta
+    for k in range(scenario.n_steps):
+        y_k = o_k + fault[k] if sensor else o_k.copy()
+        if scenario.noise_std > 0:
+            y_k += rng.normal(0.0, scenario.noise_std, n)
+        res = ctl.step(y_k, float(ref[k]), float(ref[k + 1]))
+        yield SimStep(k, res.u, y_k, o_k, float(ref[k]), fault[k], faulty[k], res.theta)
         o_k = plant_step(scenario.plant, o_k, res.u, 0.0 if sensor else fault[k])
-    return SimResult(u, y, o, ref[:k_n], fault, theta)
+        if not np.all(np.abs(o_k) < DIVERGED):
+            worst = int(np.argmax(~(np.abs(o_k) < DIVERGED)))
+            raise ValueError(
+                f"scenario {scenario.name!r}: the closed loop under {controller} diverged at "
+                f"step {k + 1} (agent {worst}: O = {o_k[worst]:.3g}); this controller's "
+                "parameters do not stabilise this plant and graph (try a smaller reach)"
+            )
+
+
+def simulate(scenario: Scenario, controller: ControllerName = "mf-dsmc") -> SimResult:
+    """The whole closed-loop run of ``scenario`` under ``controller`` as arrays."""
+    steps = list(closed_loop(scenario, controller))
+    u, y, o, theta = (np.array([getattr(s, f) for s in steps]) for f in ("u", "y", "o", "theta"))
+    ref = np.array([s.reference for s in steps])
+    return SimResult(u, y, o, ref, scenario.fault(), theta)

@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 
 from mfdiag.pipeline._check import check_positive, check_range
 from mfdiag.pipeline.fractional import GLDifference
-from mfdiag.pipeline.topology import Topology
+from mfdiag.pipeline.topology import Topology, step_operator
 
 __all__ = ["MFDFOSME", "EstimateResult", "MFDFOSMEParams", "Ref28", "Ref28Params"]
 
@@ -104,7 +104,7 @@ class _FaultEstimator:
     def __init__(self, params: MFDFOSMEParams | Ref28Params, topology: Topology) -> None:
         self.params = params
         self.topology = topology
-        self._m = topology.observer_matrix()
+        self._m = step_operator(topology.observer_matrix())
         self.reset()
 
     def reset(self) -> None:

@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mfdiag.pipeline._check import check_positive, check_range
-from mfdiag.pipeline.topology import Topology
+from mfdiag.pipeline.topology import Topology, step_operator
 
 __all__ = ["MFDSMO", "MFDSMOParams", "ObserverResult"]
 
@@ -89,7 +89,7 @@ class MFDSMO:
     def __init__(self, params: MFDSMOParams, topology: Topology) -> None:
         self.params = params
         self.topology = topology
-        self._m = topology.observer_matrix()
+        self._m = step_operator(topology.observer_matrix())
         p = params
         self._c = (p.lam4 - p.lam5) / p.lam5
         self.reset()
@@ -106,8 +106,8 @@ class MFDSMO:
         # (34) with (32)-(33): σ_p(k) = M [λ4 q(k-1) + λ5 Δq(k)]
         sigma = self._m @ (p.lam5 * q + (p.lam4 - p.lam5) * s.q_prev)
         # (38)/(41) as derived (D3, D7): one-step CFDL prediction plus sliding correction
-        nxt = (
-            y + theta * du + c * q - (1.0 - p.reach) * (q + c * s.q_prev) + p.lam6 * np.sign(sigma)
-        )
+        nxt = y + theta * du + c * q + p.lam6 * np.sign(sigma)
+        if p.reach != 1.0:  # the reaching term vanishes at the paper's q = 1 (D7)
+            nxt -= (1.0 - p.reach) * (q + c * s.q_prev)
         self.state = ObserverState(nxt, q)
         return ObserverResult(q, sigma, nxt)

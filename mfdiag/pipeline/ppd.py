@@ -7,6 +7,7 @@ controller and the observer use to predict ΔO(k+1) = θ̂(k) Δu(k) (4).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,13 +80,11 @@ def ppd_step(
     dy = y - state.y_prev
     # (3): θ̂(k) = θ̂(k-1) + ν Δu(k-1) / (ρ + Δu(k-1)²) · [ΔO(k) - θ̂(k-1) Δu(k-1)]
     new = th + params.nu * du_prev / (params.rho + du_prev * du_prev) * (dy - th * du_prev)
-    reset = (
-        (np.abs(new) <= params.eps)
-        | (np.abs(du_prev) <= params.eps)
-        | (np.sign(new) != np.sign(params.theta0))
-    )
-    theta = np.where(reset, params.theta0, new)
-    return PPDState(theta, y), PPDResult(theta, reset)
+    # reset unless |θ̂| > ε with the sign of θ̂(0), and |Δu(k-1)| > ε; as two comparisons
+    # (new · sign θ̂(0) > ε covers both conditions on θ̂), NaN resets
+    keep = (new * math.copysign(1.0, params.theta0) > params.eps) & (np.abs(du_prev) > params.eps)
+    theta = np.where(keep, new, params.theta0)
+    return PPDState(theta, y), PPDResult(theta, ~keep)
 
 
 class PPD:

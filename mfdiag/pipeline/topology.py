@@ -5,19 +5,33 @@
 ``L = D - A`` with ``D = diag(sum_j a_ij)`` and ``L_B = L + B`` (17).
 
 Matrices are held as ``scipy.sparse.csr_array`` so that N = 10,000 agents on a sparse
-graph costs O(edges) memory and time per step.
+graph costs O(edges) memory and time per step. The operators a stage applies every step
+come from :func:`step_operator`: dense below ``DENSE_MAX`` agents, where scipy's per-call
+overhead (about 5 µs) would dominate a 3-agent monitor step.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any, TypeAlias
 
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 from scipy.sparse.csgraph import breadth_first_order
 
-__all__ = ["Topology"]
+from mfdiag._config import ConfigError
+
+__all__ = ["DENSE_MAX", "Operator", "Topology", "step_operator"]
+
+#: up to this many agents, per-step matrix products use a dense array
+DENSE_MAX = 32
+Operator: TypeAlias = sp.csr_array | NDArray[np.float64]
+
+
+def step_operator(m: sp.csr_array) -> Operator:
+    """``m`` in the form that is fastest to apply once per step: dense for small N."""
+    return m.toarray() if m.shape[0] <= DENSE_MAX else m
 
 
 @dataclass(frozen=True, eq=False)
@@ -109,6 +123,60 @@ class Topology:
         """The same graph with agents renumbered: new agent ``i`` is old ``perm[i]``."""
         p = np.asarray(perm)
         return Topology(self.adjacency[p][:, p], self.pinning[p])
+
+    # ----- files ---------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """The ``edges`` form of :meth:`from_dict`: ``[i, j, a_ij]`` for each ``a_ij > 0``."""
+        a = sp.coo_array(self.adjacency)
+        edges = [[int(i), int(j), float(w)] for i, j, w in zip(a.row, a.col, a.data, strict=True)]
+        return {"n_agents": self.n_agents, "edges": edges, "pinning": self.pinning.tolist()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], where: str = "topology") -> Topology:
+        """A topology from a TOML/JSON table, in one of four forms (docs/files.md).
+
+        ``preset = "paper"``; ``preset = "ring"`` with ``n`` and ``pinned`` (agent
+        indices); ``adjacency`` (dense, ``a_ij``) with ``pinning``; ``laplacian`` (dense
+        ``L_B`` as (65)); or ``n_agents``, ``edges`` (``[i, j, a_ij]``) and ``pinning``.
+
+        Examples
+        --------
+        >>> Topology.from_dict({"laplacian": [[3, -1, -1], [-1, 2, -1], [-1, -1, 2]]}).pinning
+        array([1., 0., 0.])
+        """
+        forms = {
+            "preset": {"preset", "n", "pinned"},
+            "adjacency": {"adjacency", "pinning"},
+            "laplacian": {"laplacian"},
+            "edges": {"n_agents", "edges", "pinning"},
+        }
+        chosen = [f for f in forms if f in data]
+        if len(chosen) != 1:
+            raise ConfigError(f"{where}: give exactly one of preset, adjacency, laplacian or edges")
+        form = chosen[0]
+        extra = sorted(set(data) - forms[form])
+        if extra:
+            raise ConfigError(f"{where}: key {extra[0]!r} does not go with {form!r}")
+        try:
+            if form == "preset":
+                if data["preset"] == "paper":
+                    return cls.paper()
+                if data["preset"] == "ring":
+                    return cls.ring(int(data["n"]), tuple(data.get("pinned", (0,))))
+                raise ConfigError(f"{where}.preset: unknown {data['preset']!r}; use paper, ring")
+            if form == "adjacency":
+                return cls(np.asarray(data["adjacency"], dtype=np.float64), data["pinning"])
+            if form == "laplacian":
+                return cls.from_laplacian(data["laplacian"])
+            n = int(data["n_agents"])
+            e = np.asarray(data["edges"], dtype=np.float64).reshape(-1, 3)
+            a = sp.csr_array((e[:, 2], (e[:, 0].astype(int), e[:, 1].astype(int))), shape=(n, n))
+            return cls(a, data["pinning"])
+        except ConfigError:
+            raise
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            missing = f"missing key {exc}" if isinstance(exc, KeyError) else str(exc)
+            raise ConfigError(f"{where}: {missing}") from None
 
     # ----- named graphs -------------------------------------------------------------
     @classmethod

@@ -1,11 +1,18 @@
-"""Metrics of a run: tracking and estimation RMSE, detection figures (docs/metrics.md)."""
+"""Metrics of a run: tracking and estimation RMSE, detection figures (docs/metrics.md).
+
+:func:`rmse` and :func:`first_alarm_steps` work on whole arrays; :class:`StreamScore`
+accumulates the same figures one step at a time, in memory that does not grow with the log.
+"""
 
 from __future__ import annotations
+
+import itertools
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["first_alarm_steps", "rmse"]
+__all__ = ["StreamScore", "first_alarm_steps", "rmse"]
 
 
 def rmse(a: NDArray[np.float64], b: NDArray[np.float64]) -> float:
@@ -20,3 +27,145 @@ def first_alarm_steps(alarm: NDArray[np.bool_], start: int) -> list[int | None]:
     hit: list[bool] = np.asarray(after.any(axis=0)).tolist()
     first: list[int] = (np.asarray(after.argmax(axis=0)) + start).tolist()
     return [f if h else None for f, h in zip(first, hit, strict=True)]
+
+
+class StreamScore:
+    """Detection, estimation and tracking figures accumulated block by block.
+
+    Per sample (step and agent) with ground truth, in the manner of fddbenchmark:
+    false-alarm rate = alarms on healthy samples / healthy samples; missed-detection
+    rate = samples under fault without alarm / samples under fault. Only samples where
+    the detector is ready count. A *fault episode* is a maximal run of steps under fault
+    on one agent; its detection delay is the first alarm in it minus its first step.
+    Blocks are consecutive steps; memory does not grow with the number of blocks.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> sc = StreamScore(1)
+    >>> faulty = np.array([[0], [0], [1], [1], [1]], bool)
+    >>> alarm = np.array([[0], [1], [0], [1], [1]], bool)
+    >>> sc.update(0, alarm[:3], np.ones(3, bool), faulty[:3])
+    >>> sc.update(3, alarm[3:], np.ones(2, bool), faulty[3:])
+    >>> d = sc.detection()
+    >>> d["false_alarm_rate"], d["missed_detection_rate"], d["first_alarm_step"]
+    (0.5, 0.333333, [3])
+    >>> d["detection_delay_steps"], d["fault_episodes"], d["detected_episodes"]
+    (1.0, 1, 1)
+    """
+
+    def __init__(self, n_agents: int) -> None:
+        n = n_agents
+        self.n = n
+        self.steps = 0
+        self.alarms = np.zeros(n, dtype=np.int64)
+        self.healthy = np.zeros(n, dtype=np.int64)
+        self.false = np.zeros(n, dtype=np.int64)
+        self.under_fault = np.zeros(n, dtype=np.int64)
+        self.missed = np.zeros(n, dtype=np.int64)
+        self.was_faulty = np.zeros(n, dtype=bool)
+        self.episode_start = np.zeros(n, dtype=np.int64)
+        self.episode_detected = np.zeros(n, dtype=bool)
+        self.episodes = np.zeros(n, dtype=np.int64)
+        self.detected = np.zeros(n, dtype=np.int64)
+        self.delay_sum = np.zeros(n, dtype=np.int64)
+        self.first_onset = np.full(n, -1, dtype=np.int64)
+        self.first_alarm = np.full(n, -1, dtype=np.int64)
+        self.truth = False
+        self.est_sq = 0.0
+        self.est_count = 0
+        self.track_sq = 0.0
+        self.track_count = 0
+
+    def update(
+        self,
+        k0: int,
+        alarm: NDArray[np.bool_],
+        ready: NDArray[np.bool_],
+        faulty: NDArray[np.bool_] | None,
+    ) -> None:
+        """Steps ``k0 …``: alarms ``(B, N)``, ready ``(B,)``, truth flags ``(B, N)`` or None."""
+        b = len(alarm)
+        self.steps += b
+        self.alarms += alarm.sum(axis=0)
+        if faulty is None:
+            return
+        self.truth = True
+        r = ready[:, None]
+        self.healthy += (~faulty & r).sum(axis=0)
+        self.false += (alarm & ~faulty & r).sum(axis=0)
+        self.under_fault += (faulty & r).sum(axis=0)
+        self.missed += (faulty & ~alarm & r).sum(axis=0)
+        new = faulty & ~np.vstack([self.was_faulty, faulty[:-1]])
+        hit = faulty & alarm
+        busy = new.any(axis=0) | (hit.any(axis=0) & ~self.episode_detected)
+        for a in np.flatnonzero(busy).tolist():
+            self._episodes(a, k0, np.flatnonzero(new[:, a]), np.flatnonzero(hit[:, a]))
+        self.was_faulty = faulty[-1].copy()
+        onset = self.first_onset
+        ks = np.arange(k0, k0 + b)[:, None]
+        late = alarm & (onset >= 0) & (ks >= onset) & (self.first_alarm < 0)
+        has = late.any(axis=0)
+        self.first_alarm[has] = k0 + late.argmax(axis=0)[has]
+
+    def _episodes(self, a: int, k0: int, starts: NDArray[np.intp], hits: NDArray[np.intp]) -> None:
+        """Episode bookkeeping of agent ``a`` over one block (rows ``starts`` open one)."""
+        bounds = [*starts.tolist(), None]
+        segments = [(0, bounds[0]), *itertools.pairwise(bounds)]
+        for i, (lo, hi) in enumerate(segments):
+            if i > 0:  # a new episode opens at row lo
+                self.episodes[a] += 1
+                self.episode_start[a] = k0 + lo
+                self.episode_detected[a] = False
+                if self.first_onset[a] < 0:
+                    self.first_onset[a] = k0 + lo
+            if self.episode_detected[a]:
+                continue
+            j = np.searchsorted(hits, lo)
+            if j < len(hits) and (hi is None or hits[j] < hi):
+                self.episode_detected[a] = True
+                self.detected[a] += 1
+                self.delay_sum[a] += k0 + int(hits[j]) - self.episode_start[a]
+
+    def update_estimate(self, estimate: NDArray[np.float64], fault: NDArray[np.float64]) -> None:
+        d = estimate - fault
+        self.est_sq += float(np.sum(d * d))
+        self.est_count += d.size
+
+    def update_tracking(self, output: NDArray[np.float64], reference: NDArray[np.float64]) -> None:
+        """Outputs ``(B, N)`` against the reference ``(B,)``; steps without one are skipped."""
+        has = np.isfinite(reference)
+        d = output[has] - reference[has, None]
+        self.track_sq += float(np.sum(d * d))
+        self.track_count += d.size
+
+    def detection(self) -> dict[str, Any]:
+        """The detector's figures (docs/metrics.md); None where undefined."""
+        out: dict[str, Any] = {"alarm_samples": int(self.alarms.sum())}
+        if not self.truth:
+            return out
+        det = self.detected.sum()
+        per_agent = [
+            round(float(s / d), 4) if d else None
+            for s, d in zip(self.delay_sum, self.detected, strict=True)
+        ]
+        out.update(
+            detection_delay_steps=round(float(self.delay_sum.sum() / det), 4) if det else None,
+            detection_delay_steps_per_agent=per_agent,
+            false_alarm_rate=_ratio(self.false.sum(), self.healthy.sum()),
+            missed_detection_rate=_ratio(self.missed.sum(), self.under_fault.sum()),
+            first_alarm_step=[int(v) if v >= 0 else None for v in self.first_alarm],
+            fault_episodes=int(self.episodes.sum()),
+            detected_episodes=int(det),
+        )
+        return out
+
+    def estimation_rmse(self) -> float | None:
+        return float(np.sqrt(self.est_sq / self.est_count)) if self.est_count else None
+
+    def tracking_rmse(self) -> float | None:
+        return float(np.sqrt(self.track_sq / self.track_count)) if self.track_count else None
+
+
+def _ratio(a: int, b: int) -> float | None:
+    return round(float(a / b), 6) if b else None

@@ -1,0 +1,73 @@
+"""Frozen parameter dataclasses to and from plain dicts (TOML files, JSON metadata).
+
+One generic converter for every ``*Params`` class: unknown keys are refused with the list
+of known ones, nested parameter tables map to nested dataclasses, lists to tuples, and the
+class's own ``__post_init__`` validation runs as usual.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from typing import Any, TypeVar
+
+__all__ = ["ConfigError", "from_dict", "to_dict"]
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A configuration value that cannot be used; the message names where it came from."""
+
+
+def to_dict(obj: Any) -> dict[str, Any]:
+    """A dataclass instance as a JSON/TOML-ready dict (tuples become lists)."""
+    return {f.name: _plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+
+
+def _plain(v: Any) -> Any:
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return to_dict(v)
+    if isinstance(v, tuple | list):
+        return [_plain(x) for x in v]
+    return v
+
+
+def from_dict(cls: type[T], data: Any, where: str) -> T:
+    """Build ``cls`` from ``data``; any problem raises :class:`ConfigError` naming ``where``."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a table, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key {unknown[0]!r}; known keys: {', '.join(names)}")
+    kwargs = {k: _convert(hints[k], v, f"{where}.{k}") for k, v in data.items()}
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def _convert(hint: Any, v: Any, where: str) -> Any:
+    origin = typing.get_origin(hint)
+    if dataclasses.is_dataclass(hint) and isinstance(hint, type):
+        return from_dict(hint, v, where)
+    if origin is tuple:
+        if not isinstance(v, list | tuple):
+            raise ConfigError(f"{where}: expected a list, got {v!r}")
+        (item, *_) = typing.get_args(hint)
+        return tuple(_convert(item, x, where) for x in v)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        return None if v is None else _convert(args[0], v, where)
+    if hint is float:
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise ConfigError(f"{where}: expected a number, got {v!r}")
+        return float(v)
+    if hint is int and (isinstance(v, bool) or not isinstance(v, int)):
+        raise ConfigError(f"{where}: expected an integer, got {v!r}")
+    if hint is str and not isinstance(v, str):
+        raise ConfigError(f"{where}: expected a string, got {v!r}")
+    return v

@@ -1,0 +1,233 @@
+"""The replay loop: a log in, sample by sample through the monitor, diagnosis files out.
+
+Everything is streamed: a step is read, diagnosed, scored and buffered for writing, so
+memory does not grow with the log (output buffers are flushed every ``FLUSH_ROWS`` rows).
+Outputs are written under ``.tmp`` names and renamed when closed, which happens on
+success, on damage met part-way through the log and on Ctrl-C alike: whatever was
+diagnosed is in finished, valid files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from mfdiag import __version__
+from mfdiag._config import to_dict
+from mfdiag.pipeline.monitor import ESTIMATORS, EstimatorName, Monitor, MonitorParams, MonitorResult
+from mfdiag.replay.logs import BackgroundWriter, Block, DiagnosisWriter, LogError, LogStep, Source
+from mfdiag.replay.metrics import StreamScore
+
+__all__ = ["DETECTORS", "ReplayOptions", "ReplayResult", "replay"]
+
+DetectorName = Literal["mf-dsmo"]
+DETECTORS: tuple[DetectorName, ...] = ("mf-dsmo",)
+#: rows (steps × agents) per output block
+FLUSH_ROWS = 65536
+
+
+@dataclass(frozen=True, kw_only=True)
+class ReplayOptions:
+    """What to run on the log, over which steps, how fast.
+
+    ``start`` and ``end`` are step indices of the log (``end`` exclusive); the monitor
+    starts fresh at ``start``. ``rate`` paces the replay at that multiple of log time
+    (None: as fast as possible).
+    """
+
+    detector: DetectorName = "mf-dsmo"
+    estimator: EstimatorName = "mf-dfosme"
+    start: int = 0
+    end: int | None = None
+    rate: float | None = None
+    background_writer: bool = True
+    """Write the outputs from a second process (Linux), beside reading and diagnosing."""
+    monitor: MonitorParams = field(default_factory=MonitorParams)
+
+    def __post_init__(self) -> None:
+        if self.detector not in DETECTORS:
+            raise ValueError(f"detector must be one of {DETECTORS}, got {self.detector!r}")
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(f"estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
+        if self.start < 0 or (self.end is not None and self.end <= self.start):
+            raise ValueError(f"need 0 <= start < end, got start={self.start}, end={self.end}")
+        if self.rate is not None and not (np.isfinite(self.rate) and self.rate > 0):
+            raise ValueError(f"rate must be > 0, got {self.rate}")
+
+
+@dataclass(frozen=True)
+class ReplayResult:
+    metrics: dict[str, Any]
+    """The content of metrics.json."""
+    steps: int
+    """Steps diagnosed."""
+    error: LogError | None
+    """The damage that stopped the replay early, if any."""
+    interrupted: bool
+    """Stopped by Ctrl-C."""
+    files: tuple[Path, ...]
+
+
+class _Block:
+    """Up to ``cap`` consecutive steps of monitor results and truth, as arrays."""
+
+    def __init__(self, cap: int, n: int) -> None:
+        self.cap, self.rows = cap, 0
+        self.k = np.empty(cap, np.int64)
+        self.t_ns = np.empty(cap, np.int64)
+        self.threshold = np.empty(cap)
+        self.ready = np.empty(cap, bool)
+        self.reference = np.empty(cap)
+        self.residual = np.empty((cap, n))
+        self.alarm = np.empty((cap, n), bool)
+        self.fault_estimate = np.empty((cap, n))
+        self.output = np.empty((cap, n))  # true output where known, else y
+        self.fault = np.empty((cap, n))
+        self.faulty = np.empty((cap, n), bool)
+
+    def add(self, step: LogStep, res: MonitorResult) -> None:
+        i = self.rows
+        self.k[i], self.t_ns[i], self.threshold[i], self.ready[i] = (
+            step.k, step.t_ns, res.threshold, res.ready
+        )  # fmt: skip
+        self.residual[i], self.alarm[i], self.fault_estimate[i] = (
+            res.residual, res.alarm, res.fault_estimate
+        )  # fmt: skip
+        self.reference[i] = step.reference
+        self.output[i] = step.y if step.output is None else step.output
+        if step.fault is not None and step.faulty is not None:
+            self.fault[i], self.faulty[i] = step.fault, step.faulty
+        self.rows = i + 1
+
+    def arrays(self) -> Block:
+        """Copies of the filled rows of what the output files hold."""
+        m = self.rows
+        names = ("k", "t_ns", "threshold", "ready", "residual", "alarm", "fault_estimate")
+        return {name: getattr(self, name)[:m].copy() for name in names}
+
+    def score(self, score: StreamScore, truth: bool) -> None:
+        m = self.rows
+        if not m:
+            return
+        faulty = self.faulty[:m] if truth else None
+        score.update(int(self.k[0]), self.alarm[:m], self.ready[:m], faulty)
+        if truth:
+            score.update_estimate(self.fault_estimate[:m], self.fault[:m])
+        score.update_tracking(self.output[:m], self.reference[:m])
+
+
+class _Pacer:
+    """Sleep so that step times follow log time at ``rate``× on a monotonic clock.
+
+    Each target is computed from the first step, never from the previous one, so
+    sleeping late does not accumulate drift (ros2 bag play's convention).
+    """
+
+    def __init__(self, rate: float) -> None:
+        self.rate = rate
+        self.origin: tuple[int, float] | None = None
+
+    def wait(self, t_ns: int) -> None:
+        if self.origin is None:
+            self.origin = (t_ns, time.monotonic())
+            return
+        t0, m0 = self.origin
+        delay = m0 + (t_ns - t0) / 1e9 / self.rate - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+
+
+def replay(
+    source: Source,
+    out: Path,
+    options: ReplayOptions | None = None,
+    on_progress: Callable[[int], None] | None = None,
+) -> ReplayResult:
+    """Diagnose ``source`` sample by sample and write the outputs of docs/files.md to ``out``.
+
+    Damage in the log (:class:`LogError`) and Ctrl-C stop the replay; the outputs and
+    metrics then cover every step before it, and the result says why it stopped.
+    """
+    opts = options or ReplayOptions()
+    n = source.n_agents
+    monitor = Monitor(dataclasses.replace(opts.monitor, estimator=opts.estimator), source.topology)
+    meta = {
+        "mfdiag_version": __version__,
+        "log": str(source.path),
+        "detector": opts.detector,
+        "estimator": opts.estimator,
+        "monitor": json.dumps(to_dict(opts.monitor)),
+    }
+    background = opts.background_writer and BackgroundWriter.available()
+    outputs = (BackgroundWriter if background else DiagnosisWriter)(out, n, opts.detector, meta)
+    score = StreamScore(n)
+    block = _Block(max(1, FLUSH_ROWS // n), n)
+
+    def flush() -> None:
+        try:
+            if block.rows:
+                block.score(score, source.has_truth)
+                outputs.write(block.arrays())
+        finally:  # never write a block twice, even if Ctrl-C lands mid-write
+            block.rows = 0
+
+    pacer = _Pacer(opts.rate) if opts.rate else None
+    error: LogError | None = None
+    interrupted = False
+    done = 0
+    try:
+        for step in source.steps:
+            if step.k < opts.start:
+                continue
+            if opts.end is not None and step.k >= opts.end:
+                break
+            if pacer is not None:
+                pacer.wait(step.t_ns)
+            block.add(step, monitor.step(step.k - opts.start, step.u, step.y))
+            done += 1
+            if block.rows == block.cap:
+                flush()
+            if on_progress is not None and done % 256 == 0:
+                on_progress(done)
+    except LogError as exc:
+        error = exc
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        try:
+            flush()
+        finally:
+            files = outputs.close()
+    metrics = {
+        "mfdiag_version": __version__,
+        "log": str(source.path),
+        "steps": done,
+        "n_agents": n,
+        "complete": error is None and not interrupted,
+        "stopped_by": str(error) if error else ("interrupted" if interrupted else None),
+        "has_truth": source.has_truth,
+        "detector": opts.detector,
+        "estimator": opts.estimator,
+        "methods": {
+            opts.detector: score.detection(),
+            opts.estimator: {"estimation_rmse": _round(score.estimation_rmse())},
+        },
+        "tracking_rmse": _round(score.tracking_rmse()),
+    }
+    path = out / "metrics.json"
+    tmp = out / "metrics.json.tmp"
+    tmp.write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+    return ReplayResult(metrics, done, error, interrupted, (*files, path))
+
+
+def _round(v: float | None) -> float | None:
+    return None if v is None else round(v, 6)

@@ -1,0 +1,142 @@
+"""`mfdiag simulate` and `mfdiag replay` from the command line: outputs, exit codes, errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from mfdiag.cli import app
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("sim")
+    res = CliRunner().invoke(
+        app, ["simulate", "--out", str(out), "--steps", "300", "--chunk-size", "4096"]
+    )
+    assert res.exit_code == 0, res.output
+    return out
+
+
+def run(*args: str) -> tuple[int, str, str]:
+    res = CliRunner(env={"TERM": "dumb"}).invoke(app, list(args))
+    return res.exit_code, res.stdout, res.stderr
+
+
+def test_simulate_then_replay_json(sim: Path, tmp_path: Path) -> None:
+    code, out, _ = run("replay", str(sim / "log.mcap"), "--out", str(tmp_path), "--json")
+    assert code == 0
+    metrics = json.loads(out)
+    assert metrics == json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["steps"] == 300 and metrics["complete"] is True
+    assert metrics["methods"]["mf-dsmo"]["first_alarm_step"] == [162, 151, 151]
+    assert {p.name for p in tmp_path.iterdir()} == {
+        "alarms.parquet", "estimates.parquet", "diagnosis.mcap", "metrics.json",
+    }  # fmt: skip
+
+
+def test_replay_ref28_and_window(sim: Path, tmp_path: Path) -> None:
+    code, out, _ = run(
+        "replay", str(sim / "log.parquet"), "--out", str(tmp_path), "--estimator", "ref28",
+        "--start", "100", "--end", "250", "--json", "--quiet",
+    )  # fmt: skip
+    assert code == 0
+    m = json.loads(out)
+    assert m["steps"] == 150 and m["estimator"] == "ref28"
+    assert m["methods"]["ref28"]["estimation_rmse"] > 0
+
+
+def test_simulate_scenario_file_with_overrides(tmp_path: Path) -> None:
+    code, _, err = run(
+        "simulate", "--scenario", str(EXAMPLES / "ring10.toml"), "--out", str(tmp_path),
+        "--steps", "50", "--seed", "3", "--controller", "mfac",
+    )  # fmt: skip
+    assert code == 0, err
+    df = pd.read_parquet(tmp_path / "log.parquet")
+    assert len(df) == 500 and df["agent"].nunique() == 10
+    meta = json.loads(pq.read_schema(tmp_path / "log.parquet").metadata[b"mfdiag"])
+    assert meta["controller"] == "mfac" and meta["seed"] == "3"
+    assert json.loads(meta["scenario"])["n_steps"] == 50
+
+
+@pytest.mark.parametrize(
+    ("args", "code", "words"),
+    [
+        (["replay", "nope.mcap"], 3, "no such file"),
+        (["replay", "{bad_toml}"], 3, "not an MCAP, Parquet or .csv file"),
+        (["replay", "{cut}"], 4, "log cut at byte"),
+        (["replay", "{mcap}", "--estimator", "kalman"], 2, "estimator must be one of"),
+        (["replay", "{mcap}", "--mapping", "{bad_toml}"], 3, "not valid TOML"),
+        (["simulate", "--out", "{tmp}/s", "--scenario", "{bad_toml}"], 3, "not valid TOML"),
+        (["simulate", "--out", "{tmp}/s", "--scenario", "{bad_key}"], 3, "unknown key 'lam9'"),
+        (["simulate", "--out", "{tmp}/s", "--scenario", "{diverging}"], 3, "diverged at step"),
+    ],
+)
+def test_bad_input_is_one_line_and_an_exit_code(
+    sim: Path, tmp_path: Path, args: list[str], code: int, words: str
+) -> None:
+    bad_toml = tmp_path / "bad.toml"
+    bad_toml.write_text("this is = = not toml")
+    bad_key = tmp_path / "key.toml"
+    bad_key.write_text("o0 = [0, 0, 0]\n[mf_dsmc]\nlam9 = 1\n")
+    diverging = tmp_path / "div.toml"
+    diverging.write_text((EXAMPLES / "ring10.toml").read_text().replace("reach = 0.7", ""))
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes((sim / "log.mcap").read_bytes()[:30000])
+    subs = {
+        "{bad_toml}": str(bad_toml), "{bad_key}": str(bad_key), "{diverging}": str(diverging),
+        "{cut}": str(cut), "{mcap}": str(sim / "log.mcap"), "{tmp}": str(tmp_path),
+    }  # fmt: skip
+    argv = [subs.get(a, a.replace("{tmp}", str(tmp_path))) for a in args]
+    if argv[0] == "replay":
+        argv += ["--out", str(tmp_path / "out")]
+    got, _, err = run(*argv)
+    assert got == code, err
+    assert words in err
+    if code != 2:  # typer's own usage errors are boxed; ours are one line, no traceback
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    if words == "log cut at byte":  # the outputs cover the steps before the cut
+        m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+        assert m["complete"] is False and 0 < m["steps"] < 300
+        est = pd.read_parquet(tmp_path / "out" / "estimates.parquet")
+        assert len(est) == 3 * m["steps"]
+
+
+def test_ctrl_c_on_follow_exits_130_with_valid_outputs(tmp_path: Path) -> None:
+    """A real SIGINT to `mfdiag replay --follow` of a log that is still being written."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    exe = [sys.executable, "-c", "from mfdiag.cli import main; main()"]
+    env = {**os.environ, "TERM": "dumb"}
+    sim = subprocess.Popen(
+        [*exe, "simulate", "--out", str(tmp_path / "s"), "--realtime", "--period", "0.01"],
+        env=env, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    rep = subprocess.Popen(
+        [*exe, "replay", str(tmp_path / "s" / "log.mcap"), "--follow", "--out",
+         str(tmp_path / "out")],
+        env=env, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    time.sleep(2.0)  # about 100-150 of the 400 steps are written by then
+    rep.send_signal(signal.SIGINT)
+    _, err = rep.communicate(timeout=30)
+    sim.kill()
+    sim.wait()
+    assert rep.returncode == 130, err
+    assert "interrupted after" in err and len(err.strip().splitlines()) == 1
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert m["stopped_by"] == "interrupted" and 0 < m["steps"] < 400
+    est = pd.read_parquet(tmp_path / "out" / "estimates.parquet")
+    assert len(est) == 3 * m["steps"] and list(est["k"].unique()) == list(range(m["steps"]))
+    assert not list((tmp_path / "out").glob("*.tmp"))

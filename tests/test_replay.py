@@ -1,0 +1,433 @@
+"""Logs and replay: equivalence of the three paths, damaged logs, mappings, follow, Ctrl-C."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from mfdiag.datasets.scenario import Scenario, closed_loop
+from mfdiag.pipeline.monitor import Monitor, MonitorParams
+from mfdiag.replay import engine
+from mfdiag.replay.engine import ReplayOptions, replay
+from mfdiag.replay.logs import (
+    EXIT_BAD_INPUT,
+    EXIT_DAMAGED_LOG,
+    LogError,
+    LogStep,
+    LogWriter,
+    Mapping,
+    open_log,
+)
+
+CHUNK = 2048  # small chunks: a cut log keeps many complete ones
+
+
+@pytest.fixture(scope="module")
+def logdir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("log")
+    w = LogWriter(out, Scenario.paper(), "mf-dsmc", chunk_size=CHUNK, batch_steps=64)
+    for s in closed_loop(Scenario.paper()):
+        w.write(s)
+    w.close()
+    return out
+
+
+@pytest.fixture(scope="module")
+def full(logdir: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, pd.DataFrame]:
+    out = tmp_path_factory.mktemp("full")
+    res = replay(open_log(logdir / "log.mcap"), out)
+    assert res.error is None and res.steps == 400
+    return _read(out)
+
+
+def _read(out: Path) -> dict[str, pd.DataFrame]:
+    return {
+        "estimates": pd.read_parquet(out / "estimates.parquet"),
+        "alarms": pd.read_parquet(out / "alarms.parquet"),
+        "metrics": json.loads((out / "metrics.json").read_text()),
+    }
+
+
+def _live() -> dict[str, np.ndarray]:
+    """The monitor run inside the simulation loop, step by step as the loop produces data."""
+    sc = Scenario.paper()
+    mon = Monitor(MonitorParams(), sc.topology)
+    rows = {"residual": [], "threshold": [], "alarm": [], "fault_estimate": []}
+    for s in closed_loop(sc):
+        r = mon.step(s.k, s.u, s.y)
+        rows["residual"].append(r.residual)
+        rows["threshold"].append(np.full(3, r.threshold))
+        rows["alarm"].append(r.alarm)
+        rows["fault_estimate"].append(r.fault_estimate)
+    return {k: np.concatenate(v) for k, v in rows.items()}
+
+
+# ----- equivalence ----------------------------------------------------------------------
+def test_live_mcap_parquet_bit_identical(logdir: Path, full: dict, tmp_path: Path) -> None:
+    live = _live()
+    replay(open_log(logdir / "log.parquet"), tmp_path)
+    pq_out = _read(tmp_path)
+    for col, want in live.items():
+        assert np.array_equal(full["estimates"][col].to_numpy(), want), col
+        assert np.array_equal(pq_out["estimates"][col].to_numpy(), want), col
+    pd.testing.assert_frame_equal(full["alarms"], pq_out["alarms"])
+    m1, m2 = dict(full["metrics"]), dict(pq_out["metrics"])
+    assert m1.pop("log") != m2.pop("log")
+    assert m1 == m2
+
+
+def test_log_holds_the_simulation(logdir: Path) -> None:
+    steps = list(closed_loop(Scenario.paper()))
+    for path in (logdir / "log.mcap", logdir / "log.parquet"):
+        src = open_log(path)
+        assert src.metadata["scenario"] == Scenario.paper().to_dict()
+        got = list(src.steps)
+        assert len(got) == 400
+        for g, s in zip(got, steps, strict=True):
+            assert g.k == s.k and g.t_ns == s.k * 10_000_000
+            assert np.array_equal(g.u, s.u) and np.array_equal(g.y, s.y)
+            assert g.reference == s.reference
+            assert np.array_equal(g.fault, s.fault) and np.array_equal(g.faulty, s.faulty)
+            assert np.array_equal(g.output, s.o)
+
+
+def test_mcap_layout_opens_with_the_mcap_reader(logdir: Path) -> None:
+    with open(logdir / "log.mcap", "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        assert {c.topic for c in summary.channels.values()} == {"/mfdiag/io", "/mfdiag/truth"}
+        assert {s.encoding for s in summary.schemas.values()} == {"jsonschema"}
+        assert {c.message_encoding for c in summary.channels.values()} == {"json"}
+        assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert json.loads(meta["mfdiag"]["scenario"])["fault"]["onset"] == 151
+        _, _, msg = next(reader.iter_messages(topics=["/mfdiag/io"]))
+        assert json.loads(msg.data)["k"] == 0 and msg.log_time == 0
+
+
+def test_metrics_agree_with_reproduce(full: dict) -> None:
+    from mfdiag.reproduce import reproduce
+
+    table = reproduce().table
+    m = full["metrics"]
+    det = m["methods"]["mf-dsmo"]
+    assert det["first_alarm_step"] == table["detection"]["first_alarm_step"] == [162, 151, 151]
+    assert m["methods"]["mf-dfosme"]["estimation_rmse"] == pytest.approx(
+        table["estimation_rmse"]["mf_dfosme"], abs=1e-5
+    )
+    assert m["tracking_rmse"] == pytest.approx(table["tracking_rmse"]["mf_dsmc"], abs=1e-5)
+    # 5 alarms at k <= 3 (start-up) are the only healthy-sample alarms: 5 / (150 * 3)
+    assert det["false_alarm_rate"] == pytest.approx(5 / 450, abs=1e-6)
+    assert det["detection_delay_steps_per_agent"] == [11.0, 0.0, 0.0]
+
+
+def test_alarm_events_and_foxglove_log(full: dict, logdir: Path, tmp_path: Path) -> None:
+    est, alarms = full["estimates"], full["alarms"]
+    # every change of an agent's alarm flag is one event, and nothing else is
+    flags = est.pivot(index="k", columns="agent", values="alarm").to_numpy()
+    changes = np.diff(np.vstack([np.zeros(3, bool), flags]).astype(int), axis=0)
+    assert len(alarms) == int(np.abs(changes).sum())
+    assert set(alarms["event"]) == {"raised", "cleared"}
+    replay(open_log(logdir / "log.mcap"), tmp_path)
+    with open(tmp_path / "diagnosis.mcap", "rb") as f:
+        reader = make_reader(f)
+        logs = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/mfdiag/alarms"])]
+        n_diag = sum(1 for _ in reader.iter_messages(topics=["/mfdiag/diagnosis"]))
+    assert n_diag == 400 and len(logs) == len(alarms)
+    assert logs[0]["level"] == 3 and "raised" in logs[0]["message"]
+
+
+def test_start_end_window(logdir: Path, tmp_path: Path) -> None:
+    res = replay(open_log(logdir / "log.mcap"), tmp_path, ReplayOptions(start=100, end=200))
+    est = pd.read_parquet(tmp_path / "estimates.parquet")
+    assert res.steps == 100 and est["k"].min() == 100 and est["k"].max() == 199
+    # the monitor starts fresh at the window: its first sample is not ready
+    assert not est[est.k == 100]["ready"].any() and est[est.k == 101]["ready"].all()
+
+
+# ----- damaged logs ---------------------------------------------------------------------
+def _chunks(path: Path) -> list[tuple[int, int, int]]:
+    """(start offset, end offset, last log time) of every chunk."""
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    return [
+        (c.chunk_start_offset, c.chunk_start_offset + c.chunk_length, c.message_end_time)
+        for c in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    ]
+
+
+def _data_end(path: Path) -> int:
+    """Where the data section ends: the footer's summary_start, after the data-end record."""
+    data = path.read_bytes()
+    footer = data[-8 - 20 : -8]
+    return int.from_bytes(footer[:8], "little")
+
+
+@pytest.mark.parametrize("frac", np.linspace(0.0, 1.0, 41).tolist())
+def test_cut_mcap_keeps_every_complete_chunk(
+    logdir: Path, full: dict, tmp_path: Path, frac: float
+) -> None:
+    data = (logdir / "log.mcap").read_bytes()
+    chunks = _chunks(logdir / "log.mcap")
+    first, data_end = chunks[0][0], _data_end(logdir / "log.mcap")
+    cut = int(first + frac * (data_end + 20 - first))  # up to just past the data section
+    cut_log = tmp_path / "cut.mcap"
+    cut_log.write_bytes(data[:cut])
+    res = replay(open_log(cut_log), tmp_path / "out")
+    complete = [c for c in chunks if c[1] <= cut]
+    if cut >= data_end:  # the data-end record is whole: the log is whole
+        assert res.error is None and res.steps == 400
+        return
+    assert res.error is not None and res.error.exit_code == EXIT_DAMAGED_LOG
+    assert str(cut_log) in str(res.error) and "\n" not in str(res.error)
+    t_end = complete[-1][2] if complete else -1
+    before = sum(1 for k in range(400) if k * 10_000_000 < t_end)
+    at_end = sum(1 for k in range(400) if k * 10_000_000 <= t_end)
+    assert before <= res.steps <= at_end
+    got = _read(tmp_path / "out")
+    want = full["estimates"][full["estimates"].k < res.steps].reset_index(drop=True)
+    pd.testing.assert_frame_equal(got["estimates"], want)
+    want_alarms = full["alarms"][full["alarms"].k < res.steps].reset_index(drop=True)
+    pd.testing.assert_frame_equal(got["alarms"], want_alarms)
+    assert got["metrics"]["complete"] is False and got["metrics"]["steps"] == res.steps
+
+
+@pytest.mark.parametrize("chunk_no", [0, 3, 10, 25])
+@pytest.mark.parametrize("where", [0.1, 0.5, 0.9])
+def test_corrupt_chunk_stops_at_that_chunk(
+    logdir: Path, full: dict, tmp_path: Path, chunk_no: int, where: float
+) -> None:
+    data = bytearray((logdir / "log.mcap").read_bytes())
+    chunks = _chunks(logdir / "log.mcap")
+    start, end, _ = chunks[chunk_no]
+    # the compressed payload: after opcode, length, 3 u64, crc, the compression string, length
+    comp_len = int.from_bytes(data[start + 9 + 28 : start + 9 + 32], "little")
+    payload = start + 9 + 32 + comp_len + 8
+    pos = payload + int(where * (end - payload - 1))
+    data[pos] ^= 0xFF
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    res = replay(open_log(bad), tmp_path / "out")
+    assert res.error is not None and res.error.exit_code == EXIT_DAMAGED_LOG
+    assert f"byte {start}" in str(res.error)
+    t_prev = chunks[chunk_no - 1][2] if chunk_no else -1
+    assert res.steps <= sum(1 for k in range(400) if k * 10_000_000 <= t_prev)
+    assert res.steps >= sum(1 for k in range(400) if k * 10_000_000 < t_prev)
+
+
+def _write_parquet(df: pd.DataFrame, path: Path, like: Path) -> None:
+    """Write ``df`` with the schema and metadata of the mfdiag log ``like``."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    schema = pq.read_schema(like)
+    pq.write_table(pa.table({c: df[c].to_numpy() for c in schema.names}, schema=schema), path)
+
+
+@pytest.mark.parametrize(
+    ("damage", "step", "words"),
+    [
+        ("swap", 200, "out of order"),
+        ("repeat", 120, "rows for 3 agents"),
+        ("drop", 300, "rows for 3 agents"),
+        ("nan", 250, "NaN or infinite"),
+        ("agent", 50, "not the log's"),
+    ],
+)
+def test_damaged_parquet_rows(
+    logdir: Path, full: dict, tmp_path: Path, damage: str, step: int, words: str
+) -> None:
+    df = pd.read_parquet(logdir / "log.parquet")
+    rows = df.index[df.k == step]
+    if damage == "swap":
+        nxt = df.index[df.k == step + 1]
+        df = pd.concat([df.iloc[: rows[0]], df.loc[nxt], df.loc[rows], df.iloc[nxt[-1] + 1 :]])
+    elif damage == "repeat":
+        df = pd.concat([df.iloc[: rows[-1] + 1], df.loc[rows], df.iloc[rows[-1] + 1 :]])
+    elif damage == "drop":
+        df = df.drop(index=rows[1])
+    elif damage == "nan":
+        df.loc[rows[2], "y"] = np.nan
+    else:
+        df.loc[rows[0], "agent"] = 7
+    bad = tmp_path / "bad.parquet"
+    _write_parquet(df, bad, logdir / "log.parquet")
+    res = replay(open_log(bad), tmp_path / "out")
+    assert res.error is not None and res.error.exit_code == EXIT_DAMAGED_LOG
+    assert words in str(res.error) and f"step {step}" in str(res.error)
+    assert res.steps == step
+    got = pd.read_parquet(tmp_path / "out" / "estimates.parquet")
+    want = full["estimates"][full["estimates"].k < step].reset_index(drop=True)
+    pd.testing.assert_frame_equal(got, want)
+
+
+def _foreign_mcap(path: Path, steps: list, *, hook=None) -> None:
+    """The paper log in another layout: one topic per agent, {"u": .., "y": ..} each."""
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=CHUNK)
+        w.start()
+        sid = w.register_schema("Agent", "jsonschema", b"{}")
+        ch = [w.register_channel(f"/robot{i}/state", "json", sid) for i in range(3)]
+        for s in steps:
+            for i in range(3):
+                msg = {"state": {"u": float(s.u[i]), "y": [float(s.y[i])]}}
+                t = s.k * 10_000_000
+                if hook is not None:
+                    msg, t = hook(s.k, i, msg, t)
+                if msg is not None:
+                    w.add_message(ch[i], t, json.dumps(msg).encode(), t)
+        w.finish()
+
+
+FOREIGN = Mapping(
+    u=tuple(f"/robot{i}/state:state.u" for i in range(3)),
+    y=tuple(f"/robot{i}/state:state.y[0]" for i in range(3)),
+)
+
+
+def test_foreign_mcap_with_mapping_matches_native(full: dict, tmp_path: Path) -> None:
+    log = tmp_path / "foreign.mcap"
+    _foreign_mcap(log, list(closed_loop(Scenario.paper())))
+    src = open_log(log, FOREIGN)  # the default topology is the paper's for N = 3
+    res = replay(src, tmp_path / "out")
+    assert res.error is None and res.steps == 400
+    got = pd.read_parquet(tmp_path / "out" / "estimates.parquet")
+    cols = ["k", "residual", "alarm", "fault_estimate"]
+    pd.testing.assert_frame_equal(got[cols], full["estimates"][cols])
+    assert res.metrics["has_truth"] is False and res.metrics["tracking_rmse"] is None
+
+
+@pytest.mark.parametrize(
+    ("hook_kind", "step", "words"),
+    [
+        ("back", 120, "goes back"),
+        ("repeat", 60, "repeats"),
+        ("missing", 70, "missing samples /robot1/state:state.u"),
+        ("nan", 80, "is nan"),
+        ("string", 40, "expected a number"),
+    ],
+)
+def test_damaged_foreign_mcap(tmp_path: Path, hook_kind: str, step: int, words: str) -> None:
+    def hook(k: int, i: int, msg: dict, t: int) -> tuple[dict | None, int]:
+        if k == step and i == 1:
+            if hook_kind == "back":
+                return msg, t - 1_000_000_000  # into an earlier chunk
+            if hook_kind == "repeat":
+                return msg, t - 10_000_000
+            if hook_kind == "missing":
+                return None, t
+            if hook_kind == "nan":
+                msg["state"]["y"] = [float("nan")]
+            if hook_kind == "string":
+                msg["state"]["u"] = "oops"
+        return msg, t
+
+    log = tmp_path / "bad.mcap"
+    _foreign_mcap(log, list(closed_loop(Scenario.paper()))[:150], hook=hook)
+    res = replay(open_log(log, FOREIGN), tmp_path / "out")
+    assert res.error is not None and words in str(res.error), str(res.error)
+    # the damaged step is never diagnosed; a message that goes back is found when its chunk
+    # is sorted by log time, before that chunk's earlier steps are replayed
+    assert res.steps == step if hook_kind != "back" else step - 5 <= res.steps <= step
+    assert len(pd.read_parquet(tmp_path / "out" / "estimates.parquet")) == 3 * res.steps
+
+
+def test_unusable_inputs_fail_before_replay(tmp_path: Path, logdir: Path) -> None:
+    (tmp_path / "x.txt").write_text("hello")
+    (tmp_path / "short.parquet").write_bytes((logdir / "log.parquet").read_bytes()[:500])
+    cases = [
+        (tmp_path / "missing.mcap", None, "no such file"),
+        (tmp_path / "x.txt", None, "not an MCAP, Parquet or .csv file"),
+        (tmp_path / "short.parquet", None, "cannot read as parquet"),
+        (logdir / "log.mcap", Mapping(u=("/mfdiag/io:u",), y=("/mfdiag/io:y",)), "--agents"),
+        (logdir / "log.parquet", Mapping(u_column="cmd"), "no column 'cmd'"),
+    ]
+    for path, mapping, words in cases:
+        with pytest.raises(LogError, match=words) as err:
+            open_log(path, mapping)
+        assert err.value.exit_code == EXIT_BAD_INPUT and "\n" not in str(err.value)
+
+
+def test_csv_log_matches_parquet(logdir: Path, full: dict, tmp_path: Path) -> None:
+    df = pd.read_parquet(logdir / "log.parquet")
+    csv = tmp_path / "log.csv"
+    df[["t_ns", "agent", "u", "y", "reference"]].rename(columns={"t_ns": "t"}).assign(
+        t=lambda d: d.t / 1e9
+    ).to_csv(csv, index=False)
+    src = open_log(csv, Mapping(time_column="t", time_unit="s"))
+    res = replay(src, tmp_path / "out")
+    assert res.error is None and res.steps == 400
+    got = pd.read_parquet(tmp_path / "out" / "estimates.parquet")
+    np.testing.assert_allclose(got["residual"], full["estimates"]["residual"], atol=1e-12)
+    assert (got["alarm"] == full["estimates"]["alarm"]).all()
+
+
+# ----- follow, Ctrl-C, pacing -----------------------------------------------------------
+def test_follow_a_growing_log(full: dict, tmp_path: Path) -> None:
+    sc = Scenario.paper()
+    live = tmp_path / "live"
+
+    def write() -> None:
+        w = LogWriter(live, sc, "mf-dsmc", live=True)
+        for s in closed_loop(sc):
+            w.write(s)
+            if s.k % 50 == 0:
+                time.sleep(0.02)
+        w.close()
+
+    writer = threading.Thread(target=write)
+    writer.start()  # replay waits for the file to appear, then for its data
+    res = replay(open_log(live / "log.mcap", follow=True, poll=0.005), tmp_path / "out")
+    writer.join()
+    assert res.error is None and res.steps == 400
+    got = pd.read_parquet(tmp_path / "out" / "estimates.parquet")
+    pd.testing.assert_frame_equal(got, full["estimates"])
+
+
+def test_ctrl_c_leaves_finished_outputs(logdir: Path, full: dict, tmp_path: Path) -> None:
+    src = open_log(logdir / "log.mcap")
+
+    def interrupted(steps: Iterator[LogStep]) -> Iterator[LogStep]:
+        for s in steps:
+            if s.k == 222:
+                raise KeyboardInterrupt
+            yield s
+
+    src = dataclasses.replace(src, steps=interrupted(src.steps))
+    res = replay(src, tmp_path)
+    assert res.interrupted and res.steps == 222
+    got = _read(tmp_path)
+    want = full["estimates"][full["estimates"].k < 222].reset_index(drop=True)
+    pd.testing.assert_frame_equal(got["estimates"], want)
+    assert got["metrics"]["stopped_by"] == "interrupted"
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_pacing_follows_log_time_without_drift(monkeypatch: pytest.MonkeyPatch) -> None:
+    clock = [100.0]
+    sleeps: list[float] = []
+
+    def sleep(s: float) -> None:
+        sleeps.append(s)
+        clock[0] += s + 0.003  # every sleep overshoots by 3 ms
+
+    monkeypatch.setattr(engine.time, "monotonic", lambda: clock[0])
+    monkeypatch.setattr(engine.time, "sleep", sleep)
+    pacer = engine._Pacer(rate=2.0)
+    for k in range(11):
+        pacer.wait(k * 10_000_000)  # 10 ms of log time: 5 ms of wall time at 2x
+    # targets are 5 ms apart from the first step; overshoot is absorbed, not accumulated
+    assert clock[0] == pytest.approx(100.0 + 0.050 + 0.003, abs=1e-9)
+    assert sleeps[0] == pytest.approx(0.005) and sleeps[1] == pytest.approx(0.002)
