@@ -8,17 +8,29 @@ class's own ``__post_init__`` validation runs as usual.
 from __future__ import annotations
 
 import dataclasses
+import tomllib
 import types
 import typing
+from pathlib import Path
 from typing import Any, TypeVar
 
-__all__ = ["ConfigError", "from_dict", "to_dict"]
+__all__ = ["ConfigError", "from_dict", "load_toml", "to_dict"]
 
 T = TypeVar("T")
 
 
 class ConfigError(ValueError):
     """A configuration value that cannot be used; the message names where it came from."""
+
+
+def load_toml(path: Path, what: str) -> dict[str, Any]:
+    """The table in TOML file ``path``; unreadable or invalid raises ConfigError naming it."""
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read {what}: {exc.strerror or exc}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
 
 
 def to_dict(obj: Any) -> dict[str, Any]:

@@ -151,9 +151,8 @@ def _mapping(
     columns: dict[str, str | None],
 ) -> Mapping:
     import dataclasses
-    import tomllib
 
-    from mfdiag._config import ConfigError
+    from mfdiag._config import ConfigError, load_toml
     from mfdiag.pipeline.topology import Topology
     from mfdiag.replay.logs import Mapping
 
@@ -167,12 +166,7 @@ def _mapping(
         if agents is not None:
             changes["n_agents"] = agents
         if topology is not None:
-            try:
-                data = tomllib.loads(topology.read_text(encoding="utf-8"))
-            except OSError as exc:
-                raise ConfigError(f"{topology}: cannot read: {exc.strerror or exc}") from None
-            except tomllib.TOMLDecodeError as exc:
-                raise ConfigError(f"{topology}: not valid TOML: {exc}") from None
+            data = load_toml(topology, "topology")
             changes["topology"] = Topology.from_dict(data.get("topology", data), str(topology))
         return dataclasses.replace(m, **changes) if changes else m
     except ConfigError as exc:

@@ -6,7 +6,6 @@ Axis convention (docs/conventions.md): one step of all agents is an array of sha
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,7 +14,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from mfdiag._config import ConfigError, from_dict, to_dict
+from mfdiag._config import ConfigError, from_dict, load_toml, to_dict
 from mfdiag.datasets.plant import PlantParams, paper_fault, paper_reference, plant_step
 from mfdiag.pipeline.controller import MFAC, MFDSMC, MFACParams, MFDSMCParams
 from mfdiag.pipeline.topology import Topology
@@ -200,13 +199,7 @@ def _check_scalar(where: str, v: Any, kind: type) -> Any:
 def load_scenario(path: Path | str) -> Scenario:
     """Read a scenario TOML file (docs/files.md); problems raise ConfigError naming the file."""
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read scenario file: {exc.strerror or exc}") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
-    return Scenario.from_dict(data, where=str(p))
+    return Scenario.from_dict(load_toml(p, "scenario file"), where=str(p))
 
 
 @dataclass(frozen=True, slots=True)

@@ -28,7 +28,7 @@ import orjson
 from numpy.typing import NDArray
 
 from mfdiag import __version__
-from mfdiag._config import ConfigError
+from mfdiag._config import ConfigError, load_toml
 from mfdiag.datasets.scenario import Scenario, SimStep
 from mfdiag.pipeline.topology import Topology
 
@@ -302,14 +302,7 @@ class Mapping:
     @classmethod
     def load(cls, path: Path) -> Mapping:
         """Read a mapping TOML file; problems raise ConfigError naming the file."""
-        import tomllib
-
-        try:
-            data = tomllib.loads(path.read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise ConfigError(f"{path}: cannot read mapping: {exc.strerror or exc}") from None
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+        data = load_toml(path, "mapping")
         known = {"agents", "mcap", "columns", "topology"}
         bad = sorted(set(data) - known)
         if bad:
