@@ -34,6 +34,7 @@ QUICK = {"N=3, 100k steps": (3, 100_000), "N=1000, 2k steps": (1000, 2_000)}
 
 
 def make_log(cache: Path, n: int, steps: int) -> Path:
+    from mfdiag.datasets.faults import Fault
     from mfdiag.datasets.scenario import Scenario, closed_loop
     from mfdiag.pipeline.controller import MFDSMCParams
     from mfdiag.pipeline.topology import Topology
@@ -53,7 +54,7 @@ def make_log(cache: Path, n: int, steps: int) -> Path:
             plant=dataclasses.replace(Scenario.paper().plant, vartheta=(1.0,) * n, beta=(2.0,) * n),
             o0=o0,
             n_steps=steps,
-            fault_agents=(n // 2,),
+            fault=Fault(agents=(n // 2,)),
             mf_dsmc=MFDSMCParams(reach=0.5),
         )
     print(f"simulating {sc.name}: {n} agents, {steps} steps ...", file=sys.stderr)

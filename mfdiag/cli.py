@@ -277,6 +277,44 @@ def replay(
         )
 
 
+@app.command()
+def score(
+    suite: Annotated[
+        Path | None, typer.Argument(help="A suite TOML file (default: the standard suite).")
+    ] = None,
+    out: Annotated[
+        Path, typer.Option(help="Directory for logs, replays and the scorecard.")
+    ] = Path("score-out"),
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print scorecard.json on stdout.")
+    ] = False,
+) -> None:
+    """Run every detector and estimator on every scenario of a suite: one scorecard."""
+    from mfdiag._config import ConfigError
+    from mfdiag.score import format_markdown, load_suite, write_card
+    from mfdiag.score import score as run_score
+
+    try:
+        name, score_from, scenarios = load_suite(suite)
+    except (ConfigError, ValueError) as exc:
+        raise _fail("score", str(exc)) from None
+    try:
+        card = run_score(scenarios, out, score_from, progress=not as_json)
+        card["suite"] = name
+        paths = write_card(card, out)
+    except OSError as exc:
+        raise _fail(
+            "score", f"cannot write to {out}: {exc.strerror or exc}; choose another --out"
+        ) from None
+    except ValueError as exc:  # a scenario whose closed loop diverged
+        raise _fail("score", str(exc)) from None
+    if as_json:
+        sys.stdout.write(json.dumps(card, indent=2) + "\n")
+    else:
+        typer.echo(format_markdown(card))
+        typer.echo(f"\nwrote {', '.join(str(p) for p in paths)}")
+
+
 def _summary(result: ReplayResult) -> None:
     from rich.console import Console
     from rich.table import Table

@@ -54,7 +54,7 @@ def reproduce(
         for est in ("mf-dfosme", "ref28")
     }
     alarm = traces["mf-dfosme"].alarm
-    onset = sc.fault_onset
+    onset = sc.fault.onset if sc.fault is not None else None
     lo, hi = HEALTHY_WINDOW
     first = first_alarm_steps(alarm, onset) if onset is not None else []
     detection: dict[str, Any] = {
@@ -76,7 +76,7 @@ def reproduce(
     table = {
         "mfdiag_version": __version__,
         "scenario": sc.name,
-        "fault_entry": sc.fault_entry,
+        "fault_entry": sc.fault.entry if sc.fault is not None else None,
         "n_steps": sc.n_steps,
         "tracking_rmse": {
             "mf_dsmc": rmse(runs["mf-dsmc"].o, ref),

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from mfdiag.datasets.faults import Fault
 from mfdiag.datasets.scenario import Scenario
 from mfdiag.pipeline.estimator import MFDFOSMEParams, Ref28Params
 from mfdiag.pipeline.monitor import MonitorParams
@@ -33,7 +34,7 @@ def main() -> None:
         f"lambda6=0: first alarms {det['first_alarm_step']}, "
         f"alarms in [10, 150] {det['alarms_in_healthy_window']}"
     )
-    t = reproduce(dataclasses.replace(Scenario.paper(), fault_entry="plant")).table
+    t = reproduce(dataclasses.replace(Scenario.paper(), fault=Fault(entry="plant"))).table
     tr, er = t["tracking_rmse"], t["estimation_rmse"]
     print(
         f"plant-entry fault: tracking MF-DSMC {tr['mf_dsmc']:.4f} MFAC {tr['mfac']:.4f}; "

@@ -8,6 +8,7 @@ import pytest
 from typer.testing import CliRunner
 
 from mfdiag.cli import app
+from mfdiag.datasets.faults import Fault
 from mfdiag.datasets.scenario import Scenario, simulate
 from mfdiag.pipeline.controller import MFDSMC, MFDSMCParams
 from mfdiag.pipeline.topology import Topology
@@ -70,7 +71,7 @@ def test_switching_term_drives_sigma_to_band_D4():
 
 
 def test_plant_entry_variant_runs_and_keeps_orderings():
-    sc = dataclasses.replace(Scenario.paper(), fault_entry="plant")
+    sc = dataclasses.replace(Scenario.paper(), fault=Fault(entry="plant"))
     t = reproduce(sc).table
     assert t["tracking_rmse"]["mf_dsmc"] < t["tracking_rmse"]["mfac"]
     assert t["estimation_rmse"]["mf_dfosme"] < t["estimation_rmse"]["ref28"]

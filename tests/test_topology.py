@@ -1,6 +1,9 @@
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.sparse.csgraph import breadth_first_order, connected_components
 
 from mfdiag.pipeline.topology import Topology
 
@@ -67,3 +70,39 @@ def test_large_sparse_ring():
     assert t.laplacian_pinned.nnz == 3 * 10_000
     y = np.zeros(10_000)
     assert t.distributed_error(y, 1.0)[0] == 1.0
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    name=st.sampled_from(["ring", "line", "star", "random"]),
+    n=st.integers(3, 40),
+    seed=st.integers(0, 10_000),
+    p=st.floats(0.0, 0.5),
+)
+def test_named_topologies_are_connected_and_pinned(name, n, seed, p):
+    t = Topology.named(name, n, pinned=(0,), p=p, seed=seed)
+    a = t.adjacency
+    assert t.n_agents == n and t.pinning.tolist() == [1.0] + [0.0] * (n - 1)
+    assert (a != a.T).nnz == 0, "undirected"
+    assert np.allclose(t.laplacian.sum(axis=1), 0), "Laplacian rows sum to zero"
+    assert connected_components(a, directed=False)[0] == 1
+    # every agent is reached from the pinned agent along edges a_ij (i hears j)
+    reached = breadth_first_order(a.T.tocsr(), 0, directed=True, return_predecessors=False)
+    assert len(reached) == n
+
+
+def test_named_topology_shapes():
+    assert Topology.line(4).adjacency.toarray().tolist() == [
+        [0, 1, 0, 0], [1, 0, 1, 0], [0, 1, 0, 1], [0, 0, 1, 0],
+    ]  # fmt: skip
+    assert Topology.star(4).degree.tolist() == [3, 1, 1, 1]
+    assert Topology.ring(5).degree.tolist() == [2] * 5
+    r1, r2 = Topology.random(12, 0.2, seed=3), Topology.random(12, 0.2, seed=3)
+    assert (r1.adjacency != r2.adjacency).nnz == 0, "same seed, same graph"
+    assert (r1.adjacency != Topology.random(12, 0.2, seed=4).adjacency).nnz > 0
+    assert Topology.random(12, 0.0, seed=1).adjacency.nnz == 2 * 11, "p = 0 is a tree"
+    with pytest.raises(ValueError, match="3 agents"):
+        Topology.named("paper", 4)
+    with pytest.raises(ValueError, match="unknown topology"):
+        Topology.named("torus", 4)
+    assert Topology.from_dict({"preset": "star", "n": 5, "pinned": [2]}).pinning[2] == 1.0

@@ -15,7 +15,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mfdiag._config import ConfigError, from_dict, load_toml, to_dict
-from mfdiag.datasets.plant import PlantParams, paper_fault, paper_reference, plant_step
+from mfdiag.datasets.faults import Fault
+from mfdiag.datasets.plant import PlantParams, paper_reference, plant_step
 from mfdiag.pipeline.controller import MFAC, MFDSMC, MFACParams, MFDSMCParams
 from mfdiag.pipeline.topology import Topology
 
@@ -30,7 +31,6 @@ __all__ = [
 ]
 
 Array = NDArray[np.float64]
-FaultEntry = Literal["sensor", "plant"]
 ControllerName = Literal["mf-dsmc", "mfac"]
 CONTROLLERS: tuple[ControllerName, ...] = ("mf-dsmc", "mfac")
 #: a plant output beyond this (or not finite) means the closed loop has diverged
@@ -41,9 +41,8 @@ DIVERGED = 1e6
 class Scenario:
     """A closed-loop experiment: topology, plant, initial outputs, horizon and fault.
 
-    The fault is (67) from ``fault_onset`` on every agent listed in ``fault_agents``
-    (all agents when empty), entering at ``fault_entry``: ``"sensor"`` adds it to the
-    measured output (y = O + F), ``"plant"`` inside the recursion as (62) prints it (D11).
+    ``fault`` is one :class:`~mfdiag.datasets.faults.Fault` (None: healthy); the default is
+    the paper's (67) from k = 151 on every agent as a sensor fault, y = O + F (D11).
     ``noise_std`` adds Gaussian sensor noise of that σ to y, drawn from
     ``numpy.random.default_rng(seed)``. ``period`` is the sampling period in seconds: log
     time of step k is ``k * period``. The file form is in docs/files.md.
@@ -54,9 +53,7 @@ class Scenario:
     plant: PlantParams
     o0: tuple[float, ...]
     n_steps: int = 400
-    fault_onset: int | None = 151
-    fault_entry: FaultEntry = "sensor"
-    fault_agents: tuple[int, ...] = ()
+    fault: Fault | None = field(default_factory=Fault)
     noise_std: float = 0.0
     seed: int = 0
     period: float = 0.01
@@ -72,18 +69,12 @@ class Scenario:
             )
         if self.n_steps < 2:
             raise ValueError(f"n_steps must be >= 2, got {self.n_steps}")
-        if self.fault_entry not in ("sensor", "plant"):
-            raise ValueError(f"fault_entry must be 'sensor' or 'plant', got {self.fault_entry!r}")
-        if self.fault_onset is not None and self.fault_onset < 1:
-            raise ValueError(f"fault_onset must be >= 1 or None, got {self.fault_onset}")
         if not (np.isfinite(self.noise_std) and self.noise_std >= 0):
             raise ValueError(f"noise_std must be finite and >= 0, got {self.noise_std}")
         if not (np.isfinite(self.period) and self.period > 0):
             raise ValueError(f"period must be finite and > 0 seconds, got {self.period}")
-        if any(not 0 <= a < n for a in self.fault_agents):
-            raise ValueError(
-                f"fault_agents must be agent indices in [0, {n}), got {self.fault_agents}"
-            )
+        if self.fault is not None:
+            self.fault.mask(n)  # raises if an agent index is out of range
 
     @classmethod
     def paper(cls) -> Scenario:
@@ -110,11 +101,7 @@ class Scenario:
             "period": self.period,
             "topology": self.topology.to_dict(),
             "plant": to_dict(self.plant),
-            "fault": {
-                "onset": self.fault_onset,
-                "entry": self.fault_entry,
-                "agents": list(self.fault_agents),
-            },
+            "fault": None if self.fault is None else to_dict(self.fault),
             "mf_dsmc": to_dict(self.mf_dsmc),
             "mfac": to_dict(self.mfac),
         }
@@ -137,11 +124,11 @@ class Scenario:
                 plant[key] = [plant[key]] * n
         plant.setdefault("vartheta", [1.0] * n)
         plant.setdefault("beta", [2.0] * n)
-        fault = dict(data.get("fault", {}))
-        bad = sorted(set(fault) - {"onset", "entry", "agents"})
-        if bad:
-            raise ConfigError(f"{where}.fault: unknown key {bad[0]!r}; known: agents, entry, onset")
-        onset = fault.get("onset")
+        fault_table = data.get("fault", {})
+        if not isinstance(fault_table, dict | type(None)):
+            raise ConfigError(f"{where}.fault: expected a table, got {fault_table!r}")
+        healthy = fault_table is None or fault_table.get("onset") is False
+        fault = None if healthy else from_dict(Fault, fault_table, f"{where}.fault")
         if "o0" not in data:
             raise ConfigError(f"{where}: missing key 'o0' (initial output of each agent)")
         checks = {"name": str, "n_steps": int, "seed": int, "noise_std": float, "period": float}
@@ -154,9 +141,7 @@ class Scenario:
                 topology=topo,
                 plant=from_dict(PlantParams, plant, f"{where}.plant"),
                 o0=tuple(float(v) for v in data["o0"]),
-                fault_onset=None if onset is False else onset,
-                fault_entry=fault.get("entry", "sensor"),
-                fault_agents=tuple(fault.get("agents", ())),
+                fault=fault,
                 mf_dsmc=from_dict(MFDSMCParams, data.get("mf_dsmc", {}), f"{where}.mf_dsmc"),
                 mfac=from_dict(MFACParams, data.get("mfac", {}), f"{where}.mfac"),
                 **scalars,
@@ -169,24 +154,6 @@ class Scenario:
     def reference(self) -> Array:
         """O_d(0) … O_d(K) (one beyond the horizon, for the controller's O_d(k+1))."""
         return paper_reference(np.arange(self.n_steps + 1))
-
-    def fault(self) -> Array:
-        """True fault F(k), shape (n_steps, n_agents)."""
-        n = self.topology.n_agents
-        f = np.zeros((self.n_steps, n))
-        if self.fault_onset is not None:
-            agents = list(self.fault_agents) if self.fault_agents else list(range(n))
-            f[:, agents] = paper_fault(self.n_steps, self.fault_onset)[:, None]
-        return f
-
-    def faulty(self) -> NDArray[np.bool_]:
-        """Ground-truth fault flag, shape (n_steps, n_agents): the fault is active."""
-        n = self.topology.n_agents
-        flag = np.zeros((self.n_steps, n), dtype=bool)
-        if self.fault_onset is not None:
-            agents = list(self.fault_agents) if self.fault_agents else list(range(n))
-            flag[self.fault_onset :, agents] = True
-        return flag
 
 
 def _check_scalar(where: str, v: Any, kind: type) -> Any:
@@ -214,7 +181,9 @@ class SimResult:
     reference: Array
     """O_d(k), shape (n_steps,)."""
     fault: Array
-    """Ground truth F(k)."""
+    """Ground truth: the fault's deviation at its entry point."""
+    faulty: NDArray[np.bool_]
+    """Ground truth: the fault is active."""
     theta: Array
     """The controller's PPD θ̂(k)."""
 
@@ -231,9 +200,9 @@ class SimStep:
     """True plant output O(k)."""
     reference: float
     fault: Array
-    """Ground truth F(k)."""
+    """Ground truth: the fault's deviation at its entry point (module faults)."""
     faulty: NDArray[np.bool_]
-    """Ground truth: the agent is under fault at k (from onset on, even where F(k) = 0)."""
+    """Ground truth: the fault is active on the agent (even where its value is 0)."""
     theta: Array
 
 
@@ -249,19 +218,40 @@ def closed_loop(scenario: Scenario, controller: ControllerName = "mf-dsmc") -> I
         MFDSMC(scenario.mf_dsmc, topo) if controller == "mf-dsmc" else MFAC(scenario.mfac, topo)
     )
     n = topo.n_agents
+    k_n = scenario.n_steps
     ref = scenario.reference()
-    fault = scenario.fault()
-    faulty = scenario.faulty()
-    sensor = scenario.fault_entry == "sensor"
-    rng = np.random.default_rng(scenario.seed)
+    # independent streams for the sensor noise and a noise-burst fault
+    seeds = np.random.SeedSequence(scenario.seed).spawn(2)
+    noise_rng, fault_rng = (np.random.default_rng(s) for s in seeds)
+    flt = scenario.fault
+    if flt is None:
+        signal, faulty = np.zeros((k_n, n)), np.zeros((k_n, n), dtype=bool)
+    else:
+        signal, faulty = flt.signal(k_n, n, fault_rng), flt.faulty(k_n, n)
+    entry = flt.entry if flt is not None else "sensor"
+    kind = flt.kind if flt is not None else None
     o_k = np.asarray(scenario.o0, dtype=np.float64)
-    for k in range(scenario.n_steps):
-        y_k = o_k + fault[k] if sensor else o_k.copy()
-        if scenario.noise_std > 0:
-            y_k += rng.normal(0.0, scenario.noise_std, n)
+    y_last = o_k.copy()  # last measured output before a stuck sensor freezes
+    for k in range(k_n):
+        noise = noise_rng.normal(0.0, scenario.noise_std, n) if scenario.noise_std > 0 else 0.0
+        healthy_y = o_k + noise
+        if kind == "stuck":
+            y_k = np.where(faulty[k], y_last, healthy_y)
+        elif entry == "sensor":
+            y_k = healthy_y + signal[k]
+        else:
+            y_k = healthy_y
+        y_last = y_k
         res = ctl.step(y_k, float(ref[k]), float(ref[k + 1]))
-        yield SimStep(k, res.u, y_k, o_k, float(ref[k]), fault[k], faulty[k], res.theta)
-        o_k = plant_step(scenario.plant, o_k, res.u, 0.0 if sensor else fault[k])
+        if entry == "actuator":
+            loss = flt.magnitude if kind == "actuator_loss" and flt is not None else 0.0
+            applied = np.where(faulty[k], (1.0 - loss) * res.u, res.u) + signal[k]
+            truth = applied - res.u
+        else:
+            applied = res.u
+            truth = y_k - healthy_y if kind == "stuck" else signal[k]
+        yield SimStep(k, res.u, y_k, o_k, float(ref[k]), truth, faulty[k], res.theta)
+        o_k = plant_step(scenario.plant, o_k, applied, signal[k] if entry == "plant" else 0.0)
         if not np.all(np.abs(o_k) < DIVERGED):
             worst = int(np.argmax(~(np.abs(o_k) < DIVERGED)))
             raise ValueError(
@@ -276,4 +266,5 @@ def simulate(scenario: Scenario, controller: ControllerName = "mf-dsmc") -> SimR
     steps = list(closed_loop(scenario, controller))
     u, y, o, theta = (np.array([getattr(s, f) for s in steps]) for f in ("u", "y", "o", "theta"))
     ref = np.array([s.reference for s in steps])
-    return SimResult(u, y, o, ref, scenario.fault(), theta)
+    fault, faulty = (np.array([getattr(s, f) for s in steps]) for f in ("fault", "faulty"))
+    return SimResult(u, y, o, ref, fault, faulty, theta)

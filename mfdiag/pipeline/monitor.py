@@ -1,4 +1,8 @@
-"""The composed diagnosis monitor: PPD (3), MF-DSMO (29)–(42), FDT (7)/(68)/(43), estimator.
+"""The composed diagnosis monitor: PPD (3), a detector and an estimator.
+
+Detectors: MF-DSMO (29)–(42) with the threshold (7)/(68) and decision (43), or the Kalman
+baseline's χ² test (``mfdiag.pipeline.kalman``). Estimators: MF-DFOSME (47)–(61), the
+[28] baseline (69), or the Kalman filter's fault state. All share one PPD estimate θ̂(k).
 
 The monitor sees one sample of every agent at a time, (k, u(k), y(k)), and nothing else:
 no reference, no ground truth. Per step it returns each agent's residual, threshold, alarm
@@ -14,16 +18,27 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from mfdiag.pipeline.estimator import MFDFOSME, MFDFOSMEParams, Ref28, Ref28Params
+from mfdiag.pipeline.kalman import KalmanBank, KFParams
 from mfdiag.pipeline.observer import MFDSMO, MFDSMOParams
 from mfdiag.pipeline.ppd import PPDParams, PPDState, ppd_init, ppd_step
 from mfdiag.pipeline.threshold import FDT, FDTParams
 from mfdiag.pipeline.topology import Topology
 
-__all__ = ["ESTIMATORS", "Monitor", "MonitorParams", "MonitorResult", "MonitorTrace", "run_monitor"]
+__all__ = [
+    "DETECTORS",
+    "ESTIMATORS",
+    "Monitor",
+    "MonitorParams",
+    "MonitorResult",
+    "MonitorTrace",
+    "run_monitor",
+]
 
 Array = NDArray[np.float64]
-EstimatorName = Literal["mf-dfosme", "ref28"]
-ESTIMATORS: tuple[EstimatorName, ...] = ("mf-dfosme", "ref28")
+DetectorName = Literal["mf-dsmo", "kf"]
+DETECTORS: tuple[DetectorName, ...] = ("mf-dsmo", "kf")
+EstimatorName = Literal["mf-dfosme", "ref28", "kf"]
+ESTIMATORS: tuple[EstimatorName, ...] = ("mf-dfosme", "ref28", "kf")
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -33,11 +48,15 @@ class MonitorParams:
     ppd: PPDParams = field(default_factory=PPDParams)
     observer: MFDSMOParams = field(default_factory=MFDSMOParams)
     threshold: FDTParams = field(default_factory=FDTParams)
+    detector: DetectorName = "mf-dsmo"
     estimator: EstimatorName = "mf-dfosme"
     mf_dfosme: MFDFOSMEParams = field(default_factory=MFDFOSMEParams)
     ref28: Ref28Params = field(default_factory=Ref28Params)
+    kf: KFParams = field(default_factory=KFParams)
 
     def __post_init__(self) -> None:
+        if self.detector not in DETECTORS:
+            raise ValueError(f"detector must be one of {DETECTORS}, got {self.detector!r}")
         if self.estimator not in ESTIMATORS:
             raise ValueError(f"estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
 
@@ -46,15 +65,16 @@ class MonitorParams:
 class MonitorResult:
     k: int
     residual: Array
-    """r(k) = y(k) - Ô(k) (42)."""
+    """r(k) = y(k) - Ô(k) (42); for the Kalman detector, the normalized innovation ν/√S."""
     threshold: float
-    """δ(k) (7), common to all agents."""
+    """δ(k) (7), common to all agents; for the Kalman detector √χ²₁(1 - α)."""
     alarm: NDArray[np.bool_]
     """|r(k)| > δ(k) (43); always False while not ready."""
     fault_estimate: Array
     """F̂(k)."""
     ready: bool
-    """False for the first sample: nothing was predicted for it yet."""
+    """Whether the detector is ready: False for MF-DSMO's first sample (nothing was
+    predicted for it yet) and during the Kalman filter's calibration window."""
 
 
 class Monitor:
@@ -72,13 +92,16 @@ class Monitor:
     def __init__(self, params: MonitorParams, topology: Topology) -> None:
         self.params = params
         self.topology = topology
+        n = topology.n_agents
         self.observer = MFDSMO(params.observer, topology)
         self.threshold = FDT(params.threshold)
-        self.estimator: MFDFOSME | Ref28 = (
-            MFDFOSME(params.mf_dfosme, topology)
-            if params.estimator == "mf-dfosme"
-            else Ref28(params.ref28, topology)
-        )
+        self.estimator: MFDFOSME | Ref28 | None = None
+        if params.estimator == "mf-dfosme":
+            self.estimator = MFDFOSME(params.mf_dfosme, topology)
+        elif params.estimator == "ref28":
+            self.estimator = Ref28(params.ref28, topology)
+        uses_kf = "kf" in (params.detector, params.estimator)
+        self.kalman = KalmanBank(params.kf, n) if uses_kf else None
         self.reset()
 
     @property
@@ -93,7 +116,10 @@ class Monitor:
         self._k = 0
         self.observer.reset()
         self.threshold.reset()
-        self.estimator.reset()
+        if self.estimator is not None:
+            self.estimator.reset()
+        if self.kalman is not None:
+            self.kalman.reset()
 
     def step(self, k: int, u: ArrayLike, y: ArrayLike) -> MonitorResult:
         """Feed (k, u(k), y(k)) of every agent; k must be the next step, from 0."""
@@ -103,13 +129,21 @@ class Monitor:
         y_k = np.asarray(y, dtype=np.float64)
         self._ppd, ppd = ppd_step(self.params.ppd, self._ppd, y_k, self._du_prev)
         du = u_k - self._u_prev
-        r = self.observer.step(y_k, ppd.theta, du).residual
-        delta = self.threshold.step()
-        f_hat = self.estimator.step(y_k, ppd.theta, du).fault_estimate
+        kf = None if self.kalman is None else self.kalman.step(y_k, ppd.theta, self._du_prev)
+        if kf is None or self.params.detector == "mf-dsmo":
+            r = self.observer.step(y_k, ppd.theta, du).residual
+            delta = self.threshold.step()
+            ready = k > 0
+        else:
+            r, delta, ready = kf.score, self.kalman.threshold, kf.ready  # type: ignore[union-attr]
+        if self.estimator is not None:
+            f_hat = self.estimator.step(y_k, ppd.theta, du).fault_estimate
+        else:
+            assert kf is not None
+            f_hat = kf.fault_estimate
         self._u_prev = u_k
         self._du_prev = du
         self._k = k + 1
-        ready = k > 0
         return MonitorResult(k, r, delta, (np.abs(r) > delta) & ready, f_hat, ready)
 
 

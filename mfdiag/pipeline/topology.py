@@ -135,9 +135,10 @@ class Topology:
     def from_dict(cls, data: dict[str, Any], where: str = "topology") -> Topology:
         """A topology from a TOML/JSON table, in one of four forms (docs/files.md).
 
-        ``preset = "paper"``; ``preset = "ring"`` with ``n`` and ``pinned`` (agent
-        indices); ``adjacency`` (dense, ``a_ij``) with ``pinning``; ``laplacian`` (dense
-        ``L_B`` as (65)); or ``n_agents``, ``edges`` (``[i, j, a_ij]``) and ``pinning``.
+        ``preset`` (one of :attr:`NAMED`) with ``n``, ``pinned`` (agent indices) and, for
+        ``random``, ``p`` and ``seed``; ``adjacency`` (dense, ``a_ij``) with ``pinning``;
+        ``laplacian`` (dense ``L_B`` as (65)); or ``n_agents``, ``edges``
+        (``[i, j, a_ij]``) and ``pinning``.
 
         Examples
         --------
@@ -145,7 +146,7 @@ class Topology:
         array([1., 0., 0.])
         """
         forms = {
-            "preset": {"preset", "n", "pinned"},
+            "preset": {"preset", "n", "pinned", "p", "seed"},
             "adjacency": {"adjacency", "pinning"},
             "laplacian": {"laplacian"},
             "edges": {"n_agents", "edges", "pinning"},
@@ -159,11 +160,13 @@ class Topology:
             raise ConfigError(f"{where}: key {extra[0]!r} does not go with {form!r}")
         try:
             if form == "preset":
-                if data["preset"] == "paper":
-                    return cls.paper()
-                if data["preset"] == "ring":
-                    return cls.ring(int(data["n"]), tuple(data.get("pinned", (0,))))
-                raise ConfigError(f"{where}.preset: unknown {data['preset']!r}; use paper, ring")
+                return cls.named(
+                    data["preset"],
+                    int(data.get("n", 3)),
+                    tuple(data.get("pinned", (0,))),
+                    float(data.get("p", 0.2)),
+                    int(data.get("seed", 0)),
+                )
             if form == "adjacency":
                 return cls(np.asarray(data["adjacency"], dtype=np.float64), data["pinning"])
             if form == "laplacian":
@@ -190,12 +193,80 @@ class Topology:
         if n < 3:
             raise ValueError(f"a ring needs n >= 3 agents, got {n}")
         i = np.arange(n)
-        rows = np.r_[i, i]
-        cols = np.r_[(i + 1) % n, (i - 1) % n]
-        a = sp.csr_array((np.ones(2 * n), (rows, cols)), shape=(n, n))
-        b = np.zeros(n)
-        b[list(pinned)] = 1.0
-        return cls(a, b)
+        return cls._undirected(n, i, (i + 1) % n, pinned)
+
+    @classmethod
+    def line(cls, n: int, pinned: tuple[int, ...] = (0,)) -> Topology:
+        """Undirected path 0 - 1 - … - (n-1), the listed agents pinned."""
+        if n < 2:
+            raise ValueError(f"a line needs n >= 2 agents, got {n}")
+        i = np.arange(n - 1)
+        return cls._undirected(n, i, i + 1, pinned)
+
+    @classmethod
+    def star(cls, n: int, pinned: tuple[int, ...] = (0,)) -> Topology:
+        """Undirected star: agent 0 is the hub, linked to every other; listed agents pinned."""
+        if n < 2:
+            raise ValueError(f"a star needs n >= 2 agents, got {n}")
+        i = np.arange(1, n)
+        return cls._undirected(n, np.zeros(n - 1, dtype=int), i, pinned)
+
+    @classmethod
+    def random(
+        cls, n: int, p: float = 0.2, seed: int = 0, pinned: tuple[int, ...] = (0,)
+    ) -> Topology:
+        """A random connected undirected graph: a uniformly random recursive tree (agent i
+        joins a random earlier agent, in a random order) plus each other pair with
+        probability ``p``, from ``numpy.random.default_rng(seed)``.
+
+        Examples
+        --------
+        >>> topo = Topology.random(6, p=0.3, seed=1)
+        >>> topo.n_agents, bool((topo.laplacian.sum(axis=1) == 0).all())
+        (6, True)
+        """
+        if n < 2:
+            raise ValueError(f"a random graph needs n >= 2 agents, got {n}")
+        if not 0 <= p <= 1:
+            raise ValueError(f"p must be in [0, 1], got {p}")
+        rng = np.random.default_rng(seed)
+        order = rng.permutation(n)
+        parent = order[(rng.random(n - 1) * np.arange(1, n)).astype(int)]
+        tree = {(min(a, b), max(a, b)) for a, b in zip(order[1:], parent, strict=True)}
+        iu, ju = np.triu_indices(n, 1)
+        extra = rng.random(len(iu)) < p
+        pairs = tree | {(int(a), int(b)) for a, b in zip(iu[extra], ju[extra], strict=True)}
+        a, b = (np.array(x, dtype=int) for x in zip(*sorted(pairs), strict=True))
+        return cls._undirected(n, a, b, pinned)
+
+    NAMED = ("paper", "ring", "line", "star", "random")
+
+    @classmethod
+    def named(
+        cls, name: str, n: int = 3, pinned: tuple[int, ...] = (0,), p: float = 0.2, seed: int = 0
+    ) -> Topology:
+        """One of :attr:`NAMED` by name (``paper`` is the 3-agent graph of (65))."""
+        if name == "paper":
+            if n != 3:
+                raise ValueError(f"the paper's graph has 3 agents, not {n}")
+            return cls.paper()
+        if name == "random":
+            return cls.random(n, p, seed, pinned)
+        if name in ("ring", "line", "star"):
+            return getattr(cls, name)(n, pinned)
+        raise ValueError(f"unknown topology {name!r}; use one of {', '.join(cls.NAMED)}")
+
+    @classmethod
+    def _undirected(
+        cls, n: int, a: NDArray[np.int_], b: NDArray[np.int_], pinned: tuple[int, ...]
+    ) -> Topology:
+        rows, cols = np.r_[a, b], np.r_[b, a]
+        adj = sp.csr_array((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+        if any(not 0 <= i < n for i in pinned) or not pinned:
+            raise ValueError(f"pinned must list agents in [0, {n}), got {pinned}")
+        pin = np.zeros(n)
+        pin[list(pinned)] = 1.0
+        return cls(adj, pin)
 
     @classmethod
     def from_laplacian(cls, laplacian_pinned: ArrayLike) -> Topology:

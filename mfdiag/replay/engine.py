@@ -16,20 +16,26 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
 from mfdiag import __version__
 from mfdiag._config import to_dict
-from mfdiag.pipeline.monitor import ESTIMATORS, EstimatorName, Monitor, MonitorParams, MonitorResult
+from mfdiag.pipeline.monitor import (
+    DETECTORS,
+    ESTIMATORS,
+    DetectorName,
+    EstimatorName,
+    Monitor,
+    MonitorParams,
+    MonitorResult,
+)
 from mfdiag.replay.logs import BackgroundWriter, Block, DiagnosisWriter, LogError, LogStep, Source
 from mfdiag.replay.metrics import StreamScore
 
 __all__ = ["DETECTORS", "ReplayOptions", "ReplayResult", "replay"]
 
-DetectorName = Literal["mf-dsmo"]
-DETECTORS: tuple[DetectorName, ...] = ("mf-dsmo",)
 #: rows (steps × agents) per output block
 FLUSH_ROWS = 65536
 
@@ -48,6 +54,8 @@ class ReplayOptions:
     start: int = 0
     end: int | None = None
     rate: float | None = None
+    score_from: int = 0
+    """Metrics count steps k >= this only (every step is still diagnosed and written)."""
     background_writer: bool = True
     """Write the outputs from a second process (Linux), beside reading and diagnosing."""
     monitor: MonitorParams = field(default_factory=MonitorParams)
@@ -113,15 +121,16 @@ class _Block:
         names = ("k", "t_ns", "threshold", "ready", "residual", "alarm", "fault_estimate")
         return {name: getattr(self, name)[:m].copy() for name in names}
 
-    def score(self, score: StreamScore, truth: bool) -> None:
-        m = self.rows
-        if not m:
+    def score(self, score: StreamScore, truth: bool, start: int) -> None:
+        """Add the rows with k >= ``start`` to ``score``."""
+        i, m = int(np.searchsorted(self.k[: self.rows], start)), self.rows
+        if i >= m:
             return
-        faulty = self.faulty[:m] if truth else None
-        score.update(int(self.k[0]), self.alarm[:m], self.ready[:m], faulty)
+        faulty = self.faulty[i:m] if truth else None
+        score.update(int(self.k[i]), self.alarm[i:m], self.ready[i:m], faulty)
         if truth:
-            score.update_estimate(self.fault_estimate[:m], self.fault[:m])
-        score.update_tracking(self.output[:m], self.reference[:m])
+            score.update_estimate(self.fault_estimate[i:m], self.fault[i:m])
+        score.update_tracking(self.output[i:m], self.reference[i:m])
 
 
 class _Pacer:
@@ -158,7 +167,8 @@ def replay(
     """
     opts = options or ReplayOptions()
     n = source.n_agents
-    monitor = Monitor(dataclasses.replace(opts.monitor, estimator=opts.estimator), source.topology)
+    params = dataclasses.replace(opts.monitor, detector=opts.detector, estimator=opts.estimator)
+    monitor = Monitor(params, source.topology)
     meta = {
         "mfdiag_version": __version__,
         "log": str(source.path),
@@ -174,7 +184,7 @@ def replay(
     def flush() -> None:
         try:
             if block.rows:
-                block.score(score, source.has_truth)
+                block.score(score, source.has_truth, opts.score_from)
                 outputs.write(block.arrays())
         finally:  # never write a block twice, even if Ctrl-C lands mid-write
             block.rows = 0
@@ -216,10 +226,15 @@ def replay(
         "has_truth": source.has_truth,
         "detector": opts.detector,
         "estimator": opts.estimator,
-        "methods": {
-            opts.detector: score.detection(),
-            opts.estimator: {"estimation_rmse": _round(score.estimation_rmse())},
-        },
+        "methods": _merge(
+            {opts.detector: score.detection()},
+            {
+                opts.estimator: {
+                    "estimation_rmse": _round(score.estimation_rmse()),
+                    "fault_rms": _round(score.fault_rms()),
+                }
+            },
+        ),
         "tracking_rmse": _round(score.tracking_rmse()),
     }
     path = out / "metrics.json"
@@ -227,6 +242,15 @@ def replay(
     tmp.write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
     os.replace(tmp, path)
     return ReplayResult(metrics, done, error, interrupted, (*files, path))
+
+
+def _merge(*per_method: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """One entry per method: the Kalman filter can be both detector and estimator."""
+    out: dict[str, dict[str, Any]] = {}
+    for d in per_method:
+        for name, figures in d.items():
+            out.setdefault(name, {}).update(figures)
+    return out
 
 
 def _round(v: float | None) -> float | None:

@@ -73,6 +73,7 @@ class StreamScore:
         self.first_alarm = np.full(n, -1, dtype=np.int64)
         self.truth = False
         self.est_sq = 0.0
+        self.fault_sq = 0.0
         self.est_count = 0
         self.track_sq = 0.0
         self.track_count = 0
@@ -130,6 +131,7 @@ class StreamScore:
     def update_estimate(self, estimate: NDArray[np.float64], fault: NDArray[np.float64]) -> None:
         d = estimate - fault
         self.est_sq += float(np.sum(d * d))
+        self.fault_sq += float(np.sum(fault * fault))
         self.est_count += d.size
 
     def update_tracking(self, output: NDArray[np.float64], reference: NDArray[np.float64]) -> None:
@@ -162,6 +164,10 @@ class StreamScore:
 
     def estimation_rmse(self) -> float | None:
         return float(np.sqrt(self.est_sq / self.est_count)) if self.est_count else None
+
+    def fault_rms(self) -> float | None:
+        """RMS of the true fault over the same samples: the RMSE of estimating zero."""
+        return float(np.sqrt(self.fault_sq / self.est_count)) if self.est_count else None
 
     def tracking_rmse(self) -> float | None:
         return float(np.sqrt(self.track_sq / self.track_count)) if self.track_count else None

@@ -1,0 +1,188 @@
+"""Kalman-filter baseline: one ``filterpy.kalman.KalmanFilter`` per agent on the CFDL model.
+
+Model of agent i, state z = [x, f]ᵀ (fault-free output x, sensor fault f), input Δu(k-1):
+
+    z(k) = F z(k-1) + B(k) Δu(k-1) + w(k),   F = [[1, 0], [0, φ]],   B(k) = [θ̂(k), 0]ᵀ
+    y(k) = H z(k) + v(k),                     H = [1, 1]
+    w ~ N(0, diag(q, q_f)),   v ~ N(0, r)
+
+x follows the CFDL data model (1) with the same PPD estimate θ̂(k) of (3) as the
+model-free stages, causal as in D10.
+
+**Observability.** [H; HF] = [[1, 1], [1, φ]] has determinant φ - 1: the pair is observable
+iff φ ≠ 1. With φ = 1 (F = I, "an output bias") x and f only ever appear as their sum, and
+no filter can split them. φ < 1 says a persistent offset fades into the output model with
+time constant 1/(1 - φ); it is the assumption MF-DFOSME's anchor η makes (D9), and the
+default φ = 1 - η = 0.99 makes it the same one.
+
+**Q and R** come from a healthy calibration window at the start: with f = 0 the model gives
+e(k) = Δy(k) - θ̂(k) Δu(k-1) = w_x(k) + v(k) - v(k-1), so var e = q + 2r and
+cov(e(k), e(k-1)) = -r. Hence r = max(-cov, floor), q = max(var e - 2r, floor), and
+q_f = ``fault_q`` · q. ``floor`` is a sensor-resolution variance: on noise-free data the
+lag-1 covariance of the model mismatch is positive and would give r = 0.
+
+**Detection**: the normalized innovation ν/√S against √χ²₁(1 - α): an alarm is
+NIS = ν²/S > χ²₁(1 - α). **Estimation**: the filtered fault state f̂(k).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+from mfdiag.pipeline._check import check_fraction, check_positive
+
+__all__ = ["KFParams", "KFResult", "KalmanBank", "make_filter"]
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class KFParams:
+    """Kalman baseline parameters; one set for every scenario (docs/paper.md, "Baselines").
+
+    Parameters
+    ----------
+    skip
+        Steps ignored at the start (the PPD's own transient) before calibration.
+    window
+        Length of the healthy calibration window that sets Q and R; the filter is ready
+        from step ``skip + window + 1`` on. The window must end before any fault.
+    persistence
+        φ of the fault state, in [0, 1): the model is observable only for φ < 1.
+    fault_q
+        q_f / q, how fast the fault state may move relative to the output. 0.1 keeps the
+        fault-free mean NIS near 1 on a system that matches the model (0.96; 1.0 gives
+        0.79: the filter then explains too much of the output's motion as fault).
+    alpha
+        False-alarm probability per sample of the χ² test.
+    floor
+        Lower bound of r and q (a sensor-resolution variance).
+    """
+
+    skip: int = 10
+    window: int = 90
+    persistence: float = 0.99
+    fault_q: float = 0.1
+    alpha: float = 0.001
+    floor: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if self.skip < 1 or self.window < 3:
+            raise ValueError(f"need skip >= 1 and window >= 3, got {self.skip}, {self.window}")
+        if not 0 <= self.persistence < 1:
+            raise ValueError(f"persistence must be in [0, 1), got {self.persistence}")
+        check_positive("fault_q", self.fault_q)
+        check_fraction("alpha", self.alpha)
+        check_positive("floor", self.floor)
+
+    @property
+    def threshold(self) -> float:
+        """√χ²₁(1 - α), the bound on |ν|/√S."""
+        return math.sqrt(float(chi2.ppf(1.0 - self.alpha, 1)))
+
+
+@dataclass(frozen=True, slots=True)
+class KFResult:
+    score: Array
+    """ν(k)/√S(k), the normalized innovation; 0 while not ready."""
+    fault_estimate: Array
+    """f̂(k); 0 while not ready."""
+    ready: bool
+    """False during the calibration window."""
+
+
+class KalmanBank:
+    """The per-agent filters. ``step`` takes y(k), θ̂(k), Δu(k-1).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> bank = KalmanBank(KFParams(skip=1, window=3), n_agents=1)
+    >>> [bank.step(np.array([v]), np.ones(1), np.zeros(1)).ready for v in (0, .1, 0, .1, 0, .1)]
+    [False, False, False, False, False, True]
+    >>> bank.r.round(6).tolist(), bank.q.round(6).tolist()
+    ([0.011111], [1e-06])
+    """
+
+    def __init__(self, params: KFParams, n_agents: int) -> None:
+        self.params = params
+        self.n_agents = n_agents
+        self.threshold = params.threshold
+        self.reset()
+
+    def reset(self) -> None:
+        n = self.n_agents
+        self._k = 0
+        self._y_prev: Array | None = None
+        self._e_prev = np.zeros(n)
+        self._sums = np.zeros((4, n))  # count, Σe, Σe², Σe(k)e(k-1)
+        self.filters: list[KalmanFilter] = []
+        self.r = np.zeros(n)
+        self.q = np.zeros(n)
+
+    def step(self, y: Array, theta: Array, du_prev: Array) -> KFResult:
+        p, k, n = self.params, self._k, self.n_agents
+        self._k += 1
+        zeros = np.zeros(n)
+        if self.filters:
+            score, f_hat = np.empty(n), np.empty(n)
+            for i, kf in enumerate(self.filters):
+                kf.predict(u=du_prev[i], B=np.array([[theta[i]], [0.0]]))
+                kf.update(y[i])
+                score[i] = kf.y[0, 0] / math.sqrt(kf.S[0, 0])
+                f_hat[i] = kf.x[1, 0]
+            return KFResult(score, f_hat, True)
+        if self._y_prev is not None and p.skip <= k < p.skip + p.window:
+            e = (y - self._y_prev) - theta * du_prev
+            first = k == p.skip
+            self._sums += [np.ones(n), e, e * e, zeros if first else e * self._e_prev]
+            self._e_prev = e
+        if k == p.skip + p.window:
+            self._start(y)
+        self._y_prev = y
+        return KFResult(zeros, zeros, False)
+
+    def _start(self, y: Array) -> None:
+        """Set R and Q from the calibration window and start the filters at z = [y, 0]."""
+        p = self.params
+        c, s1, s2, s12 = self._sums
+        mean = s1 / c
+        var = s2 / c - mean * mean
+        cov1 = s12 / (c - 1) - mean * mean
+        self.r = np.maximum(-cov1, p.floor)
+        self.q = np.maximum(var - 2 * self.r, p.floor)
+        f_mat = np.array([[1.0, 0.0], [0.0, p.persistence]])
+        h_mat = np.array([[1.0, 1.0]])
+        for i in range(self.n_agents):
+            q, r = self.q[i], self.r[i]
+            # x starts at the measurement, f at zero: both with the measurement's variance
+            x0, p0 = np.array([y[i], 0.0]), np.diag([r, r])
+            self.filters.append(make_filter(f_mat, h_mat, np.diag([q, p.fault_q * q]), r, x0, p0))
+
+
+def make_filter(f: Array, h: Array, q: Array, r: float, x0: Array, p0: Array) -> KalmanFilter:
+    """A filterpy ``KalmanFilter`` with every matrix given (none left at its default).
+
+    Examples
+    --------
+    The steady-state gain of a scalar random walk with q = r = 1 is 1/φ² = 0.618…:
+
+    >>> import numpy as np
+    >>> kf = make_filter(np.eye(1), np.eye(1), np.eye(1), 1.0, np.zeros(1), np.eye(1))
+    >>> for _ in range(40):
+    ...     kf.predict(); kf.update(0.0)
+    >>> round(float(kf.K[0, 0]), 10)
+    0.6180339887
+    """
+    kf = KalmanFilter(dim_x=len(x0), dim_z=h.shape[0])
+    kf.F, kf.H, kf.Q = f, h, q
+    kf.R = np.array([[r]])
+    kf.x = x0.reshape(-1, 1).copy()
+    kf.P = p0.copy()
+    return kf

@@ -1,0 +1,244 @@
+"""``mfdiag score``: every detector and estimator on the same logs, one scorecard.
+
+A suite (``mfdiag/datasets/suites/standard.toml``; format in docs/score.md) expands into
+scenarios = base × fault × noise σ. Each scenario is simulated once into a log; the log is
+replayed by every method with one parameter set for the whole suite (the defaults of
+``MonitorParams``); the replays' metrics are averaged per fault kind and overall.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+from dataclasses import dataclass
+from importlib.resources import files
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mfdiag import __version__
+from mfdiag._config import ConfigError, from_dict, load_toml
+from mfdiag.datasets.faults import Fault
+from mfdiag.datasets.scenario import Scenario, closed_loop
+from mfdiag.pipeline.monitor import DetectorName, EstimatorName, MonitorParams
+
+__all__ = ["METHODS", "SuiteScenario", "format_markdown", "load_suite", "score", "write_chart"]
+
+#: (detector, estimator) pairs replayed on every log
+RUNS: tuple[tuple[DetectorName, EstimatorName], ...] = (
+    ("mf-dsmo", "mf-dfosme"),
+    ("mf-dsmo", "ref28"),
+    ("kf", "kf"),
+)
+METHODS = ("mf-dsmo", "kf", "mf-dfosme", "ref28")
+DETECTION = ("detection_delay_steps", "false_alarm_rate", "missed_detection_rate", "isolation")
+ESTIMATION = ("estimation_rmse", "relative_rmse")
+METRICS = DETECTION + ESTIMATION
+APPLIES = {"mf-dsmo": DETECTION, "kf": METRICS, "mf-dfosme": ESTIMATION, "ref28": ESTIMATION}
+
+
+@dataclass(frozen=True)
+class SuiteScenario:
+    name: str
+    fault: str
+    base: str
+    noise_std: float
+    scenario: Scenario
+
+
+def load_suite(path: Path | None = None) -> tuple[str, int, list[SuiteScenario]]:
+    """(suite name, score_from, scenarios) of a suite file (default: the standard suite)."""
+    if path is None:
+        text = (files("mfdiag") / "datasets" / "suites" / "standard.toml").read_text("utf-8")
+        import tomllib
+
+        data, where = tomllib.loads(text), "standard suite"
+    else:
+        data, where = load_toml(path, "suite"), str(path)
+    known = {"name", "noise_std", "seed", "score_from", "base", "fault"}
+    bad = sorted(set(data) - known)
+    if bad:
+        raise ConfigError(f"{where}: unknown key {bad[0]!r}; known: {sorted(known)}")
+    bases, faults = data.get("base", {}), data.get("fault", {})
+    if not bases or not faults:
+        raise ConfigError(f"{where}: a suite needs at least one [base.NAME] and [fault.NAME]")
+    sigmas = data.get("noise_std", [0.0])
+    sigmas = sigmas if isinstance(sigmas, list) else [sigmas]
+    out = []
+    for bname, btable in bases.items():
+        btable = dict(btable)
+        agents = btable.pop("fault_agents", [])
+        for fname, ftable in faults.items():
+            fault = from_dict(Fault, {**ftable, "agents": agents}, f"{where}: fault.{fname}")
+            for sigma in sigmas:
+                name = f"{fname}/{bname}/sigma={sigma:g}"
+                table = {**btable, "name": name, "noise_std": sigma, "seed": data.get("seed", 0)}
+                sc = Scenario.from_dict({**table, "fault": {}}, f"{where}: base.{bname}")
+                sc = dataclasses.replace(sc, fault=fault)
+                out.append(SuiteScenario(name, fault.kind, bname, float(sigma), sc))
+    return str(data.get("name", where)), int(data.get("score_from", 0)), out
+
+
+def _isolation(est_path: Path, log_path: Path, sc: Scenario, start: int) -> float | None:
+    """Alarms on faulty agents / alarms on faulty agents and their healthy neighbours,
+    over the steps k >= ``start`` where the fault is active."""
+    import pandas as pd
+
+    est = pd.read_parquet(est_path, columns=["k", "agent", "alarm"])
+    log = pd.read_parquet(log_path, columns=["k", "agent", "faulty"])
+    n = sc.topology.n_agents
+    alarm = est["alarm"].to_numpy().reshape(-1, n)
+    faulty = log["faulty"].to_numpy().reshape(-1, n)[: len(alarm)]
+    a = sc.topology.adjacency.toarray() > 0
+    hit = faulty.any(axis=0)
+    neighbours = (a[hit].any(axis=0) | a[:, hit].any(axis=1)) & ~hit
+    rows = faulty.any(axis=1) & (np.arange(len(alarm)) >= start)
+    on_faulty = int((alarm[rows] & faulty[rows]).sum())
+    on_neighbours = int(alarm[rows][:, neighbours].sum())
+    total = on_faulty + on_neighbours
+    return round(on_faulty / total, 4) if total else None
+
+
+def score(
+    scenarios: list[SuiteScenario],
+    out: Path,
+    score_from: int = 0,
+    progress: bool = False,
+    monitor: MonitorParams | None = None,
+) -> dict[str, Any]:
+    """Simulate and replay every scenario; the scorecard as a dict (docs/score.md).
+
+    ``monitor`` is the one parameter set of every method (default: ``MonitorParams()``).
+    """
+    from mfdiag.replay.engine import ReplayOptions, replay
+    from mfdiag.replay.logs import LogWriter, open_log
+
+    rows: list[dict[str, Any]] = []
+    for i, s in enumerate(scenarios):
+        if progress:
+            print(f"[{i + 1}/{len(scenarios)}] {s.name}", file=sys.stderr)
+        logdir = out / "logs" / s.name.replace("/", "_")
+        w = LogWriter(logdir, s.scenario, "mf-dsmc")
+        for step in closed_loop(s.scenario):
+            w.write(step)
+        w.close()
+        figures: dict[str, dict[str, Any]] = {}
+        for det, est in RUNS:
+            rep_dir = out / "replays" / s.name.replace("/", "_") / f"{det}+{est}"
+            opts = ReplayOptions(
+                detector=det,
+                estimator=est,
+                score_from=score_from,
+                background_writer=False,
+                monitor=monitor or MonitorParams(),
+            )
+            m = replay(open_log(logdir / "log.mcap"), rep_dir, opts).metrics["methods"]
+            if det not in figures:
+                d = m[det]
+                figures[det] = {k: d.get(k) for k in DETECTION if k != "isolation"}
+                figures[det]["isolation"] = _isolation(
+                    rep_dir / "estimates.parquet", logdir / "log.parquet", s.scenario, score_from
+                )
+            # an actuator fault is not in output units: no estimator is scored against it
+            actuator = s.scenario.fault is not None and s.scenario.fault.entry == "actuator"
+            rmse, rms = m[est]["estimation_rmse"], m[est]["fault_rms"]
+            figures.setdefault(est, {}).update(
+                estimation_rmse=None if actuator else rmse,
+                relative_rmse=None if actuator or not rms else round(rmse / rms, 4),
+            )
+        info = {"scenario": s.name, "fault": s.fault, "base": s.base, "noise_std": s.noise_std}
+        rows += [{**info, "method": method, **figures[method]} for method in METHODS]
+    return {
+        "mfdiag_version": __version__,
+        "score_from": score_from,
+        "methods": list(METHODS),
+        "metrics": list(METRICS),
+        "table": _aggregate(rows, [s.fault for s in scenarios]),
+        "scenarios": rows,
+    }
+
+
+def _aggregate(rows: list[dict[str, Any]], kinds: list[str]) -> dict[str, Any]:
+    """table[fault kind or "overall"][method][metric]: mean over scenarios where defined.
+
+    ``detected_scenarios`` counts the scenarios with a delay (a detected fault episode).
+    """
+    table: dict[str, Any] = {}
+    for g in [*dict.fromkeys(kinds), "overall"]:
+        table[g] = {}
+        for method in METHODS:
+            sel = [r for r in rows if r["method"] == method and g in (r["fault"], "overall")]
+            cell: dict[str, Any] = {}
+            for metric in APPLIES[method]:
+                vals = [r[metric] for r in sel if r[metric] is not None]
+                cell[metric] = round(float(np.mean(vals)), 4) if vals else None
+                if metric == "detection_delay_steps":
+                    cell["detected_scenarios"] = f"{len(vals)}/{len(sel)}"
+            table[g][method] = cell
+    return table
+
+
+def format_markdown(card: dict[str, Any]) -> str:
+    """The scorecard as one Markdown table: (fault kind, method) × metrics."""
+    head = ["fault", "method", "delay (steps)", "detected", "false-alarm rate"]
+    head += ["missed-detection rate", "isolation", "estimation RMSE", "RMSE / RMS fault"]
+    keys = ["detection_delay_steps", "detected_scenarios", "false_alarm_rate"]
+    keys += ["missed_detection_rate", "isolation", "estimation_rmse", "relative_rmse"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for group, methods in card["table"].items():
+        for method, cell in methods.items():
+            vals = [_fmt(cell[k]) if k in cell else "" for k in keys]
+            lines.append(f"| {group} | {method} | " + " | ".join(vals) + " |")
+    return "\n".join(lines)
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def write_chart(card: dict[str, Any], path: Path) -> None:
+    """One bar chart per metric: fault kinds on the x axis, a bar per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = list(card["table"])
+    fig, axes = plt.subplots(len(METRICS), 1, figsize=(11, 2.4 * len(METRICS)), sharex=True)
+    for ax, metric in zip(axes, METRICS, strict=True):
+        methods = [m for m in METHODS if metric in APPLIES[m]]
+        width = 0.8 / len(methods)
+        for j, method in enumerate(methods):
+            vals = [card["table"][g][method].get(metric) for g in groups]
+            x = np.arange(len(groups)) + (j - (len(methods) - 1) / 2) * width
+            ax.bar(x, [math.nan if v is None else v for v in vals], width, label=method)
+        ax.set_ylabel(metric.replace("_", " "), fontsize=8)
+        ax.legend(fontsize=7, loc="upper right")
+    axes[-1].set_xticks(np.arange(len(groups)), groups, rotation=20)
+    fig.suptitle("mfdiag score: per fault kind and overall (means over scenarios)")
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def write_card(card: dict[str, Any], out: Path) -> list[Path]:
+    """scorecard.json, scorecard.md and scorecard.png in ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / "scorecard.json", out / "scorecard.md", out / "scorecard.png"]
+    texts = (json.dumps(card, indent=2) + "\n", format_markdown(card) + "\n")
+    for p, text in zip(paths[:2], texts, strict=True):
+        tmp = p.with_suffix(p.suffix + ".tmp")
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, p)
+    write_chart(card, paths[2])
+    return paths

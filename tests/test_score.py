@@ -1,0 +1,105 @@
+"""The scorecard on a small seeded suite, pinned; `mfdiag score` and `replay --detector kf`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from mfdiag.cli import app
+from mfdiag.score import METHODS, format_markdown, load_suite, score
+
+SMALL = """
+name = "small"
+noise_std = [0.01]
+seed = 5
+score_from = 101
+[base.paper]
+n_steps = 300
+o0 = [-1.0, 1.0, 2.0]
+fault_agents = [1]
+[base.paper.topology]
+preset = "paper"
+[fault.bias]
+kind = "bias"
+onset = 151
+magnitude = 0.1
+[fault.stuck]
+kind = "stuck"
+onset = 151
+end = 250
+"""
+
+
+@pytest.fixture(scope="module")
+def card(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    d = tmp_path_factory.mktemp("suite")
+    (d / "small.toml").write_text(SMALL)
+    name, start, scenarios = load_suite(d / "small.toml")
+    assert name == "small" and start == 101
+    assert [s.name for s in scenarios] == ["bias/paper/sigma=0.01", "stuck/paper/sigma=0.01"]
+    return score(scenarios, d / "out", start)
+
+
+def test_standard_suite_expands() -> None:
+    _, start, scenarios = load_suite()
+    assert start == 101 and len(scenarios) == 7 * 2 * 2
+    kinds = {s.fault for s in scenarios}
+    assert kinds == {"paper", "bias", "drift", "intermittent", "noise_burst", "stuck",
+                     "actuator_loss"}  # fmt: skip
+    assert {s.scenario.topology.n_agents for s in scenarios} == {3, 10}
+    assert {s.noise_std for s in scenarios} == {0.0, 0.01}
+
+
+def test_small_suite_scorecard_pinned(card: dict) -> None:
+    t = card["table"]
+    assert list(t) == ["bias", "stuck", "overall"]
+    assert list(t["overall"]) == list(METHODS)
+    dsmo, kf = t["bias"]["mf-dsmo"], t["bias"]["kf"]
+    # figures of this seeded suite (mfdiag 0.1.0); tolerances cover BLAS summation order
+    assert dsmo["detection_delay_steps"] == pytest.approx(PINNED["dsmo_delay"], abs=1e-9)
+    assert dsmo["false_alarm_rate"] == pytest.approx(PINNED["dsmo_far"], abs=2e-3)
+    assert kf["false_alarm_rate"] == pytest.approx(PINNED["kf_far"], abs=2e-3)
+    assert kf["missed_detection_rate"] == pytest.approx(PINNED["kf_mdr"], abs=2e-3)
+    for est in ("mf-dfosme", "ref28", "kf"):
+        assert t["bias"][est]["estimation_rmse"] == pytest.approx(PINNED[est], rel=1e-3)
+    # overall is the mean over the two scenarios
+    for m in ("mf-dfosme", "ref28"):
+        a, b = t["bias"][m]["relative_rmse"], t["stuck"][m]["relative_rmse"]
+        assert t["overall"][m]["relative_rmse"] == pytest.approx((a + b) / 2, abs=1e-4)
+    assert "| bias | mf-dsmo |" in format_markdown(card)
+
+
+PINNED = {
+    "dsmo_delay": 0.0,
+    "dsmo_far": 0.1094,
+    "kf_far": 0.0,
+    "kf_mdr": 0.9866,
+    "mf-dfosme": 0.0387,
+    "ref28": 0.0346,
+    "kf": 0.0491,
+}
+
+
+def test_score_cli_writes_json_markdown_png(tmp_path: Path) -> None:
+    (tmp_path / "bias.toml").write_text(SMALL.split("[fault.stuck]")[0])
+    argv = ["score", str(tmp_path / "bias.toml"), "--out", str(tmp_path / "o"), "--json"]
+    res = CliRunner().invoke(app, argv)
+    assert res.exit_code == 0, res.output
+    card = json.loads(res.stdout)
+    assert card["suite"] == "small" and list(card["table"]) == ["bias", "overall"]
+    for name in ("scorecard.json", "scorecard.md", "scorecard.png"):
+        assert (tmp_path / "o" / name).stat().st_size > 0
+
+
+def test_replay_with_the_kalman_baseline(tmp_path: Path) -> None:
+    runner = CliRunner()
+    assert runner.invoke(app, ["simulate", "--out", str(tmp_path / "s")]).exit_code == 0
+    res = runner.invoke(app, ["replay", str(tmp_path / "s" / "log.mcap"), "--out",
+                              str(tmp_path / "r"), "--detector", "kf", "--estimator", "kf",
+                              "--json"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    kf = json.loads(res.stdout)["methods"]["kf"]
+    assert kf["first_alarm_step"] == [151, 151, 151] and "estimation_rmse" in kf
