@@ -219,7 +219,12 @@ def write_chart(card: dict[str, Any], path: Path) -> None:
         for j, method in enumerate(methods):
             vals = [card["table"][g][method].get(metric) for g in groups]
             x = np.arange(len(groups)) + (j - (len(methods) - 1) / 2) * width
-            ax.bar(x, [math.nan if v is None else v for v in vals], width, label=method)
+            color = f"C{METHODS.index(method)}"  # one colour per method in every panel
+            ax.bar(
+                x, [math.nan if v is None else v for v in vals], width, label=method, color=color
+            )
+        if metric == "estimation_rmse":  # a stuck sensor's deviation dwarfs the others
+            ax.set_yscale("log")
         ax.set_ylabel(metric.replace("_", " "), fontsize=8)
         ax.legend(fontsize=7, loc="upper right")
     axes[-1].set_xticks(np.arange(len(groups)), groups, rotation=20)
