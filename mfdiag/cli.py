@@ -315,6 +315,55 @@ def score(
         typer.echo(f"\nwrote {', '.join(str(p) for p in paths)}")
 
 
+@app.command()
+def regress(
+    suite: Annotated[
+        Path | None, typer.Argument(help="A suite TOML file (default: the standard suite).")
+    ] = None,
+    baseline: Annotated[Path, typer.Option(help="The committed baseline.")] = Path(
+        "baselines/metrics.json"
+    ),
+    out: Annotated[Path, typer.Option(help="Directory for logs and the reports.")] = Path(
+        "regress-out"
+    ),
+    update_baseline: Annotated[
+        bool, typer.Option(help="Rewrite the baseline from this run, keeping its tolerances.")
+    ] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print report.json on stdout.")] = False,
+) -> None:
+    """Gate on the diagnosis metrics: exit 1 if any moved towards worse beyond tolerance.
+
+    Exit codes: 0 all within tolerance; 1 a regression; 2 usage error; 3 a baseline or suite
+    that cannot be read or does not match (a metric missing on either side, a changed suite).
+    """
+    from mfdiag.regress import RegressError, run_regress
+
+    try:
+        code, findings, _ = run_regress(suite, baseline, out, update_baseline)
+    except RegressError as exc:
+        raise _fail("regress", str(exc)) from None
+    except OSError as exc:
+        raise _fail("regress", f"cannot write to {out}: {exc.strerror or exc}") from None
+    bad = [f for f in findings if f.status in ("missing", "regression")]
+    better = [f for f in findings if f.status == "improvement"]
+    for f in [*bad, *better]:
+        typer.echo(
+            f"{f.status:<11} {f.scenario:<34} {f.method:<9} {f.metric:<22} "
+            f"{f.baseline} -> {f.current} {f.note}",
+            err=True,
+        )
+    verdict = "baseline updated" if update_baseline else f"{len(bad)} problems"
+    typer.echo(
+        f"mfdiag regress: {len(findings)} metrics, {verdict}, {len(better)} improvements; "
+        f"reports in {out}",
+        err=True,
+    )
+    if as_json:
+        sys.stdout.write((out / "report.json").read_text(encoding="utf-8"))
+    if code:
+        raise typer.Exit(code)
+
+
 def _summary(result: ReplayResult) -> None:
     from rich.console import Console
     from rich.table import Table

@@ -1,0 +1,278 @@
+"""``mfdiag regress``: today's diagnosis metrics against a committed baseline.
+
+The suite (default: the standard suite) is scored by every method (``mfdiag.score``) and the
+paper's Table I setup is reproduced; every (scenario, method, metric) value is compared
+with ``baselines/metrics.json``. Definitions, tolerances and exit codes: docs/regress.md.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import xml.etree.ElementTree as ET
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from mfdiag import __version__
+from mfdiag.pipeline.monitor import MonitorParams
+from mfdiag.score import APPLIES, SuiteScenario, score
+
+__all__ = [
+    "DIRECTION",
+    "TOLERANCE",
+    "Finding",
+    "RegressError",
+    "collect",
+    "compare",
+    "run_regress",
+    "suite_hash",
+]
+
+#: which way is better, per metric
+DIRECTION = {
+    "detection_delay_steps": "lower",
+    "false_alarm_rate": "lower",
+    "missed_detection_rate": "lower",
+    "isolation": "higher",
+    "estimation_rmse": "lower",
+    "relative_rmse": "lower",
+    "tracking_rmse": "lower",
+    "alarms_in_healthy_window": "lower",
+}
+#: default (absolute, relative) tolerance per metric; a metric regresses when it moves
+#: towards worse by more than max(absolute, relative × |baseline|)
+TOLERANCE = {
+    "detection_delay_steps": (0.5, 0.0),
+    "false_alarm_rate": (0.002, 0.02),
+    "missed_detection_rate": (0.005, 0.02),
+    "isolation": (0.01, 0.0),
+    "estimation_rmse": (1e-5, 0.01),
+    "relative_rmse": (0.001, 0.01),
+    "tracking_rmse": (1e-5, 0.01),
+    "alarms_in_healthy_window": (0.0, 0.0),
+}
+TABLE1 = "table1/paper"
+
+EXIT_OK, EXIT_REGRESSION, EXIT_MISMATCH = 0, 1, 3
+
+
+class RegressError(Exception):
+    """A baseline or suite that cannot be read or does not match: exit code 3."""
+
+
+def run_regress(
+    suite: Path | None,
+    baseline_path: Path,
+    out: Path,
+    update: bool = False,
+    monitor: MonitorParams | None = None,
+) -> tuple[int, list[Finding], dict[str, Any]]:
+    """Run the gate: (exit code, findings, report header). Raises RegressError (exit 3)
+    for a baseline or suite that cannot be used; ``update`` rewrites the baseline."""
+    from mfdiag._config import ConfigError
+    from mfdiag.score import load_suite
+
+    try:
+        name, score_from, scenarios = load_suite(suite)
+    except (ConfigError, ValueError) as exc:
+        raise RegressError(str(exc)) from None
+    digest = suite_hash(name, score_from, scenarios)
+    old = None
+    if baseline_path.exists() or not update:
+        try:
+            old = json.loads(baseline_path.read_text(encoding="utf-8"))
+            if not isinstance(old.get("metrics"), dict) or "suite_hash" not in old:
+                raise ValueError("no 'metrics' table or 'suite_hash'")
+        except FileNotFoundError:
+            raise RegressError(
+                f"{baseline_path}: no baseline; create one with --update-baseline"
+            ) from None
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise RegressError(f"{baseline_path}: not a baseline file ({exc})") from None
+        if old["suite_hash"] != digest and not update:
+            raise RegressError(
+                f"{baseline_path}: the suite {name!r} changed since this baseline was written "
+                f"(spec hash {digest[:12]} vs {old['suite_hash'][:12]}); if that is intended, "
+                "rerun with --update-baseline"
+            )
+    current = collect(scenarios, score_from, out, monitor)
+    header = {"mfdiag_version": __version__, "suite": name, "suite_hash": digest,
+              "baseline": str(baseline_path)}  # fmt: skip
+    if update:
+        fresh = new_baseline(current, old, name, digest)
+        baseline_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = baseline_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(fresh, indent=2) + "\n", encoding="utf-8")
+        os.replace(tmp, baseline_path)
+        findings = compare(fresh["metrics"], current)
+    else:
+        assert old is not None
+        findings = compare(old["metrics"], current)
+    write_reports(findings, out, header)
+    if any(f.status == "missing" for f in findings):
+        return EXIT_MISMATCH, findings, header
+    if any(f.status == "regression" for f in findings):
+        return EXIT_REGRESSION, findings, header
+    return EXIT_OK, findings, header
+
+
+def suite_hash(name: str, score_from: int, scenarios: list[SuiteScenario]) -> str:
+    """SHA-256 of the suite's specification: what is run, not how well it goes."""
+    spec = {
+        "name": name,
+        "score_from": score_from,
+        "scenarios": [s.scenario.to_dict() for s in scenarios],
+    }
+    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
+
+
+def collect(
+    scenarios: list[SuiteScenario], score_from: int, out: Path, monitor: MonitorParams | None
+) -> dict[str, dict[str, dict[str, Any]]]:
+    """values[scenario][method][metric] of the suite and of the Table I setup."""
+    from mfdiag.reproduce import reproduce
+
+    card = score(scenarios, out, score_from, monitor=monitor)
+    values: dict[str, dict[str, dict[str, Any]]] = {}
+    for r in card["scenarios"]:
+        values.setdefault(r["scenario"], {})[r["method"]] = {m: r[m] for m in APPLIES[r["method"]]}
+    t = reproduce(monitor=monitor).table
+    det = t["detection"]
+    delays = [d for d in det["delay_steps"] if d is not None]
+    values[TABLE1] = {
+        "mf-dsmc": {"tracking_rmse": round(t["tracking_rmse"]["mf_dsmc"], 6)},
+        "mfac": {"tracking_rmse": round(t["tracking_rmse"]["mfac"], 6)},
+        "mf-dfosme": {"estimation_rmse": round(t["estimation_rmse"]["mf_dfosme"], 6)},
+        "ref28": {"estimation_rmse": round(t["estimation_rmse"]["ref28"], 6)},
+        "mf-dsmo": {
+            "detection_delay_steps": sum(delays) / len(delays) if delays else None,
+            "alarms_in_healthy_window": sum(det["alarms_in_healthy_window"]),
+        },
+    }
+    return values
+
+
+@dataclass(frozen=True)
+class Finding:
+    scenario: str
+    method: str
+    metric: str
+    baseline: float | None
+    current: float | None
+    tolerance: float | None
+    status: str
+    """ok, regression, improvement, or missing (on one side: blocks with exit code 3)."""
+    note: str = ""
+
+
+def compare(baseline: dict[str, Any], current: dict[str, Any]) -> list[Finding]:
+    """Every (scenario, method, metric) of either side, judged (docs/regress.md)."""
+    out: list[Finding] = []
+    keys = _keys(baseline) | _keys(current)
+    for sc, method, metric in sorted(keys):
+        b = baseline.get(sc, {}).get(method, {}).get(metric)
+        has_c = metric in current.get(sc, {}).get(method, {})
+        if b is None or not has_c:
+            side = "baseline" if b is None else "current run"
+            out.append(
+                Finding(sc, method, metric, None, None, None, "missing", f"not in the {side}")
+            )
+            continue
+        cur = current[sc][method][metric]
+        base = b["value"]
+        tol = max(b["abs"], b["rel"] * abs(base)) if base is not None else 0.0
+        status, note = _judge(metric, b["better"], base, cur, tol)
+        out.append(Finding(sc, method, metric, base, cur, tol, status, note))
+    return out
+
+
+def _judge(metric: str, better: str, base: Any, cur: Any, tol: float) -> tuple[str, str]:
+    if base is None or cur is None:
+        if base is None and cur is None:
+            return "ok", ""
+        # a delay becoming undefined means the fault is no longer detected
+        if metric == "detection_delay_steps":
+            return (
+                ("regression", "no longer detected")
+                if cur is None
+                else ("improvement", "now detected")
+            )
+        return "regression", "became undefined" if cur is None else "became defined"
+    worse = (cur - base) if better == "lower" else (base - cur)
+    if worse > tol:
+        return "regression", f"worse by {worse:.4g} > tolerance {tol:.4g}"
+    if -worse > tol:
+        return "improvement", f"better by {-worse:.4g}"
+    return "ok", ""
+
+
+def _keys(d: dict[str, Any]) -> set[tuple[str, str, str]]:
+    return {(s, m, k) for s, ms in d.items() for m, ks in ms.items() for k in ks}
+
+
+def new_baseline(
+    current: dict[str, Any], old: dict[str, Any] | None, suite: str, digest: str
+) -> dict[str, Any]:
+    """A baseline of the current values, keeping the tolerances of ``old`` where it has one."""
+    prev = (old or {}).get("metrics", {})
+    metrics: dict[str, Any] = {}
+    for sc, method, metric in sorted(_keys(current)):
+        kept = prev.get(sc, {}).get(method, {}).get(metric)
+        a, r = (kept["abs"], kept["rel"]) if kept else TOLERANCE[metric]
+        metrics.setdefault(sc, {}).setdefault(method, {})[metric] = {
+            "value": current[sc][method][metric], "better": DIRECTION[metric], "abs": a, "rel": r,
+        }  # fmt: skip
+    return {"suite": suite, "suite_hash": digest, "mfdiag_version": __version__, "metrics": metrics}
+
+
+def write_reports(findings: list[Finding], out: Path, header: dict[str, Any]) -> list[Path]:
+    """report.json, report.md and junit.xml in ``out``, regressions first."""
+    out.mkdir(parents=True, exist_ok=True)
+    order = {"missing": 0, "regression": 1, "improvement": 2, "ok": 3}
+    ranked = sorted(findings, key=lambda f: order[f.status])
+    counts = {s: sum(f.status == s for f in findings) for s in order}
+    report = {**header, "counts": counts, "findings": [asdict(f) for f in ranked]}
+    md = [f"# mfdiag regress: {counts['regression']} regressions, {counts['missing']} missing, "
+          f"{counts['improvement']} improvements, {counts['ok']} ok", "",
+          "| status | scenario | method | metric | baseline | current | tolerance | note |",
+          "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    md += [
+        f"| {f.status} | {f.scenario} | {f.method} | {f.metric} | {_fmt(f.baseline)} | "
+        f"{_fmt(f.current)} | {_fmt(f.tolerance)} | {f.note} |"
+        for f in ranked
+    ]
+    suite = ET.Element(
+        "testsuite", name="mfdiag regress", tests=str(len(findings)),
+        failures=str(counts["regression"]), errors=str(counts["missing"]),
+    )  # fmt: skip
+    for f in ranked:
+        case = ET.SubElement(suite, "testcase", classname=f.scenario, name=f"{f.method}.{f.metric}")
+        if f.status in ("regression", "missing"):
+            tag = "failure" if f.status == "regression" else "error"
+            msg = f"{f.metric}: baseline {_fmt(f.baseline)}, current {_fmt(f.current)}; {f.note}"
+            ET.SubElement(case, tag, message=msg)
+    root = ET.Element("testsuites")
+    root.append(suite)
+    files = {
+        "report.json": json.dumps(report, indent=2) + "\n",
+        "report.md": "\n".join(md) + "\n",
+        "junit.xml": ET.tostring(root, encoding="unicode", xml_declaration=True) + "\n",
+    }
+    paths = []
+    for name, text in files.items():
+        tmp = out / f"{name}.tmp"
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, out / name)
+        paths.append(out / name)
+    return paths
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else f"{v:.6g}"
+    return str(v)

@@ -1,0 +1,112 @@
+"""`mfdiag regress`: determinism, a deliberate degradation caught, mismatches blocked."""
+
+from __future__ import annotations
+
+import json
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from mfdiag.cli import app
+from mfdiag.pipeline.monitor import MonitorParams
+from mfdiag.pipeline.threshold import FDTParams
+from mfdiag.regress import RegressError, collect, run_regress
+from mfdiag.score import load_suite
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = """
+name = "small"
+noise_std = [0.01]
+seed = 2
+score_from = 101
+[base.paper]
+n_steps = 250
+o0 = [-1.0, 1.0, 2.0]
+fault_agents = [1]
+[base.paper.topology]
+preset = "paper"
+[fault.bias]
+kind = "bias"
+onset = 151
+magnitude = 0.1
+"""
+
+
+@pytest.fixture()
+def small(tmp_path: Path) -> tuple[Path, Path]:
+    suite = tmp_path / "small.toml"
+    suite.write_text(SMALL)
+    baseline = tmp_path / "baseline.json"
+    code, _, _ = run_regress(suite, baseline, tmp_path / "u", update=True)
+    assert code == 0 and baseline.exists()
+    return suite, baseline
+
+
+def test_two_runs_give_identical_metrics(tmp_path: Path) -> None:
+    (tmp_path / "s.toml").write_text(SMALL)
+    _, start, scenarios = load_suite(tmp_path / "s.toml")
+    a = collect(scenarios, start, tmp_path / "a", None)
+    b = collect(scenarios, start, tmp_path / "b", None)
+    assert a == b
+    assert set(a) == {"bias/paper/sigma=0.01", "table1/paper"}
+
+
+def test_unchanged_code_passes(small: tuple[Path, Path], tmp_path: Path) -> None:
+    suite, baseline = small
+    code, findings, _ = run_regress(suite, baseline, tmp_path / "r")
+    assert code == 0 and findings and all(f.status == "ok" for f in findings)
+    junit = ET.parse(tmp_path / "r" / "junit.xml").getroot()[0]
+    assert junit.get("failures") == "0" and len(junit) == len(findings)
+
+
+def test_halving_the_threshold_floor_is_a_regression(small: tuple[Path, Path], tmp_path: Path):
+    """A degradation made through a parameter override, not in the code."""
+    suite, baseline = small
+    worse = MonitorParams(threshold=FDTParams(floor=0.025))  # half the paper's 0.05
+    code, findings, _ = run_regress(suite, baseline, tmp_path / "r", monitor=worse)
+    assert code == 1
+    reg = {(f.scenario, f.method, f.metric) for f in findings if f.status == "regression"}
+    assert ("bias/paper/sigma=0.01", "mf-dsmo", "false_alarm_rate") in reg
+    # the Kalman filter does not use that threshold: nothing of it moved
+    assert not any(m == "kf" for _, m, _ in reg)
+    report = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert report["findings"][0]["status"] == "regression", "regressions first"
+    junit = ET.parse(tmp_path / "r" / "junit.xml").getroot()[0]
+    assert int(junit.get("failures")) == len(reg)
+    assert "false_alarm_rate" in (tmp_path / "r" / "report.md").read_text()
+
+
+def test_mismatches_block_with_exit_3(small: tuple[Path, Path], tmp_path: Path) -> None:
+    suite, baseline = small
+    data = json.loads(baseline.read_text())
+    del data["metrics"]["table1/paper"]["mfac"]
+    (tmp_path / "missing.json").write_text(json.dumps(data))
+    code, findings, _ = run_regress(suite, tmp_path / "missing.json", tmp_path / "r")
+    assert code == 3
+    assert [f.method for f in findings if f.status == "missing"] == ["mfac"]
+    changed = tmp_path / "changed.toml"
+    changed.write_text(SMALL.replace("magnitude = 0.1", "magnitude = 0.2"))
+    with pytest.raises(RegressError, match="changed since this baseline"):
+        run_regress(changed, baseline, tmp_path / "r")
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(RegressError, match="not a baseline file"):
+        run_regress(suite, tmp_path / "bad.json", tmp_path / "r")
+
+
+def test_cli_exit_codes(small: tuple[Path, Path], tmp_path: Path) -> None:
+    suite, baseline = small
+    runner = CliRunner()
+    ok = runner.invoke(app, ["regress", str(suite), "--baseline", str(baseline), "--out",
+                             str(tmp_path / "r"), "--json"])  # fmt: skip
+    assert ok.exit_code == 0, ok.output
+    assert json.loads(ok.stdout)["counts"]["regression"] == 0
+    gone = runner.invoke(app, ["regress", str(suite), "--baseline", str(tmp_path / "none.json")])
+    assert gone.exit_code == 3 and "--update-baseline" in gone.stderr
+
+
+@pytest.mark.slow
+def test_committed_baseline_passes(tmp_path: Path) -> None:
+    code, findings, _ = run_regress(None, ROOT / "baselines" / "metrics.json", tmp_path)
+    assert code == 0, [f for f in findings if f.status != "ok"][:5]
