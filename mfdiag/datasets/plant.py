@@ -43,10 +43,18 @@ class PlantParams:
 
 def plant_step(params: PlantParams, o: Array, u: Array, fault: Array | float = 0.0) -> Array:
     """O(k+1) from O(k), u(k) and the plant-additive fault f(k) (62)."""
-    vt = np.asarray(params.vartheta)
-    beta = np.asarray(params.beta)
+    # one β for every agent: |O|^β with a scalar exponent, and O·O for β = 2 (the same
+    # value, |O|² = O², and several times faster than an exponent array); likewise skip
+    # ϑ = 1 and a zero fault. The batch simulator calls this once per step on (B, N).
+    betas, vts = set(params.beta), set(params.vartheta)
+    if betas == {2.0}:
+        power = o * o
+    else:
+        power = np.abs(o) ** (betas.pop() if len(betas) == 1 else np.asarray(params.beta))
+    drive = u if vts == {1.0} else np.asarray(params.vartheta) * u
     # (62) with the guarded denominator 1 + |O|^β >= 1 (D1)
-    return vt * u + o * u / (1.0 + np.abs(o) ** beta) + fault
+    out = drive + o * u / (1.0 + power)
+    return out if isinstance(fault, float) and fault == 0.0 else out + fault
 
 
 def paper_reference(k: ArrayLike) -> Array:

@@ -6,7 +6,7 @@ Axis convention (docs/conventions.md): one step of all agents is an array of sha
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -15,13 +15,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mfdiag._config import ConfigError, from_dict, load_toml, to_dict
-from mfdiag.datasets.faults import Fault
+from mfdiag.datasets.faults import ENTRIES, Fault
 from mfdiag.datasets.plant import PlantParams, paper_reference, plant_step
 from mfdiag.pipeline.controller import MFAC, MFDSMC, MFACParams, MFDSMCParams
 from mfdiag.pipeline.topology import Topology
 
 __all__ = [
     "CONTROLLERS",
+    "BatchLoop",
     "Scenario",
     "SimResult",
     "SimStep",
@@ -209,56 +210,135 @@ class SimStep:
 def closed_loop(scenario: Scenario, controller: ControllerName = "mf-dsmc") -> Iterator[SimStep]:
     """Run the closed loop of ``scenario`` under ``controller`` one step at a time.
 
-    Deterministic: the only randomness is the sensor noise, from ``default_rng(seed)``.
+    The batch of one of :class:`BatchLoop`; raises ValueError if the loop diverges.
     """
-    if controller not in CONTROLLERS:
-        raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
-    topo = scenario.topology
-    ctl: MFDSMC | MFAC = (
-        MFDSMC(scenario.mf_dsmc, topo) if controller == "mf-dsmc" else MFAC(scenario.mfac, topo)
-    )
-    n = topo.n_agents
-    k_n = scenario.n_steps
-    ref = scenario.reference()
-    # independent streams for the sensor noise and a noise-burst fault
-    seeds = np.random.SeedSequence(scenario.seed).spawn(2)
-    noise_rng, fault_rng = (np.random.default_rng(s) for s in seeds)
-    flt = scenario.fault
-    if flt is None:
-        signal, faulty = np.zeros((k_n, n)), np.zeros((k_n, n), dtype=bool)
-    else:
-        signal, faulty = flt.signal(k_n, n, fault_rng), flt.faulty(k_n, n)
-    entry = flt.entry if flt is not None else "sensor"
-    kind = flt.kind if flt is not None else None
-    o_k = np.asarray(scenario.o0, dtype=np.float64)
-    y_last = o_k.copy()  # last measured output before a stuck sensor freezes
-    for k in range(k_n):
-        noise = noise_rng.normal(0.0, scenario.noise_std, n) if scenario.noise_std > 0 else 0.0
-        healthy_y = o_k + noise
-        if kind == "stuck":
-            y_k = np.where(faulty[k], y_last, healthy_y)
-        elif entry == "sensor":
-            y_k = healthy_y + signal[k]
-        else:
-            y_k = healthy_y
-        y_last = y_k
-        res = ctl.step(y_k, float(ref[k]), float(ref[k + 1]))
-        if entry == "actuator":
-            loss = flt.magnitude if kind == "actuator_loss" and flt is not None else 0.0
-            applied = np.where(faulty[k], (1.0 - loss) * res.u, res.u) + signal[k]
-            truth = applied - res.u
-        else:
-            applied = res.u
-            truth = y_k - healthy_y if kind == "stuck" else signal[k]
-        yield SimStep(k, res.u, y_k, o_k, float(ref[k]), truth, faulty[k], res.theta)
-        o_k = plant_step(scenario.plant, o_k, applied, signal[k] if entry == "plant" else 0.0)
-        if not np.all(np.abs(o_k) < DIVERGED):
-            worst = int(np.argmax(~(np.abs(o_k) < DIVERGED)))
+    loop = BatchLoop([scenario], controller)
+    for s in loop:
+        if loop.diverged_at[0] >= 0:
+            o = s.o[0]
+            worst = int(np.argmax(~(np.abs(o) < DIVERGED)))
             raise ValueError(
                 f"scenario {scenario.name!r}: the closed loop under {controller} diverged at "
-                f"step {k + 1} (agent {worst}: O = {o_k[worst]:.3g}); this controller's "
+                f"step {s.k} (agent {worst}: O = {o[worst]:.3g}); this controller's "
                 "parameters do not stabilise this plant and graph (try a smaller reach)"
             )
+        yield SimStep(s.k, s.u[0], s.y[0], s.o[0], s.reference, s.fault[0], s.faulty[0], s.theta[0])
+
+
+def _same(a: object, b: object) -> bool:
+    return a is b or a == b
+
+
+def _stream(seed: int, which: int) -> np.random.Generator:
+    """A run's independent streams: 0 its sensor noise, 1 its noise-burst fault."""
+    return np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[which])
+
+
+class BatchLoop:
+    """B closed loops at once, as arrays ``(B, N)`` (a batch axis before the agent axis).
+
+    The scenarios must share topology, plant, horizon, period and controller parameters;
+    they may differ in initial outputs, fault, noise σ and seed. Each scenario's noise and
+    fault streams come from its own ``SeedSequence(seed)``, drawn whole before the loop, so
+    a scenario's run does not depend on the batch it is in: row b equals the batch of one.
+
+    Iterating yields one :class:`SimStep` of arrays ``(B, N)`` per step. A run whose output
+    leaves ±``DIVERGED`` is marked in ``diverged_at`` (the step, else -1) and its row is
+    held at zero from then on, so it cannot disturb the other rows (each row only sees its
+    own agents).
+    """
+
+    def __init__(self, scenarios: Sequence[Scenario], controller: ControllerName = "mf-dsmc"):
+        if controller not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
+        if not scenarios:
+            raise ValueError("a batch needs at least one scenario")
+        first = scenarios[0]
+        shared = ("plant", "n_steps", "period", "mf_dsmc", "mfac")
+        for sc in scenarios[1:]:
+            diff = [f for f in shared if not _same(getattr(sc, f), getattr(first, f))]
+            if (
+                sc.topology is not first.topology
+                and sc.topology.to_dict() != first.topology.to_dict()
+            ):
+                diff.append("topology")
+            if diff:
+                raise ValueError(f"scenario {sc.name!r} differs from {first.name!r} in {diff}")
+        self.scenarios = list(scenarios)
+        self.controller = controller
+        self.diverged_at = np.full(len(scenarios), -1, dtype=np.int64)
+
+    def __iter__(self) -> Iterator[SimStep]:
+        scs, first = self.scenarios, self.scenarios[0]
+        topo = first.topology
+        ctl: MFDSMC | MFAC = (
+            MFDSMC(first.mf_dsmc, topo) if self.controller == "mf-dsmc" else MFAC(first.mfac, topo)
+        )
+        n, k_n = topo.n_agents, first.n_steps
+        ref = first.reference()
+        # A grid repeats seeds and faults across its runs: each distinct stream is drawn
+        # once per batch, into a table, and each step gathers the rows its runs need.
+        # normal(0, σ) is 0 + σ·z, so one standard-normal draw per seed serves every σ.
+        seeds = sorted({sc.seed for sc in scs if sc.noise_std > 0})
+        z = np.zeros((len(seeds) + 1, k_n, n))  # row 0: no noise
+        for j, seed in enumerate(seeds, start=1):
+            z[j] = _stream(seed, 0).standard_normal((k_n, n))
+        row_of = {seed: j for j, seed in enumerate(seeds, start=1)}
+        seed_row = np.array([row_of[sc.seed] if sc.noise_std > 0 else 0 for sc in scs])
+        sigma = np.repeat(np.array([[sc.noise_std] for sc in scs]), n, axis=1)
+        keys = list(dict.fromkeys(
+            (sc.fault, sc.seed if sc.fault.kind == "noise_burst" else 0)
+            for sc in scs if sc.fault is not None
+        ))  # fmt: skip
+        draws = np.zeros((len(keys) + 1, k_n, n))  # row 0: no fault
+        active = np.zeros((len(keys) + 1, k_n, n), dtype=bool)
+        entry = np.zeros((len(keys) + 1, 5))  # sensor, actuator, plant, stuck, loss
+        for j, (f, seed) in enumerate(keys, start=1):
+            draws[j] = f.signal(k_n, n, _stream(seed, 1) if f.kind == "noise_burst" else None)
+            active[j] = f.faulty(k_n, n)
+            entry[j, ENTRIES.index(f.entry)] = 1.0
+            entry[j, 3] = f.kind == "stuck"
+            entry[j, 4] = f.magnitude if f.kind == "actuator_loss" else 0.0
+        index = {key: j for j, key in enumerate(keys, start=1)}
+        fault_row = np.array([
+            0 if sc.fault is None
+            else index[(sc.fault, sc.seed if sc.fault.kind == "noise_burst" else 0)]
+            for sc in scs
+        ])  # fmt: skip
+        # per-run masks, full (B, N) (same-shape operations are faster than broadcasting)
+        sensor, actuator, plant, stuck_f, loss = (
+            np.repeat(entry[fault_row, c : c + 1], n, axis=1) for c in range(5)
+        )
+        stuck = stuck_f > 0
+        keep, act_mask = 1.0 - loss, actuator > 0
+        o_k = np.array([sc.o0 for sc in scs], dtype=np.float64)
+        y_last = o_k.copy()  # last measured output before a stuck sensor freezes
+        # skip the masks no run of this batch needs (the result is the same)
+        any_stuck, any_act, any_plant = bool(stuck.any()), bool(actuator.any()), bool(plant.any())
+        any_loss, any_noise = bool(loss.any()), bool(seeds)
+        for k in range(k_n):
+            signal_k, faulty_k = draws[fault_row, k], active[fault_row, k]
+            healthy_y = o_k + sigma * z[seed_row, k] if any_noise else o_k
+            y_k = healthy_y + sensor * signal_k
+            if any_stuck:
+                y_k = np.where(stuck & faulty_k, y_last, y_k)
+                y_last = y_k
+            res = ctl.step(y_k, float(ref[k]), float(ref[k + 1]))
+            applied, truth = res.u, signal_k
+            if any_loss:
+                applied = np.where(faulty_k, keep * res.u, res.u)
+            if any_act:
+                applied = applied + actuator * signal_k
+                truth = np.where(act_mask, applied - res.u, truth)
+            if any_stuck:  # the deviation at the entry point; else the signal itself
+                truth = np.where(stuck, y_k - healthy_y, truth)
+            yield SimStep(k, res.u, y_k, o_k, float(ref[k]), truth, faulty_k, res.theta)
+            o_k = plant_step(first.plant, o_k, applied, plant * signal_k if any_plant else 0.0)
+            if not np.abs(o_k).max() < DIVERGED:  # then find the rows
+                bad = ~(np.abs(o_k) < DIVERGED).all(axis=1)
+                new = bad & (self.diverged_at < 0)
+                self.diverged_at[new] = k + 1
+                o_k[bad] = 0.0
 
 
 def simulate(scenario: Scenario, controller: ControllerName = "mf-dsmc") -> SimResult:

@@ -155,12 +155,10 @@ class MFDSMC(_DistributedController):
         sigma = p.lam1 * e + p.lam2 * (s.e1 - s.e2)
         # (20)+(23), D3/D4: agent i predicts E_i(k+1) = E_i(k) + B_i ΔO_d(k+1)
         #   - (d_i + B_i) θ̂_i Δu_i(k) and sets σ_i(k+1) = (1 - q) σ_i(k)
-        eq = (
-            e
-            + self.topology.pinning * d_ref
-            + (p.lam2 / p.lam1) * (e - s.e1)
-            - (1.0 - p.reach) * sigma / p.lam1
-        ) / self._diag
+        eq = e + self.topology.pinning * d_ref + (p.lam2 / p.lam1) * (e - s.e1)
+        if p.reach != 1.0:  # the reaching term vanishes at q = 1 (D3)
+            eq = eq - (1.0 - p.reach) * sigma / p.lam1
+        eq = eq / self._diag
         # (24), sign as derived (D4): the switching term pushes σ towards zero
         return (eq + p.lam3 * np.sign(sigma)) / theta
 

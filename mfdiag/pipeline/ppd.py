@@ -75,7 +75,8 @@ def ppd_step(
 ) -> tuple[PPDState, PPDResult]:
     """One step of (3) with the MFAC reset; the new state holds θ̂(k)."""
     th = state.theta
-    if np.isnan(state.y_prev[0]):
+    if np.isnan(state.y_prev.flat[0]):
+        th = np.broadcast_to(th, np.shape(y)).copy()  # a batch (B, N) gets one θ̂ per run
         return PPDState(th, y), PPDResult(th, np.zeros(th.shape, dtype=bool))
     dy = y - state.y_prev
     # (3): θ̂(k) = θ̂(k-1) + ν Δu(k-1) / (ρ + Δu(k-1)²) · [ΔO(k) - θ̂(k-1) Δu(k-1)]

@@ -116,8 +116,20 @@ class Topology:
     def distributed_error(
         self, y: NDArray[np.float64], reference: float | NDArray[np.float64]
     ) -> NDArray[np.float64]:
-        """``E(k) = sum_j a_ij (y_j - y_i) + B_i (O_d - y_i)`` (16), that is ``L_B e`` (17)."""
-        return self.pinning * reference - self.laplacian_pinned @ y
+        """``E(k) = sum_j a_ij (y_j - y_i) + B_i (O_d - y_i)`` (16), that is ``L_B e`` (17).
+
+        ``y`` is ``(N,)`` or ``(B, N)``: a batch of runs on this graph, one per row.
+        """
+        return self.pinning * reference - y @ self._lb_t
+
+    @property
+    def _lb_t(self) -> Operator:
+        """``L_Bᵀ`` as a step operator (cached: topologies are immutable)."""
+        cached = self.__dict__.get("_lb_t_cache")
+        if cached is None:
+            cached = step_operator(sp.csr_array(self.laplacian_pinned.T))
+            object.__setattr__(self, "_lb_t_cache", cached)
+        return cached
 
     def permuted(self, perm: ArrayLike) -> Topology:
         """The same graph with agents renumbered: new agent ``i`` is old ``perm[i]``."""

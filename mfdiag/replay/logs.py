@@ -149,7 +149,8 @@ def _parquet_schema(extra: dict[bytes, bytes]) -> Any:
 
 # ----- writer -----------------------------------------------------------------------------
 class LogWriter:
-    """Write a closed-loop run to ``DIR/log.mcap`` and ``DIR/log.parquet`` step by step.
+    """Write a closed-loop run to ``DIR/log.mcap`` and ``DIR/log.parquet`` step by step
+    (``parquet=False``: the MCAP log only).
 
     Both files are written under ``.tmp`` names and renamed by :meth:`close`, except that
     with ``live=True`` the MCAP file is written under its final name and flushed after
@@ -165,6 +166,7 @@ class LogWriter:
         live: bool = False,
         chunk_size: int = CHUNK_SIZE,
         batch_steps: int | None = None,
+        parquet: bool = True,
     ) -> None:
         import pyarrow.parquet as pq
         from mcap.writer import CompressionType, Writer
@@ -202,7 +204,9 @@ class LogWriter:
         self._truth = self._mcap.register_channel(TOPIC_TRUTH, "json", truth_schema)
         meta = {b"mfdiag": json.dumps(self.metadata).encode()}
         self._schema = _parquet_schema(meta)
-        self._pq = pq.ParquetWriter(self._pq_tmp, self._schema, compression="zstd")
+        self._pq = (
+            pq.ParquetWriter(self._pq_tmp, self._schema, compression="zstd") if parquet else None
+        )
         self._batch_steps = batch_steps or max(1, 65536 // self._n)
         self._rows: list[SimStep] = []
 
@@ -214,14 +218,15 @@ class LogWriter:
         self._mcap.add_message(self._truth, t_ns, _dumps(truth), t_ns, s.k)
         if self._live:
             self._mcap.flush()
-        self._rows.append(s)
-        if len(self._rows) >= self._batch_steps:
-            self._flush_parquet()
+        if self._pq is not None:
+            self._rows.append(s)
+            if len(self._rows) >= self._batch_steps:
+                self._flush_parquet()
 
     def _flush_parquet(self) -> None:
         import pyarrow as pa
 
-        if not self._rows:
+        if not self._rows or self._pq is None:
             return
         rows, n = self._rows, self._n
         k = np.repeat(np.array([s.k for s in rows], dtype=np.int64), n)
@@ -242,16 +247,18 @@ class LogWriter:
     def close(self) -> None:
         """Finish both files and give them their final names."""
         self._flush_parquet()
-        self._pq.close()
         self._mcap.finish()
         self._file.close()
-        os.replace(self._pq_tmp, self.parquet_path)
+        if self._pq is not None:
+            self._pq.close()
+            os.replace(self._pq_tmp, self.parquet_path)
         if not self._live:
             os.replace(self._mcap_tmp, self.mcap_path)
 
     def abort(self) -> None:
         """Close without finishing: remove temporary files (a live MCAP stays, unfinished)."""
-        self._pq.close()
+        if self._pq is not None:
+            self._pq.close()
         self._file.close()
         self._pq_tmp.unlink(missing_ok=True)
         if not self._live:
