@@ -17,6 +17,7 @@ import typer
 
 if TYPE_CHECKING:
     from mfdiag.datasets.scenario import Scenario
+    from mfdiag.params import Params
     from mfdiag.replay.engine import ReplayResult
     from mfdiag.replay.logs import Mapping
 
@@ -25,6 +26,21 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
 EXIT_BAD_INPUT = 3
 EXIT_DAMAGED_LOG = 4
 EXIT_INTERRUPTED = 130
+
+
+ParamsOption = Annotated[
+    Path | None, typer.Option("--params", help="A parameter file, e.g. from mfdiag tune.")
+]
+
+
+def _params(command: str, path: Path | None) -> Params:
+    from mfdiag._config import ConfigError
+    from mfdiag.params import Params, load_params
+
+    try:
+        return load_params(path) if path is not None else Params()
+    except ConfigError as exc:
+        raise _fail(command, str(exc)) from None
 
 
 def _fail(command: str, message: str, code: int = EXIT_BAD_INPUT) -> typer.Exit:
@@ -43,11 +59,50 @@ def reproduce(
         "reproduce-out"
     ),
     as_json: Annotated[bool, typer.Option("--json", help="Print table1.json on stdout.")] = False,
+    params: ParamsOption = None,
+    tuned: Annotated[
+        bool, typer.Option(help="Tune every method with the same tuner and budget first.")
+    ] = False,
+    method: Annotated[str, typer.Option(help="With --tuned: cmaes or ddpg.")] = "cmaes",
+    budget: Annotated[int, typer.Option(help="With --tuned: evaluations per method.")] = 200,
+    seed: Annotated[int, typer.Option(help="With --tuned: the tuner's seed.")] = 0,
 ) -> None:
     """Run the paper's Section 6 setup and print Table I beside the paper's values."""
-    from mfdiag.reproduce import format_table, reproduce, write_figures, write_table
+    from mfdiag.datasets.scenario import Scenario
+    from mfdiag.reproduce import (
+        format_table,
+        reproduce,
+        reproduce_tuned,
+        write_figures,
+        write_table,
+    )
 
-    rep = reproduce()
+    if tuned:
+        from mfdiag.params import write_params
+
+        try:
+            comparison, best, runs = reproduce_tuned(method, budget, seed)
+        except ValueError as exc:
+            raise _fail("reproduce", str(exc)) from None
+        out.mkdir(parents=True, exist_ok=True)
+        write_params(
+            best,
+            out / "tuned-params.toml",
+            f"mfdiag reproduce --tuned --method {method} --budget {budget}",
+        )
+        result = {**comparison, "tuning": runs}
+        (out / "table1-tuned.json").write_text(json.dumps(result, indent=2) + "\n")
+        if as_json:
+            sys.stdout.write(json.dumps(result, indent=2) + "\n")
+        else:
+            for table in ("tracking_rmse", "estimation_rmse"):
+                for name, v in comparison[table].items():
+                    pair = f"paper params {v['paper_params']:.5f}  tuned {v['tuned']:.5f}"
+                    typer.echo(f"{table:<16} {name:<10} {pair}")
+            typer.echo(f"\nwrote {out / 'table1-tuned.json'} and {out / 'tuned-params.toml'}")
+        return
+    p = _params("reproduce", params)
+    rep = reproduce(p.apply(Scenario.paper()), p.monitor)
     try:
         path = write_table(rep.table, out)
         figs = write_figures(rep, out)
@@ -60,6 +115,54 @@ def reproduce(
     else:
         typer.echo(format_table(rep.table))
         typer.echo(f"\nwrote {path} and {len(figs)} figures in {out}")
+
+
+@app.command()
+def tune(
+    target: Annotated[
+        str,
+        typer.Option(
+            help="controller|detector|estimator, or mf-dsmc, mfac, mf-dsmo, mf-dfosme, ref28, kf."
+        ),
+    ] = "controller",
+    method: Annotated[
+        str, typer.Option(help="cmaes (default) or ddpg (needs mfdiag[rl]).")
+    ] = "cmaes",
+    scenario: Annotated[str, typer.Option(help="'paper' or a scenario TOML file.")] = "paper",
+    budget: Annotated[int, typer.Option(help="Objective evaluations (DDPG: episodes).")] = 200,
+    seed: Annotated[int, typer.Option(help="Seed of the tuner.")] = 0,
+    workers: Annotated[int, typer.Option(help="Parallel evaluations (CMA-ES).")] = 1,
+    params: ParamsOption = None,
+    out: Annotated[Path, typer.Option(help="Directory for params.toml and the plot.")] = Path(
+        "tune-out"
+    ),
+    as_json: Annotated[bool, typer.Option("--json", help="Print tuning.json on stdout.")] = False,
+) -> None:
+    """Tune one stage's parameters (reward -Σ|error|, the paper's objective)."""
+    from mfdiag.tune import tune as run_tune
+    from mfdiag.tune import write_outputs
+
+    sc = _scenario(scenario, None, None, None)
+    base = _params("tune", params)
+    try:
+        result = run_tune(
+            target, sc, base=base, budget=budget, seed=seed, workers=workers, method=method
+        )
+    except ValueError as exc:
+        raise _fail("tune", str(exc)) from None
+    paths = write_outputs(result, out)
+    s = result.summary()
+    if as_json:
+        sys.stdout.write(json.dumps({**s, "history": result.history}, indent=2) + "\n")
+    else:
+        change = f"{result.start_objective:.6g} -> {result.best_objective:.6g}"
+        typer.echo(
+            f"{result.target} by {result.method}: Σ|error| {change} in "
+            f"{result.evaluations} evaluations ({s['seconds']} s)"
+        )
+        for k, v in s["best"].items():
+            typer.echo(f"  {k} = {v:.6g}")
+        typer.echo(f"wrote {', '.join(str(p) for p in paths)}")
 
 
 def _scenario(spec: str, steps: int | None, seed: int | None, period: float | None) -> Scenario:
@@ -98,6 +201,7 @@ def simulate(
     chunk_size: Annotated[
         int, typer.Option(help="MCAP chunk size in bytes (a cut log loses at most one chunk).")
     ] = 256 * 1024,
+    params: ParamsOption = None,
 ) -> None:
     """Run the closed loop and write its log as MCAP and Parquet, ground truth included."""
     import time
@@ -109,7 +213,7 @@ def simulate(
         raise _fail(
             "simulate", f"unknown controller {controller!r}; use one of {', '.join(CONTROLLERS)}", 2
         )
-    sc = _scenario(scenario, steps, seed, period)
+    sc = _params("simulate", params).apply(_scenario(scenario, steps, seed, period))
     try:
         writer = LogWriter(out, sc, controller, live=realtime, chunk_size=chunk_size)
     except OSError as exc:
@@ -212,6 +316,7 @@ def replay(
     agent_col: Annotated[str | None, typer.Option(help="Parquet/CSV agent column.")] = None,
     u_col: Annotated[str | None, typer.Option(help="Parquet/CSV input column.")] = None,
     y_col: Annotated[str | None, typer.Option(help="Parquet/CSV output column.")] = None,
+    params: ParamsOption = None,
 ) -> None:
     """Diagnose a log sample by sample: alarms, fault estimates and metrics."""
     from mfdiag.replay.engine import ReplayOptions
@@ -225,6 +330,7 @@ def replay(
             start=start,
             end=end,
             rate=rate,
+            monitor=_params("replay", params).monitor,
         )
     except ValueError as exc:
         raise _fail("replay", str(exc), 2) from None
@@ -288,8 +394,11 @@ def score(
     as_json: Annotated[
         bool, typer.Option("--json", help="Print scorecard.json on stdout.")
     ] = False,
+    params: ParamsOption = None,
 ) -> None:
     """Run every detector and estimator on every scenario of a suite: one scorecard."""
+    import dataclasses
+
     from mfdiag._config import ConfigError
     from mfdiag.score import format_markdown, load_suite, write_card
     from mfdiag.score import score as run_score
@@ -299,7 +408,9 @@ def score(
     except (ConfigError, ValueError) as exc:
         raise _fail("score", str(exc)) from None
     try:
-        card = run_score(scenarios, out, score_from, progress=not as_json)
+        p = _params("score", params)
+        scenarios = [dataclasses.replace(s, scenario=p.apply(s.scenario)) for s in scenarios]
+        card = run_score(scenarios, out, score_from, progress=not as_json, monitor=p.monitor)
         card["suite"] = name
         paths = write_card(card, out)
     except OSError as exc:
@@ -330,6 +441,7 @@ def regress(
         bool, typer.Option(help="Rewrite the baseline from this run, keeping its tolerances.")
     ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print report.json on stdout.")] = False,
+    params: ParamsOption = None,
 ) -> None:
     """Gate on the diagnosis metrics: exit 1 if any moved towards worse beyond tolerance.
 
@@ -339,7 +451,9 @@ def regress(
     from mfdiag.regress import RegressError, run_regress
 
     try:
-        code, findings, _ = run_regress(suite, baseline, out, update_baseline)
+        code, findings, _ = run_regress(
+            suite, baseline, out, update_baseline, params=_params("regress", params)
+        )
     except RegressError as exc:
         raise _fail("regress", str(exc)) from None
     except OSError as exc:

@@ -7,6 +7,7 @@ with ``baselines/metrics.json``. Definitions, tolerances and exit codes: docs/re
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -17,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from mfdiag import __version__
+from mfdiag.params import Params
 from mfdiag.pipeline.monitor import MonitorParams
 from mfdiag.score import APPLIES, SuiteScenario, score
 
@@ -69,9 +71,12 @@ def run_regress(
     out: Path,
     update: bool = False,
     monitor: MonitorParams | None = None,
+    params: Params | None = None,
 ) -> tuple[int, list[Finding], dict[str, Any]]:
     """Run the gate: (exit code, findings, report header). Raises RegressError (exit 3)
-    for a baseline or suite that cannot be used; ``update`` rewrites the baseline."""
+    for a baseline or suite that cannot be used; ``update`` rewrites the baseline.
+    ``params`` (a parameter file's) sets the controllers and, unless ``monitor`` is given,
+    the monitor."""
     from mfdiag._config import ConfigError
     from mfdiag.score import load_suite
 
@@ -98,6 +103,9 @@ def run_regress(
                 f"(spec hash {digest[:12]} vs {old['suite_hash'][:12]}); if that is intended, "
                 "rerun with --update-baseline"
             )
+    if params is not None:
+        scenarios = [dataclasses.replace(s, scenario=params.apply(s.scenario)) for s in scenarios]
+        monitor = monitor or params.monitor
     current = collect(scenarios, score_from, out, monitor)
     header = {"mfdiag_version": __version__, "suite": name, "suite_hash": digest,
               "baseline": str(baseline_path)}  # fmt: skip

@@ -186,3 +186,58 @@ def write_table(table: dict[str, Any], out: Path) -> Path:
     tmp.write_text(json.dumps(table, indent=2) + "\n")
     tmp.replace(path)
     return path
+
+
+def reproduce_tuned(
+    method: str = "cmaes", budget: int = 200, seed: int = 0, workers: int = 1
+) -> tuple[dict[str, Any], Any, dict[str, Any]]:
+    """Equal tuning: every method, baselines included, tuned by ``method`` with ``budget``
+    evaluations on the Section 6 setup; Table I with the paper's and the tuned parameters.
+
+    The controllers (MF-DSMC with its PPD, MFAC's ξ with its PPD) are tuned on tracking; the
+    estimators (MF-DFOSME, [28], the Kalman filter's Q and R) on the run of the tuned
+    MF-DSMC. Returns (comparison, tuned Params, per-target tuning summaries).
+    """
+    from mfdiag.params import Params
+    from mfdiag.tune import tune
+
+    sc = Scenario.paper()
+    runs: dict[str, Any] = {}
+    params = Params()
+    for target in ("mf-dsmc", "mfac"):
+        runs[target] = tune(target, sc, base=params, budget=budget, seed=seed, workers=workers,
+                            method=method)  # fmt: skip
+        params = dataclasses.replace(
+            params,
+            **{target.replace("-", "_"): getattr(runs[target].params, target.replace("-", "_"))},
+        )
+    data = simulate(params.apply(sc), "mf-dsmc")
+    for target in ("mf-dfosme", "ref28", "kf"):
+        m = "cmaes" if target == "kf" else method  # DDPG cannot tune once-per-run Q, R
+        runs[target] = tune(target, sc, base=params, budget=budget, seed=seed, workers=workers,
+                            method=m, data=data)  # fmt: skip
+        params = dataclasses.replace(params, monitor=runs[target].params.monitor)
+    paper, tuned = reproduce().table, reproduce(params.apply(sc), params.monitor).table
+    kf = {
+        label: rmse(run_monitor(Monitor(dataclasses.replace(mp, detector="kf", estimator="kf"),
+                                        sc.topology), d.u, d.y).fault_estimate, d.fault)
+        for label, mp, d in (("paper", MonitorParams(), simulate(sc, "mf-dsmc")),
+                             ("tuned", params.monitor, data))
+    }  # fmt: skip
+
+    def both(table: str, key: str) -> dict[str, Any]:
+        return {"paper_params": paper[table][key], "tuned": tuned[table][key]}
+
+    comparison = {
+        "method": method,
+        "budget": budget,
+        "seed": seed,
+        "tracking_rmse": {k: both("tracking_rmse", k) for k in ("mf_dsmc", "mfac")},
+        "estimation_rmse": {
+            **{k: both("estimation_rmse", k) for k in ("mf_dfosme", "ref28")},
+            "kf": {"paper_params": kf["paper"], "tuned": kf["tuned"]},
+        },
+        "first_alarm_step": both("detection", "first_alarm_step"),
+        "paper_table1": PAPER_TABLE1,
+    }
+    return comparison, params, {t: r.summary() for t, r in runs.items()}

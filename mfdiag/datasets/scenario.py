@@ -274,6 +274,7 @@ class BatchLoop:
         ctl: MFDSMC | MFAC = (
             MFDSMC(first.mf_dsmc, topo) if self.controller == "mf-dsmc" else MFAC(first.mfac, topo)
         )
+        self.ctl = ctl  # a tuner may change ctl.params between steps (mfdiag.rl)
         n, k_n = topo.n_agents, first.n_steps
         ref = first.reference()
         # A grid repeats seeds and faults across its runs: each distinct stream is drawn

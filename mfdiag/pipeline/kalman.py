@@ -63,6 +63,8 @@ class KFParams:
         False-alarm probability per sample of the χ² test.
     floor
         Lower bound of r and q (a sensor-resolution variance).
+    q_scale, r_scale
+        Factors on the calibrated q and r (1: as calibrated; ``mfdiag tune`` sets them).
     """
 
     skip: int = 10
@@ -71,6 +73,8 @@ class KFParams:
     fault_q: float = 0.1
     alpha: float = 0.001
     floor: float = 1e-6
+    q_scale: float = 1.0
+    r_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.skip < 1 or self.window < 3:
@@ -80,6 +84,8 @@ class KFParams:
         check_positive("fault_q", self.fault_q)
         check_fraction("alpha", self.alpha)
         check_positive("floor", self.floor)
+        check_positive("q_scale", self.q_scale)
+        check_positive("r_scale", self.r_scale)
 
     @property
     def threshold(self) -> float:
@@ -155,8 +161,9 @@ class KalmanBank:
         mean = s1 / c
         var = s2 / c - mean * mean
         cov1 = s12 / (c - 1) - mean * mean
-        self.r = np.maximum(-cov1, p.floor)
-        self.q = np.maximum(var - 2 * self.r, p.floor)
+        r0 = np.maximum(-cov1, p.floor)
+        q0 = np.maximum(var - 2 * r0, p.floor)
+        self.r, self.q = p.r_scale * r0, p.q_scale * q0
         f_mat = np.array([[1.0, 0.0], [0.0, p.persistence]])
         h_mat = np.array([[1.0, 1.0]])
         for i in range(self.n_agents):

@@ -1,0 +1,98 @@
+"""Parameter files (``--params FILE``): tuned or hand-set parameters for every command.
+
+A TOML file with any of the tables ``[mf_dsmc]``, ``[mfac]`` (controller parameters, with
+their ``[….ppd]``) and ``[monitor.ppd]``, ``[monitor.observer]``, ``[monitor.threshold]``,
+``[monitor.mf_dfosme]``, ``[monitor.ref28]``, ``[monitor.kf]``. Missing keys keep their
+defaults. ``mfdiag tune`` writes this format; ``simulate``, ``replay``, ``score``,
+``regress`` and ``reproduce`` read it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mfdiag._config import ConfigError, from_dict, load_toml, to_dict
+from mfdiag.datasets.scenario import Scenario
+from mfdiag.pipeline.controller import MFACParams, MFDSMCParams
+from mfdiag.pipeline.monitor import MonitorParams
+
+__all__ = ["Params", "load_params", "write_params"]
+
+_MONITOR_TABLES = ("ppd", "observer", "threshold", "mf_dfosme", "ref28", "kf")
+
+
+@dataclass(frozen=True)
+class Params:
+    """Controller parameters (None: the scenario's own) and the monitor's parameters."""
+
+    mf_dsmc: MFDSMCParams | None = None
+    mfac: MFACParams | None = None
+    monitor: MonitorParams = field(default_factory=MonitorParams)
+
+    def apply(self, scenario: Scenario) -> Scenario:
+        """``scenario`` with these controller parameters where the file gives them."""
+        pairs = (("mf_dsmc", self.mf_dsmc), ("mfac", self.mfac))
+        changes: dict[str, Any] = {k: v for k, v in pairs if v is not None}
+        return dataclasses.replace(scenario, **changes) if changes else scenario
+
+
+def load_params(path: Path) -> Params:
+    """Read a parameter file; problems raise ConfigError naming the file and key."""
+    data = load_toml(path, "parameter file")
+    bad = sorted(set(data) - {"mf_dsmc", "mfac", "monitor"})
+    if bad:
+        raise ConfigError(f"{path}: unknown table {bad[0]!r}; known: mf_dsmc, mfac, monitor")
+    mon = data.get("monitor", {})
+    bad = sorted(set(mon) - set(_MONITOR_TABLES))
+    if bad:
+        raise ConfigError(f"{path}: unknown table monitor.{bad[0]}; known: {_MONITOR_TABLES}")
+    where = str(path)
+    return Params(
+        mf_dsmc=from_dict(MFDSMCParams, data["mf_dsmc"], f"{where}: mf_dsmc")
+        if "mf_dsmc" in data
+        else None,
+        mfac=from_dict(MFACParams, data["mfac"], f"{where}: mfac") if "mfac" in data else None,
+        monitor=from_dict(MonitorParams, mon, f"{where}: monitor"),
+    )
+
+
+def write_params(params: Params, path: Path, header: str = "") -> None:
+    """Write ``params`` as a parameter file (only what differs from the defaults)."""
+    tables: dict[str, dict[str, Any]] = {}
+    for name, value in (("mf_dsmc", params.mf_dsmc), ("mfac", params.mfac)):
+        if value is not None:
+            tables[name] = to_dict(value)
+    mon, base = to_dict(params.monitor), to_dict(MonitorParams())
+    for name in _MONITOR_TABLES:
+        if mon[name] != base[name]:
+            tables[f"monitor.{name}"] = mon[name]
+    lines = [f"# {line}" for line in header.splitlines()]
+    for name, table in tables.items():
+        lines.append(f"\n[{name}]")
+        for key, value in table.items():
+            if isinstance(value, dict):
+                continue
+            lines.append(f"{key} = {_toml(value)}")
+        for key, value in table.items():
+            if isinstance(value, dict):
+                lines.append(f"\n[{name}.{key}]")
+                lines += [f"{k} = {_toml(v)}" for k, v in value.items()]
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text("\n".join(lines).lstrip("\n") + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def _toml(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml(x) for x in v) + "]"
+    return str(v)

@@ -1,0 +1,337 @@
+"""``mfdiag tune``: tune one stage's parameters on a scenario, by CMA-ES (default) or DDPG.
+
+Objectives are the paper's (Section 5): the reward is -Σ|error| over a run, so the tuner
+minimises Σ_k Σ_i |error_i(k)| with
+
+- the tracking error O_d - O for a controller (MF-DSMC, MFAC);
+- the output-estimation error y - Ô, i.e. the residual (42), for the observer (MF-DSMO);
+- the fault-estimation error F̂ - F for an estimator (MF-DFOSME, [28], the Kalman filter).
+
+Parameters stay inside the bounds of :data:`KNOBS` (all λ > 0, 0 < α ≤ 1). A closed loop
+that diverges, or a point the stage refuses (λ4 ≥ 2 λ5), scores :data:`PENALTY`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mfdiag.datasets.scenario import BatchLoop, Scenario, SimResult, simulate
+from mfdiag.params import Params
+from mfdiag.pipeline.monitor import Monitor, run_monitor
+
+__all__ = ["KNOBS", "PENALTY", "TARGETS", "Knob", "TuneResult", "objective", "tune"]
+
+PENALTY = 1e9
+
+
+@dataclass(frozen=True)
+class Knob:
+    """One tuned parameter: where it lives in :class:`Params`, and its bounds."""
+
+    path: tuple[str, ...]
+    low: float
+    high: float
+    log: bool = False
+
+    @property
+    def name(self) -> str:
+        return ".".join(self.path)
+
+    def value(self, x: float) -> float:
+        """The parameter at the normalised coordinate x ∈ [0, 1]."""
+        x = min(max(x, 0.0), 1.0)
+        if self.log:
+            return float(
+                math.exp(math.log(self.low) + x * (math.log(self.high) - math.log(self.low)))
+            )
+        return self.low + x * (self.high - self.low)
+
+    def coordinate(self, v: float) -> float:
+        if self.log:
+            return (math.log(v) - math.log(self.low)) / (math.log(self.high) - math.log(self.low))
+        return (v - self.low) / (self.high - self.low)
+
+
+def _ppd(stage: str) -> list[Knob]:
+    return [Knob((stage, "ppd", "nu"), 0.01, 2.0), Knob((stage, "ppd", "rho"), 0.01, 5.0)]
+
+
+#: target: the parameters it tunes (a λ > 0 lower bound is 1e-3; a switching gain may be 0)
+KNOBS: dict[str, list[Knob]] = {
+    "mf-dsmc": [
+        Knob(("mf_dsmc", "lam1"), 1e-3, 5.0),
+        Knob(("mf_dsmc", "lam2"), 1e-3, 5.0),
+        Knob(("mf_dsmc", "lam3"), 0.0, 0.05),
+        *_ppd("mf_dsmc"),
+    ],
+    "mfac": [Knob(("mfac", "xi"), 1e-3, 2.0), *_ppd("mfac")],
+    "mf-dsmo": [
+        Knob(("monitor", "observer", "lam4"), 1e-3, 2.0),
+        Knob(("monitor", "observer", "lam5"), 1e-3, 2.0),
+        Knob(("monitor", "observer", "lam6"), 0.0, 0.05),
+    ],
+    "mf-dfosme": [
+        Knob(("monitor", "mf_dfosme", "lam7"), 1e-3, 2.0),
+        Knob(("monitor", "mf_dfosme", "lam8"), 1e-3, 2.0),
+        Knob(("monitor", "mf_dfosme", "lam9"), 0.0, 0.05),
+        Knob(("monitor", "mf_dfosme", "alpha"), 0.01, 1.0),
+    ],
+    "ref28": [
+        Knob(("monitor", "ref28", "ell"), 1e-3, 2.0),
+        Knob(("monitor", "ref28", "phi"), 1e-3, 5.0),
+    ],
+    "kf": [
+        Knob(("monitor", "kf", "q_scale"), 1e-2, 1e2, log=True),
+        Knob(("monitor", "kf", "r_scale"), 1e-2, 1e2, log=True),
+    ],
+}
+TARGETS = tuple(KNOBS)
+ALIASES = {"controller": "mf-dsmc", "detector": "mf-dsmo", "estimator": "mf-dfosme"}
+
+
+def with_values(params: Params, knobs: Sequence[Knob], values: Sequence[float]) -> Params:
+    """``params`` with each knob set to its value (raises ValueError if a stage refuses)."""
+    out = params
+    for knob, v in zip(knobs, values, strict=True):
+        top = knob.path[0]
+        if top == "monitor":
+            table, key = knob.path[1], knob.path[2]
+            sub = getattr(out.monitor, table)
+            mon = dataclasses.replace(out.monitor, **{table: dataclasses.replace(sub, **{key: v})})
+            out = dataclasses.replace(out, monitor=mon)
+        else:
+            from mfdiag.pipeline.controller import MFACParams, MFDSMCParams
+
+            ctl = getattr(out, top) or (MFDSMCParams() if top == "mf_dsmc" else MFACParams())
+            if len(knob.path) == 3:
+                ctl = dataclasses.replace(
+                    ctl, ppd=dataclasses.replace(ctl.ppd, **{knob.path[2]: v})
+                )
+            else:
+                ctl = dataclasses.replace(ctl, **{knob.path[1]: v})
+            change: dict[str, Any] = {top: ctl}
+            out = dataclasses.replace(out, **change)
+    return out
+
+
+def values_of(params: Params, knobs: Sequence[Knob]) -> list[float]:
+    """The current value of each knob in ``params`` (defaults where the file has none)."""
+    from mfdiag.pipeline.controller import MFACParams, MFDSMCParams
+
+    out = []
+    for knob in knobs:
+        if knob.path[0] == "monitor":
+            out.append(float(getattr(getattr(params.monitor, knob.path[1]), knob.path[2])))
+            continue
+        top = knob.path[0]
+        ctl = getattr(params, top) or (MFDSMCParams() if top == "mf_dsmc" else MFACParams())
+        obj = ctl.ppd if len(knob.path) == 3 else ctl
+        out.append(float(getattr(obj, knob.path[-1])))
+    return out
+
+
+def objective(target: str, scenario: Scenario, params: Params, data: SimResult | None) -> float:
+    """Σ_k Σ_i |error| of ``target`` with ``params`` (module docstring); lower is better.
+
+    ``data`` is the closed-loop run the monitor stages are scored on.
+    """
+    if target in ("mf-dsmc", "mfac"):
+        loop = BatchLoop([params.apply(scenario)], target)  # type: ignore[arg-type]
+        err = 0.0
+        for s in loop:
+            err += float(np.abs(s.reference - s.o).sum())
+        k_div = int(loop.diverged_at[0])
+        if k_div >= 0 or not math.isfinite(err):
+            # graded: a loop that diverges later is better, so the search has a slope
+            return PENALTY * (2.0 - max(k_div, 0) / scenario.n_steps)
+        return err
+    assert data is not None
+    if target == "mf-dsmo":
+        mp = dataclasses.replace(params.monitor, detector="mf-dsmo")
+        return float(
+            np.abs(run_monitor(Monitor(mp, scenario.topology), data.u, data.y).residual).sum()
+        )
+    roles: dict[str, Any] = {"estimator": target, "detector": "kf" if target == "kf" else "mf-dsmo"}
+    mp = dataclasses.replace(params.monitor, **roles)
+    est = run_monitor(Monitor(mp, scenario.topology), data.u, data.y).fault_estimate
+    err = float(np.abs(est - data.fault).sum())
+    return err if math.isfinite(err) else PENALTY
+
+
+@dataclass(frozen=True)
+class TuneResult:
+    target: str
+    method: str
+    knobs: list[Knob]
+    best_values: list[float]
+    best_objective: float
+    start_objective: float
+    history: list[float]
+    """The objective of each evaluation, in order."""
+    evaluations: int
+    seconds: float
+    params: Params
+    found_objective: float
+    """The objective of the method's own final point (``best_objective`` falls back to the
+    start if that is better)."""
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "target": self.target,
+            "method": self.method,
+            "best": dict(zip([k.name for k in self.knobs], self.best_values, strict=True)),
+            "best_objective": self.best_objective,
+            "found_objective": self.found_objective,
+            "start_objective": self.start_objective,
+            "evaluations": self.evaluations,
+            "seconds": round(self.seconds, 2),
+            "bounds": {k.name: [k.low, k.high] for k in self.knobs},
+        }
+
+
+_CONTEXT: dict[str, Any] = {}
+
+
+def _init(target: str, scenario: Scenario, base: Params, data: SimResult | None) -> None:
+    _CONTEXT.update(target=target, scenario=scenario, base=base, data=data)
+
+
+def _evaluate(x: Sequence[float]) -> float:
+    with np.errstate(all="ignore"):  # a diverging candidate overflows: it scores PENALTY
+        return _evaluate_point(x)
+
+
+def _evaluate_point(x: Sequence[float]) -> float:
+    c = _CONTEXT
+    knobs = KNOBS[c["target"]]
+    try:
+        params = with_values(c["base"], knobs, [k.value(v) for k, v in zip(knobs, x, strict=True)])
+    except ValueError:  # a point the stage refuses (e.g. λ4 >= 2 λ5)
+        return PENALTY
+    return objective(c["target"], c["scenario"], params, c["data"])
+
+
+def tune(
+    target: str,
+    scenario: Scenario,
+    *,
+    base: Params | None = None,
+    budget: int = 200,
+    seed: int = 0,
+    workers: int = 1,
+    start: Sequence[float] | None = None,
+    method: str = "cmaes",
+    data: SimResult | None = None,
+) -> TuneResult:
+    """Tune ``target`` on ``scenario`` with ``budget`` objective evaluations.
+
+    ``start`` (parameter values) defaults to ``base``'s; ``data`` (monitor targets) to the
+    MF-DSMC run of ``scenario`` under ``base``.
+    """
+    target = ALIASES.get(target, target)
+    if target not in KNOBS:
+        raise ValueError(f"unknown target {target!r}; use one of {(*ALIASES, *TARGETS)}")
+    base = base or Params()
+    knobs = KNOBS[target]
+    if data is None and target not in ("mf-dsmc", "mfac"):
+        data = simulate(base.apply(scenario), "mf-dsmc")
+    x0 = [k.coordinate(v) for k, v in zip(knobs, start or values_of(base, knobs), strict=True)]
+    _init(target, scenario, base, data)
+    t0 = time.perf_counter()
+    start_obj = _evaluate(x0)
+    if method == "cmaes":
+        history, best_x = _cmaes(x0, budget, seed, workers, (target, scenario, base, data))
+    elif method == "ddpg":
+        from mfdiag.rl import ddpg_tune
+
+        history, best_x = ddpg_tune(target, scenario, base, data, budget, seed)
+    else:
+        raise ValueError(f"unknown method {method!r}; use cmaes or ddpg")
+    found = _evaluate(best_x)
+    best_obj = found
+    if start_obj <= best_obj:  # never return worse than the start
+        best_x, best_obj = list(x0), start_obj
+    values = [float(k.value(v)) for k, v in zip(knobs, best_x, strict=True)]
+    dt = time.perf_counter() - t0
+    tuned = with_values(base, knobs, values)
+    return TuneResult(
+        target, method, knobs, values, best_obj, start_obj, history, len(history), dt, tuned, found
+    )
+
+
+def _cmaes(
+    x0: list[float], budget: int, seed: int, workers: int, context: tuple[Any, ...]
+) -> tuple[list[float], list[float]]:
+    """CMA-ES (Hansen's ``cma``) in the unit cube; candidates evaluated over ``workers``."""
+    import cma
+
+    history: list[float] = []
+    best_x, best_f = list(x0), math.inf
+    pool = (
+        ProcessPoolExecutor(workers, initializer=_init, initargs=context) if workers > 1 else None
+    )
+    restart = 0
+    try:
+        while len(history) < budget:
+            # restart from the best point when a run stops early (flat or converged)
+            es = cma.CMAEvolutionStrategy(
+                np.clip(best_x, 0.0, 1.0), 0.25,
+                {"bounds": [0.0, 1.0], "seed": seed + 1 + restart, "verbose": -9},
+            )  # fmt: skip
+            while not es.stop() and len(history) < budget:
+                xs = es.ask()
+                fs = list(pool.map(_evaluate, xs)) if pool else [_evaluate(x) for x in xs]
+                es.tell(xs, fs)
+                for x, f in zip(xs, fs, strict=True):
+                    if len(history) < budget:
+                        history.append(f)
+                        if f < best_f:
+                            best_x, best_f = list(x), f
+            restart += 1
+    finally:
+        if pool:
+            pool.shutdown()
+    return history, best_x
+
+
+def write_outputs(result: TuneResult, out: Path) -> list[Path]:
+    """params.toml, tuning.json and convergence.png in ``out``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mfdiag.params import write_params
+
+    out.mkdir(parents=True, exist_ok=True)
+    s = result.summary()
+    write_params(result.params, out / "params.toml",
+                 f"mfdiag tune --target {result.target} --method {result.method}: "
+                 f"objective {result.start_objective:.6g} -> {result.best_objective:.6g} "
+                 f"in {result.evaluations} evaluations")  # fmt: skip
+    tmp = out / "tuning.json.tmp"
+    tmp.write_text(json.dumps({**s, "history": result.history}, indent=2) + "\n")
+    os.replace(tmp, out / "tuning.json")
+    best = np.minimum.accumulate(np.minimum(result.history, PENALTY))
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.semilogy(np.arange(1, len(best) + 1), best, label="best so far")
+    ax.axhline(result.start_objective, color="grey", ls="--", label="start")
+    ax.set_xlabel("objective evaluations (closed-loop runs)")
+    ax.set_ylabel("Σ|error|")
+    ax.set_title(f"mfdiag tune: {result.target}, {result.method}")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "convergence.png", dpi=110)
+    plt.close(fig)
+    return [out / "params.toml", out / "tuning.json", out / "convergence.png"]
