@@ -29,7 +29,7 @@ import numpy as np
 from mfdiag.datasets.scenario import BatchLoop, Scenario, SimResult
 from mfdiag.params import Params
 from mfdiag.pipeline.monitor import Monitor
-from mfdiag.tune import KNOBS, Knob, with_values
+from mfdiag.tune import KNOBS, Knob, values_of, with_values
 
 __all__ = ["BOUND", "ddpg_tune"]
 
@@ -157,12 +157,8 @@ def ddpg_tune(
             break
     mean = (np.mean(actions, axis=0) + 1) / 2
     x = dict(zip([k.name for k in env.knobs], mean, strict=True))
-    base_x = [k.coordinate(v) for k, v in zip(KNOBS[target], _values(base, target), strict=True)]
+    base_x = [
+        k.coordinate(v) for k, v in zip(KNOBS[target], values_of(base, KNOBS[target]), strict=True)
+    ]
     point = [float(x.get(k.name, bx)) for k, bx in zip(KNOBS[target], base_x, strict=True)]
     return history, point
-
-
-def _values(base: Params, target: str) -> list[float]:
-    from mfdiag.tune import values_of
-
-    return values_of(base, KNOBS[target])
