@@ -131,7 +131,9 @@ def tune(
     scenario: Annotated[str, typer.Option(help="'paper' or a scenario TOML file.")] = "paper",
     budget: Annotated[int, typer.Option(help="Objective evaluations (DDPG: episodes).")] = 200,
     seed: Annotated[int, typer.Option(help="Seed of the tuner.")] = 0,
-    workers: Annotated[int, typer.Option(help="Parallel evaluations (CMA-ES).")] = 1,
+    workers: Annotated[
+        int, typer.Option(help="Processes evaluating CMA-ES candidates (0: all cores).")
+    ] = 0,
     params: ParamsOption = None,
     out: Annotated[Path, typer.Option(help="Directory for params.toml and the plot.")] = Path(
         "tune-out"
@@ -139,11 +141,14 @@ def tune(
     as_json: Annotated[bool, typer.Option("--json", help="Print tuning.json on stdout.")] = False,
 ) -> None:
     """Tune one stage's parameters (reward -Σ|error|, the paper's objective)."""
+    import os
+
     from mfdiag.tune import tune as run_tune
     from mfdiag.tune import write_outputs
 
     sc = _scenario(scenario, None, None, None)
     base = _params("tune", params)
+    workers = workers or os.cpu_count() or 1
     try:
         result = run_tune(
             target, sc, base=base, budget=budget, seed=seed, workers=workers, method=method

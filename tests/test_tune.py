@@ -36,7 +36,7 @@ def test_cmaes_improves_a_bad_start_within_bounds(target: str, bad: list[float])
     for knob, v in zip(KNOBS[target], r.best_values, strict=True):
         assert knob.low <= v <= knob.high, knob.name
     # reproducible: same seed, same result
-    again = tune(target, SHORT, budget=40, seed=3, start=bad)
+    again = tune(target, SHORT, budget=40, seed=3, start=bad, workers=2)  # and over 2 processes
     assert again.best_values == r.best_values and again.history == r.history
     # the objective of the returned parameters is the reported one
     data = None
