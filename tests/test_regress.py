@@ -7,6 +7,7 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
+from conftest import small_suite
 from typer.testing import CliRunner
 
 from mfdiag.cli import app
@@ -16,22 +17,7 @@ from mfdiag.regress import RegressError, collect, run_regress
 from mfdiag.score import load_suite
 
 ROOT = Path(__file__).resolve().parents[1]
-SMALL = """
-name = "small"
-noise_std = [0.01]
-seed = 2
-score_from = 101
-[base.paper]
-n_steps = 250
-o0 = [-1.0, 1.0, 2.0]
-fault_agents = [1]
-[base.paper.topology]
-preset = "paper"
-[fault.bias]
-kind = "bias"
-onset = 151
-magnitude = 0.1
-"""
+SMALL = small_suite(seed=2, n_steps=250)
 
 
 @pytest.fixture()

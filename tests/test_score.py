@@ -6,31 +6,21 @@ import json
 from pathlib import Path
 
 import pytest
+from conftest import small_suite
 from typer.testing import CliRunner
 
 from mfdiag.cli import app
 from mfdiag.score import METHODS, format_markdown, load_suite, score
 
-SMALL = """
-name = "small"
-noise_std = [0.01]
-seed = 5
-score_from = 101
-[base.paper]
-n_steps = 300
-o0 = [-1.0, 1.0, 2.0]
-fault_agents = [1]
-[base.paper.topology]
-preset = "paper"
-[fault.bias]
-kind = "bias"
-onset = 151
-magnitude = 0.1
-[fault.stuck]
+SMALL = small_suite(
+    seed=5,
+    n_steps=300,
+    extra_faults="""[fault.stuck]
 kind = "stuck"
 onset = 151
 end = 250
-"""
+""",
+)
 
 
 @pytest.fixture(scope="module")
@@ -84,7 +74,7 @@ PINNED = {
 
 
 def test_score_cli_writes_json_markdown_png(tmp_path: Path) -> None:
-    (tmp_path / "bias.toml").write_text(SMALL.split("[fault.stuck]")[0])
+    (tmp_path / "bias.toml").write_text(small_suite(seed=5, n_steps=300))
     argv = ["score", str(tmp_path / "bias.toml"), "--out", str(tmp_path / "o"), "--json"]
     res = CliRunner().invoke(app, argv)
     assert res.exit_code == 0, res.output
