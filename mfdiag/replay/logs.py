@@ -579,7 +579,7 @@ def _mcap_source(path: Path, records: _Records, mapping: Mapping) -> Source:
                 "array field",
                 EXIT_BAD_INPUT,
             )
-        topo = mapping.topology or default_topology(n)
+        topo = default_topology(n)
     if mapping.topology is not None:
         topo = mapping.topology
     if topo.n_agents != n:
