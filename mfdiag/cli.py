@@ -1,9 +1,10 @@
 """The ``mfdiag`` command line. Thin typer commands; heavy imports inside each command.
 
-Exit codes: 0 success; 2 usage error (typer); 3 an input that cannot be read or used at all
-(missing file, not a log, bad scenario or mapping); 4 a log damaged part-way (cut, bad CRC,
-steps out of order or repeated, NaN, missing samples): the outputs hold every step before
-the damage; 130 interrupted by Ctrl-C: the outputs are valid and hold every step replayed.
+Exit codes: 0 success; 1 (``regress`` only) a metric regressed; 2 usage error (typer); 3 an
+input that cannot be read or used at all (missing file, not a log, bad scenario, mapping,
+spec, parameter file or baseline); 4 a log damaged part-way (cut, bad CRC, steps out of
+order or repeated, NaN, missing samples; the outputs hold every step before the damage) or
+a dataset that fails ``validate``; 130 interrupted by Ctrl-C (the outputs are valid).
 """
 
 from __future__ import annotations

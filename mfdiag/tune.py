@@ -242,6 +242,8 @@ def tune(
     target = ALIASES.get(target, target)
     if target not in KNOBS:
         raise ValueError(f"unknown target {target!r}; use one of {(*ALIASES, *TARGETS)}")
+    if budget < 1:
+        raise ValueError(f"budget must be >= 1 evaluation, got {budget}")
     base = base or Params()
     knobs = KNOBS[target]
     if data is None and target not in ("mf-dsmc", "mfac"):

@@ -29,13 +29,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
-from scipy.stats import chi2
 
 from mfdiag.pipeline._check import check_fraction, check_positive
+
+if TYPE_CHECKING:  # filterpy and scipy.stats load only when a filter is built
+    from filterpy.kalman import KalmanFilter
 
 __all__ = ["KFParams", "KFResult", "KalmanBank", "make_filter"]
 
@@ -90,6 +92,8 @@ class KFParams:
     @property
     def threshold(self) -> float:
         """√χ²₁(1 - α), the bound on |ν|/√S."""
+        from scipy.stats import chi2
+
         return math.sqrt(float(chi2.ppf(1.0 - self.alpha, 1)))
 
 
@@ -187,6 +191,8 @@ def make_filter(f: Array, h: Array, q: Array, r: float, x0: Array, p0: Array) ->
     >>> round(float(kf.K[0, 0]), 10)
     0.6180339887
     """
+    from filterpy.kalman import KalmanFilter
+
     kf = KalmanFilter(dim_x=len(x0), dim_z=h.shape[0])
     kf.F, kf.H, kf.Q = f, h, q
     kf.R = np.array([[r]])
