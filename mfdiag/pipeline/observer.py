@@ -15,6 +15,7 @@ paper's q_r = 0 leaves a unit root (D7).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -100,7 +101,7 @@ class MFDSMO:
 
     def step(self, y: Array, theta: Array, du: Array) -> ObserverResult:
         p, s, c = self.params, self.state, self._c
-        o_hat = s.o_hat if not np.isnan(s.o_hat[0]) else y
+        o_hat = s.o_hat if not math.isnan(s.o_hat.flat[0]) else y
         # (42): r(k) = y(k) - Ô(k)
         q = y - o_hat
         # (34) with (32)-(33): σ_p(k) = M [λ4 q(k-1) + λ5 Δq(k)]

@@ -75,7 +75,7 @@ def ppd_step(
 ) -> tuple[PPDState, PPDResult]:
     """One step of (3) with the MFAC reset; the new state holds θ̂(k)."""
     th = state.theta
-    if np.isnan(state.y_prev.flat[0]):
+    if math.isnan(state.y_prev.flat[0]):
         th = np.broadcast_to(th, np.shape(y)).copy()  # a batch (B, N) gets one θ̂ per run
         return PPDState(th, y), PPDResult(th, np.zeros(th.shape, dtype=bool))
     dy = y - state.y_prev
