@@ -83,6 +83,8 @@ PINNED_ID = "2389324d22385730"
         (GRID.replace("batch_size = 8", "batch_size = 100000000"), "lower batch_size"),
         (GRID.replace('"noise_burst"]', '"bogus"]'), "fault_kind: unknown 'bogus'"),
         (GRID.replace("onset = [151]", "onset = [400]"), "not before n_steps"),
+        (GRID.replace("noise_std = [0.0, 0.01]", "noise_std = [-0.1]"), "axis noise_std"),
+        (GRID + "reach = [1.5]\n", "axis reach"),
     ],
 )
 def test_bad_specs_are_refused_naming_the_key(tmp_path: Path, text: str, words: str) -> None:

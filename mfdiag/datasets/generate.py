@@ -168,6 +168,14 @@ def _check(path: Path, spec: GridSpec, memory_mb: float) -> None:
             ) from None
         if onset >= spec.n_steps:
             raise ConfigError(f"{path}: axis onset: {onset} is not before n_steps={spec.n_steps}")
+    for sigma in ax["noise_std"]:
+        if isinstance(sigma, bool) or not isinstance(sigma, int | float) or not sigma >= 0:
+            raise ConfigError(f"{path}: axis noise_std: {sigma!r} is not a σ >= 0")
+    for reach in ax["reach"]:
+        try:
+            MFDSMCParams(reach=float(reach))
+        except (ValueError, TypeError) as exc:
+            raise ConfigError(f"{path}: axis reach: {exc}") from None
     need = spec.batch_size * spec.n_steps * max(ax["n_agents"]) * BYTES_PER_SAMPLE / 2**20
     if need > memory_mb:
         raise ConfigError(
