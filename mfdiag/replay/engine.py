@@ -23,8 +23,6 @@ import numpy as np
 from mfdiag import __version__
 from mfdiag._config import to_dict
 from mfdiag.pipeline.monitor import (
-    DETECTORS,
-    ESTIMATORS,
     DetectorName,
     EstimatorName,
     Monitor,
@@ -34,7 +32,7 @@ from mfdiag.pipeline.monitor import (
 from mfdiag.replay.logs import BackgroundWriter, Block, DiagnosisWriter, LogError, LogStep, Source
 from mfdiag.replay.metrics import StreamScore
 
-__all__ = ["DETECTORS", "ReplayOptions", "ReplayResult", "replay"]
+__all__ = ["ReplayOptions", "ReplayResult", "replay"]
 
 #: rows (steps × agents) per output block
 FLUSH_ROWS = 65536
@@ -61,14 +59,16 @@ class ReplayOptions:
     monitor: MonitorParams = field(default_factory=MonitorParams)
 
     def __post_init__(self) -> None:
-        if self.detector not in DETECTORS:
-            raise ValueError(f"detector must be one of {DETECTORS}, got {self.detector!r}")
-        if self.estimator not in ESTIMATORS:
-            raise ValueError(f"estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
+        self.monitor_params  # noqa: B018 - MonitorParams checks the detector and estimator
         if self.start < 0 or (self.end is not None and self.end <= self.start):
             raise ValueError(f"need 0 <= start < end, got start={self.start}, end={self.end}")
         if self.rate is not None and not (np.isfinite(self.rate) and self.rate > 0):
             raise ValueError(f"rate must be > 0, got {self.rate}")
+
+    @property
+    def monitor_params(self) -> MonitorParams:
+        """``monitor`` with this replay's detector and estimator."""
+        return dataclasses.replace(self.monitor, detector=self.detector, estimator=self.estimator)
 
 
 @dataclass(frozen=True)
@@ -167,8 +167,7 @@ def replay(
     """
     opts = options or ReplayOptions()
     n = source.n_agents
-    params = dataclasses.replace(opts.monitor, detector=opts.detector, estimator=opts.estimator)
-    monitor = Monitor(params, source.topology)
+    monitor = Monitor(opts.monitor_params, source.topology)
     meta = {
         "mfdiag_version": __version__,
         "log": str(source.path),
