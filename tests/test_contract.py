@@ -14,13 +14,13 @@ import pytest
 from mfdiag.pipeline.controller import MFAC, MFDSMC, MFACParams, MFDSMCParams
 from mfdiag.pipeline.estimator import MFDFOSME, MFDFOSMEParams, Ref28, Ref28Params
 from mfdiag.pipeline.fractional import GLDifference
-from mfdiag.pipeline.lfd import LFD, LFDParams
+from mfdiag.pipeline.lfd import LFD, MIN_SAMPLES, LFDParams
 from mfdiag.pipeline.monitor import Monitor, MonitorParams
 from mfdiag.pipeline.observer import MFDSMO, MFDSMOParams
 from mfdiag.pipeline.ppd import PPD, PPDParams
 from mfdiag.pipeline.topology import Topology
 
-N_STEPS = 40
+N_STEPS = 100
 N = 4
 
 
@@ -77,14 +77,17 @@ STAGES: dict[str, Stage] = {
         lambda t: MFAC(MFACParams(), t),
         lambda st, s, k: st.step(s["y"][k], float(s["ref"][k]), float(s["ref"][k + 1])),
     ),
-    # LFD calibrates itself on steps 0-31 and diagnoses from step 32 on
+    # LFD calibrates itself on steps 0-79 and diagnoses from step 80 on
     "lfd": (
-        lambda t: LFD(LFDParams(skip=0, warmup=32), t.n_agents),
+        lambda t: LFD(LFDParams(skip=0, warmup=MIN_SAMPLES), t.n_agents),
         lambda st, s, k: st.step(s["u"][k], s["y"][k]),
     ),
     "monitor-lfd": (
         lambda t: Monitor(
-            MonitorParams(detector="lfd", estimator="lfd", lfd=LFDParams(skip=0, warmup=32)), t
+            MonitorParams(
+                detector="lfd", estimator="lfd", lfd=LFDParams(skip=0, warmup=MIN_SAMPLES)
+            ),
+            t,
         ),
         lambda st, s, k: st.step(k, s["u"][k], s["y"][k]),
     ),

@@ -14,7 +14,16 @@ from mfdiag.cli import app
 from mfdiag.datasets.faults import Fault
 from mfdiag.datasets.scenario import Scenario, simulate
 from mfdiag.params import Params, load_params, write_params
-from mfdiag.pipeline.lfd import LFD, LFDParams, calibrate, threshold_for
+from mfdiag.pipeline.lfd import (
+    LFD,
+    TERMS,
+    LFDParams,
+    _Evidence,
+    _evidence_step,
+    _phi,
+    calibrate,
+    threshold_for,
+)
 from mfdiag.pipeline.monitor import Monitor, MonitorParams, run_monitor
 from mfdiag.pipeline.topology import Topology
 from mfdiag.replay.metrics import first_alarm_steps, rmse
@@ -104,6 +113,54 @@ def test_paper_setup_defaults() -> None:
     assert all(f is not None and f - 151 <= 5 for f in first)
     assert not trace.alarm[:151].any()
     assert rmse(trace.fault_estimate, r.fault) <= 0.0117
+
+
+def test_terms_continue_along_their_tangent_outside_the_range() -> None:
+    """Outside the calibration range the nonlinear terms of (L1) follow their tangent at
+    the edge (value and slope continuous), and x is held one range width beyond it."""
+    lo, hi, ylo, yhi = (np.array([v]) for v in (0.0, 1.0, 0.0, 2.0))
+    lags = np.zeros((8, 1))
+    lags[:2] = 1.25  # u(k-1), u(k-2) a quarter of the range above it
+    row = _phi(np.array([2.5]), lags, lo, hi, ylo, yhi)[:, 0]
+    t = dict(zip(TERMS, row, strict=True))
+    assert t["u1"] == 1.25  # linear terms are not clipped
+    assert t["ū1²"] == pytest.approx(1.0 + 2 * 1.0 * 0.25)  # f(1) + f'(1)·0.25
+    assert t["x̄1²"] == pytest.approx(4.0 + 2 * 2.0 * 0.5)
+    assert t["ū1·x̄1"] == pytest.approx(2.0 + 2.0 * 0.25 + 1.0 * 0.5)
+    # inside the range the terms are the plain products
+    inside = dict(
+        zip(TERMS, _phi(np.array([1.5]), lags * 0.4, lo, hi, ylo, yhi)[:, 0], strict=True)
+    )
+    assert inside["ū1·x̄1²"] == pytest.approx(0.5 * 1.5**2)
+    # x beyond the range plus one width (2.0) is held there
+    far = dict(zip(TERMS, _phi(np.array([9.0]), lags, lo, hi, ylo, yhi)[:, 0], strict=True))
+    assert far["x1"] == 4.0
+
+
+def test_cleared_alarm_restarts_the_evidence_at_zero() -> None:
+    """A cleared alarm restarts the EWMAs of (L3)-(L4) at 0, as at the start; restarting
+    the energy at E[z²] = 1 raised an alarm at every restart on noise-free data."""
+    p = LFDParams()
+    on = _Evidence(np.array([3.0]), np.array([9.0]), np.array([True]), np.array([9.0]),
+                   np.array([0.0]), np.array([1.0]))  # fmt: skip
+    one, q = np.ones(1), np.ones((3, 1))
+    st, _, _ = _evidence_step(on, np.zeros(1), one, q, np.full(1, 5.0), p)
+    assert not st.on[0] and st.m[0] == 0.0 and st.e[0] == 0.0
+    start = _Evidence.start(1)
+    assert start.m[0] == 0.0 and start.e[0] == 0.0
+
+
+def test_noise_free_calibration_floors_every_level() -> None:
+    """On noise-free data no channel alarms below ``resolution`` of the output's spread:
+    each level h q_c s (the energy's h q_3 s²) is at least that floor."""
+    runs = [simulate(_ring(0.0, None, seed)) for seed in (500, 501)]
+    cal = calibrate([(r.u[10:], r.y[10:]) for r in runs], LFDParams(skip=0))
+    floor = cal.resolution * np.vstack([r.y[10:] for r in runs]).std(axis=0)
+    s, h = np.array(cal.scale), np.array(cal.threshold)
+    q = np.array(cal.channel_scale)
+    assert np.all(h * q[:, 0] * s >= floor * (1 - 1e-9))
+    assert np.all(h * q[:, 1] * s >= floor * (1 - 1e-9))
+    assert np.all(h * q[:, 2] * s * s >= floor**2 * (1 - 1e-9))
 
 
 def test_calibration_rejects_wrong_agent_count(ring_calibration: LFDParams) -> None:

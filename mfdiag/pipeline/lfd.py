@@ -10,7 +10,8 @@ Per agent i, from its own data only:
     d(k) = y(k) - ŷ(k),   z(k) = d(k) / s,   x(k) = y(k) - F̂(k)                 (L2)
 
 φ holds a constant, x(k-1), the lagged inputs and, in the nonlinear structures, products
-of the first lags clipped to the calibration range (so the model extrapolates linearly):
+of the first lags, continued along their tangent outside the calibration range (so the
+model extrapolates linearly with the slope it has at the edge of its data):
 a polynomial NARX or Hammerstein FIR data model (Ljung 1999, System Identification,
 §5.2), fitted by ridge least squares on fault-free data, its structure chosen per agent
 by held-out simulation error. Only past inputs enter: in a closed loop u(k) already
@@ -64,7 +65,8 @@ Array = NDArray[np.float64]
 
 #: the longest input memory of any structure
 LMAX = 8
-#: the regressors φ of (L1); a bar is a value clipped to its calibration range
+#: the regressors φ of (L1); a bar marks a term continued linearly outside the calibration
+#: range (:func:`_nonlinear`)
 TERMS: tuple[str, ...] = (
     "1", "x1", *(f"u{j}" for j in range(1, LMAX + 1)),
     "ū1²", "ū2²", "ū1·x̄1", "x̄1²", "ū1·x̄1²",
@@ -89,7 +91,11 @@ CHANNEL_QUANTILE = 0.95
 #: ridge penalty on standardised regressors, relative to the number of samples
 RIDGE = 1e-6
 #: contiguous time blocks of each calibration run used as cross-validation folds
-FOLDS = 2
+FOLDS = 5
+#: the fewest samples a calibration run needs after ``skip``: two per input lag in each fold
+MIN_SAMPLES = FOLDS * 2 * LMAX
+#: how far, in widths of its calibration range, x extrapolates in (L1) (:func:`_held`)
+EXTRAPOLATE = 1.0
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -110,9 +116,9 @@ class LFDParams:
     forget, exit
         λ_f of the fault model and h_exit of the clearing CUSUM (L6).
     resolution
-        The least s of (L2), as a fraction of the output's standard deviation in the
-        calibration data: deviations below it are treated as noise (only noise-free data
-        reach it).
+        The least deviation reported, as a fraction of the output's standard deviation
+        in the calibration data: s of (L2) and every channel's alarm level in units of d
+        are at least this floor (only noise-free data reach it).
     structure, coef, u_low, u_high, y_low, y_high, scale, channel_scale, threshold
         A calibration (:func:`calibrate`), per agent: the structure's name, w of (L1)
         over every term of :data:`TERMS` (0 where the structure has none), the input and
@@ -141,8 +147,8 @@ class LFDParams:
         check_fraction("far", self.far)
         if not (isinstance(self.skip, int) and self.skip >= 0):
             raise ValueError(f"skip must be an integer >= 0, got {self.skip!r}")
-        if not (isinstance(self.warmup, int) and self.warmup >= 4 * LMAX):
-            raise ValueError(f"warmup must be an integer >= {4 * LMAX}, got {self.warmup!r}")
+        if not (isinstance(self.warmup, int) and self.warmup >= MIN_SAMPLES):
+            raise ValueError(f"warmup must be an integer >= {MIN_SAMPLES}, got {self.warmup!r}")
         check_fraction("lam", self.lam)
         check_positive("clip", self.clip)
         check_fraction("forget", self.forget)
@@ -195,11 +201,42 @@ class LFDResult:
 
 
 # ----- the data model (L1)-(L2) -------------------------------------------------------
+def _held(v: Array, lo: Array | float, hi: Array | float) -> Array:
+    """The fed-back regressor x held inside its calibration range [lo, hi] widened by
+    ``EXTRAPOLATE`` of its width on each side, so a simulation of (L1) whose slope in x at
+    the edge of the data exceeds 1 cannot diverge; the inputs are not held (no feedback)."""
+    margin = EXTRAPOLATE * (np.asarray(hi) - np.asarray(lo))
+    return np.clip(v, lo - margin, hi + margin)
+
+
+def _square(v: Array, lo: Array | float, hi: Array | float) -> Array:
+    """v² inside [lo, hi], continued along its tangent outside: c² + 2c(v - c), c = v clipped."""
+    c = np.clip(v, lo, hi)
+    return c * c + 2 * c * (v - c)
+
+
+def _nonlinear(u1: Array, u2: Array, x: Array, lo: Array, hi: Array, ylo: Array, yhi: Array,
+               ) -> tuple[Array, ...]:  # fmt: skip
+    """The nonlinear terms of φ: inside the calibration range as written, outside it
+    continued along their tangent at its edge, f(ū, x̄) + ∇f(ū, x̄)·(u - ū, x - x̄) with ū,
+    x̄ the values clipped to the range. So (L1) extrapolates linearly with the slope it has
+    at the edge of its data (continuous with its first derivative there)."""
+    a, c = np.clip(u1, lo, hi), np.clip(x, ylo, yhi)
+    da, dc = u1 - a, x - c
+    return (
+        _square(u1, lo, hi),  # ū1²
+        _square(u2, lo, hi),  # ū2²
+        a * c + c * da + a * dc,  # ū1·x̄1
+        _square(x, ylo, yhi),  # x̄1²
+        a * c * c + c * c * da + 2 * a * c * dc,  # ū1·x̄1²
+    )
+
+
 def _phi(x1: Array, u_lags: Array, lo: Array, hi: Array, ylo: Array, yhi: Array) -> Array:
     """φ of (L1) for every agent (or row): x1 (M,), u_lags (LMAX, M) -> (len(TERMS), M)."""
-    ub = np.clip(u_lags[:2], lo, hi)
-    xb = np.clip(x1, ylo, yhi)
-    return np.vstack([np.ones_like(x1), x1, u_lags, ub * ub, ub[0] * xb, xb * xb, ub[0] * xb * xb])
+    x1 = _held(x1, ylo, yhi)
+    nl = _nonlinear(u_lags[0], u_lags[1], x1, lo, hi, ylo, yhi)
+    return np.vstack([np.ones_like(x1), x1, u_lags, *nl])
 
 
 def _lags(u: Array) -> Array:
@@ -225,19 +262,25 @@ def _fit(xs: Sequence[Array], ts: Sequence[Array], mask: NDArray[np.bool_]) -> A
 
 
 def _simulate(w: Array, y: Array, lags: Array, rng: tuple[float, float, float, float]) -> Array:
-    """d = y - ŷ of (L1) run as a simulation (x = ŷ) from row LMAX on, x starting at y."""
+    """d = y - ŷ of (L1) run as a simulation (x = ŷ) from row LMAX on, x starting at y:
+    the terms in x of :func:`_phi` written out for one agent, for speed."""
     lo, hi, ylo, yhi = rng
-    ub = np.clip(lags[:2], lo, hi)
     # the terms that do not involve x, for every row at once
-    base = w[0] + w[2 : 2 + LMAX] @ lags + w[_T["ū1²"]] * ub[0] ** 2 + w[_T["ū2²"]] * ub[1] ** 2
+    sq1, sq2 = _square(lags[0], lo, hi), _square(lags[1], lo, hi)
+    base = w[0] + w[2 : 2 + LMAX] @ lags + w[_T["ū1²"]] * sq1 + w[_T["ū2²"]] * sq2
     w1, wux, wxx, wuxx = (float(w[_T[t]]) for t in ("x1", "ū1·x̄1", "x̄1²", "ū1·x̄1²"))
-    u1 = ub[0].tolist()
-    b = base.tolist()
+    a_ = np.clip(lags[0], lo, hi)
+    ua, du, b = a_.tolist(), (lags[0] - a_).tolist(), base.tolist()
+    margin = EXTRAPOLATE * (yhi - ylo)
+    xlo, xhi = ylo - margin, yhi + margin
     x = float(y[LMAX - 1])
     out = []
     for k in range(LMAX, len(y)):
-        xb = min(max(x, ylo), yhi)
-        x = b[k] + w1 * x + (wux * u1[k] + wxx * xb + wuxx * u1[k] * xb) * xb
+        xr = min(max(x, xlo), xhi)
+        a, c = ua[k], min(max(xr, ylo), yhi)
+        dc = xr - c
+        x = (b[k] + w1 * xr + wux * (a * c + c * du[k] + a * dc) + wxx * (c * c + 2 * c * dc)
+             + wuxx * (a * c * c + c * c * du[k] + 2 * a * c * dc))  # fmt: skip
         out.append(x)
     return y[LMAX:] - np.array(out)
 
@@ -256,7 +299,7 @@ class _Evidence:
     @classmethod
     def start(cls, n: int) -> _Evidence:
         z = np.zeros(n)
-        return cls(z, np.ones(n), np.zeros(n, dtype=bool), z, z, z)
+        return cls(z, z, np.zeros(n, dtype=bool), z, z, z)
 
 
 def _evidence_step(
@@ -291,10 +334,11 @@ def _evidence_step(
     lf = p.forget
     mu = np.where(on, (1 - lf) * st.mu + lf * d, d)
     var = np.where(on, (1 - lf) * st.var + lf * (d - st.mu) ** 2, s2)
-    # a cleared alarm's evidence is spent: the EWMAs restart from their healthy values
+    # a cleared alarm's evidence is spent: the EWMAs restart from 0, as at the start
+    # (not from E[z²] = 1: the clipped energy of healthy data is below it)
     cleared = on & ~new_on
     m = np.where(cleared, 0.0, m)
-    e = np.where(cleared, 1.0, e)
+    e = np.where(cleared, 0.0, e)
     g = np.where(new_on, g, 0.0)
     return _Evidence(m, e, new_on, g, mu, var), a, score
 
@@ -389,11 +433,10 @@ def calibrate(runs: Sequence[tuple[Array, Array]], params: LFDParams | None = No
     n = runs[0][0].shape[1]
     if any(u.shape != y.shape or u.ndim != 2 or u.shape[1] != n for u, y in runs):
         raise ValueError("every calibration run needs u and y of the same shape (K, N)")
-    need = FOLDS * 2 * LMAX
     lengths = [max(len(u) - p.skip, 0) for u, _ in runs]
-    if min(lengths) < need:
+    if min(lengths) < MIN_SAMPLES:
         raise ValueError(
-            f"calibration needs at least {need} samples per run after the first {p.skip}, "
+            f"calibration needs at least {MIN_SAMPLES} samples per run after the first {p.skip}, "
             f"got {min(lengths)}"
         )
     segs, fold = [], []
@@ -449,10 +492,15 @@ def calibrate(runs: Sequence[tuple[Array, Array]], params: LFDParams | None = No
     # it off the calibrated trajectory then deviates by many s (docs/methods.md)
     floor = np.maximum(p.resolution * y_all.std(axis=0), 1e-12)
     s = np.maximum(np.sqrt(np.mean(d_all * d_all, axis=0)), floor)
-    ones = np.ones(n)
-    chans = np.concatenate([_run_evidence(d, s, ones, ones, p)[0] for d in held])
+    # the channels of (L3)-(L4) free of the latch (h = ∞: no alarm restarts them)
+    ones, never = np.ones(n), np.full(n, np.inf)
+    chans = np.concatenate([_run_evidence(d, s, ones, never, p)[0] for d in held])
     q = np.maximum(np.quantile(chans, CHANNEL_QUANTILE, axis=0), 1e-12)  # (3, N)
-    h = _pooled_threshold(held, s, q, p)
+    h = _pooled_threshold(held, (chans / q).max(axis=1).ravel(), s, q, p)
+    # no channel alarms on a deviation below the resolution: its level in units of d is
+    # h q_c s (the energy's h q_3 s²), held at or above the floor
+    level = np.stack([floor / s, floor / s, (floor / s) ** 2]) / h
+    q = np.maximum(q, level)
     cal["scale"] = s.tolist()
     cal["channel_scale"] = [tuple(c) for c in q.T.tolist()]
     cal["threshold"] = [h] * n
@@ -460,14 +508,14 @@ def calibrate(runs: Sequence[tuple[Array, Array]], params: LFDParams | None = No
     return replace(p, **fields)
 
 
-def _pooled_threshold(held_out: list[Array], s: Array, q: Array, p: LFDParams) -> float:
-    """h for the requested rate, from S of every agent pooled (each normalised by its own
-    calibration). The latch lengthens a false alarm beyond the sample that raised it, so
-    the rate asked of S is ``far`` divided by the mean false-alarm length measured at a
-    lower threshold (the 99 % quantile of S)."""
+def _pooled_threshold(
+    held_out: list[Array], scores: Array, s: Array, q: Array, p: LFDParams
+) -> float:
+    """h for the requested rate, from ``scores``, S of (L5) of every agent pooled (each
+    normalised by its own calibration) without the latch. The latch lengthens a false
+    alarm beyond the sample that raised it, so the rate asked of S is ``far`` divided by
+    the mean false-alarm length measured at a lower threshold (the 99 % quantile of S)."""
     n = len(s)
-    ones = np.ones(n)
-    scores = np.concatenate([_run_evidence(d, s, q, ones, p)[1] for d in held_out]).ravel()
     probe = float(np.quantile(scores, 0.99))
     alarmed = entries = 0
     for d in held_out:
