@@ -121,20 +121,19 @@ def test_terms_continue_along_their_tangent_outside_the_range() -> None:
     lo, hi, ylo, yhi = (np.array([v]) for v in (0.0, 1.0, 0.0, 2.0))
     lags = np.zeros((8, 1))
     lags[:2] = 1.25  # u(k-1), u(k-2) a quarter of the range above it
-    row = _phi(np.array([2.5]), lags, lo, hi, ylo, yhi)[:, 0]
+    x_lags = np.full((3, 1), 2.5)
+    row = _phi(x_lags, lags, lo, hi, ylo, yhi)[:, 0]
     t = dict(zip(TERMS, row, strict=True))
     assert t["u1"] == 1.25  # linear terms are not clipped
     assert t["ū1²"] == pytest.approx(1.0 + 2 * 1.0 * 0.25)  # f(1) + f'(1)·0.25
     assert t["x̄1²"] == pytest.approx(4.0 + 2 * 2.0 * 0.5)
     assert t["ū1·x̄1"] == pytest.approx(2.0 + 2.0 * 0.25 + 1.0 * 0.5)
     # inside the range the terms are the plain products
-    inside = dict(
-        zip(TERMS, _phi(np.array([1.5]), lags * 0.4, lo, hi, ylo, yhi)[:, 0], strict=True)
-    )
+    inside = dict(zip(TERMS, _phi(x_lags * 0.6, lags * 0.4, lo, hi, ylo, yhi)[:, 0], strict=True))
     assert inside["ū1·x̄1²"] == pytest.approx(0.5 * 1.5**2)
-    # x beyond the range plus one width (2.0) is held there
-    far = dict(zip(TERMS, _phi(np.array([9.0]), lags, lo, hi, ylo, yhi)[:, 0], strict=True))
-    assert far["x1"] == 4.0
+    # x beyond the range plus one width (2.0) is held there, at every lag
+    far = dict(zip(TERMS, _phi(x_lags * 3.6, lags, lo, hi, ylo, yhi)[:, 0], strict=True))
+    assert far["x1"] == far["x3"] == 4.0
 
 
 def test_cleared_alarm_restarts_the_evidence_at_zero() -> None:
@@ -144,7 +143,7 @@ def test_cleared_alarm_restarts_the_evidence_at_zero() -> None:
     on = _Evidence(np.array([3.0]), np.array([9.0]), np.array([True]), np.array([9.0]),
                    np.array([0.0]), np.array([1.0]))  # fmt: skip
     one, q = np.ones(1), np.ones((3, 1))
-    st, _, _ = _evidence_step(on, np.zeros(1), one, q, np.full(1, 5.0), p)
+    st, _, _ = _evidence_step(on, np.zeros(1), one, one, q, np.full(1, 5.0), p)
     assert not st.on[0] and st.m[0] == 0.0 and st.e[0] == 0.0
     start = _Evidence.start(1)
     assert start.m[0] == 0.0 and start.e[0] == 0.0
@@ -161,6 +160,55 @@ def test_noise_free_calibration_floors_every_level() -> None:
     assert np.all(h * q[:, 0] * s >= floor * (1 - 1e-9))
     assert np.all(h * q[:, 1] * s >= floor * (1 - 1e-9))
     assert np.all(h * q[:, 2] * s * s >= floor**2 * (1 - 1e-9))
+
+
+def _second_order_loop(seed: int, bias: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(u, y) of a closed loop that is not mfdiag's: six resonant second-order plants
+    (poles 0.85∠±0.33 rad) on a ring, tracking a sine and square-wave reference under PI
+    control with neighbour coupling, sensor noise 0.01; a sensor bias on agent 2 over
+    steps 300-399."""
+    rng = np.random.default_rng(seed)
+    n, k_n = 6, 600
+    x, y, u = np.zeros((k_n, n)), np.zeros((k_n, n)), np.zeros((k_n, n))
+    integ = np.zeros(n)
+    t = np.arange(k_n)
+    ref = 2.0 + np.sin(2 * np.pi * t / 150) + 0.5 * np.sign(np.sin(2 * np.pi * t / 230))
+    for k in range(2, k_n):
+        x[k] = 1.6 * x[k - 1] - 0.72 * x[k - 2] + 0.08 * u[k - 1] + 0.04 * u[k - 2]
+        y[k] = x[k] + 0.01 * rng.standard_normal(n)
+        if 300 <= k < 400:
+            y[k, 2] += bias
+        e = ref[k] - y[k] + 0.3 * (np.roll(y[k], 1) + np.roll(y[k], -1) - 2 * y[k])
+        integ += 0.05 * e
+        u[k] = 2.0 * e + integ
+    return u, y
+
+
+def test_second_order_plant_gets_output_lags() -> None:
+    """A resonant plant needs two output lags: the calibration picks a structure with
+    them, a bias of 10 σ is followed for as long as it lasts, and healthy runs of other
+    seeds stay within 10× of the requested rate. With one output lag at most the best model left
+    5.5 σ of error and the bias went unseen (missed-detection rate 1.0)."""
+    cal = calibrate([_second_order_loop(seed) for seed in (100, 101)])
+    assert all(name in ("arx22", "arx33", "narx22") for name in cal.structure)
+    alarms = samples = 0
+    for seed in range(4):
+        u, y = _second_order_loop(seed)
+        det = LFD(cal, 6)
+        a = np.array([det.step(u[k], y[k]).alarm for k in range(len(u))])[100:]
+        alarms, samples = alarms + int(a.sum()), samples + a.size
+    # measured 0.0054 against the requested 0.001: least squares fits of a resonant ARX
+    # to noisy outputs are biased, and a false alarm's simulation drifts in the
+    # reference's transients (docs/methods.md, "Where LFD loses")
+    assert alarms / samples <= 0.01, (alarms, samples)
+    u, y = _second_order_loop(7, bias=0.1)
+    det = LFD(cal, 6)
+    out = [det.step(u[k], y[k]) for k in range(len(u))]
+    alarm = np.array([o.alarm for o in out])
+    est = np.array([o.fault_estimate for o in out])
+    assert alarm[300:400, 2].mean() >= 0.98
+    assert not alarm[400:405, 2].any()  # cleared when the bias ends
+    assert abs(float(np.median(est[310:400, 2])) - 0.1) < 0.01
 
 
 def test_calibration_rejects_wrong_agent_count(ring_calibration: LFDParams) -> None:

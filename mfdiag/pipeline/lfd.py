@@ -6,13 +6,13 @@ instead learns, from normal operation, what each agent's output is for the input
 given and its own fault-free past, and follows the difference for as long as it lasts.
 Per agent i, from its own data only:
 
-    ŷ(k) = wᵀ φ(x(k-1), u(k-1), …, u(k-nb))                                    (L1)
+    ŷ(k) = wᵀ φ(x(k-1), …, x(k-na), u(k-1), …, u(k-nb))                        (L1)
     d(k) = y(k) - ŷ(k),   z(k) = d(k) / s,   x(k) = y(k) - F̂(k)                 (L2)
 
-φ holds a constant, x(k-1), the lagged inputs and, in the nonlinear structures, products
-of the first lags, continued along their tangent outside the calibration range (so the
-model extrapolates linearly with the slope it has at the edge of its data):
-a polynomial NARX or Hammerstein FIR data model (Ljung 1999, System Identification,
+φ holds a constant, up to three lagged x, the lagged inputs and, in the nonlinear
+structures, products of the first lags, continued along their tangent outside the
+calibration range (so the model extrapolates linearly with the slope it has at the edge
+of its data): a polynomial NARX or Hammerstein FIR data model (Ljung 1999, System Identification,
 §5.2), fitted by ridge least squares on fault-free data, its structure chosen per agent
 by held-out simulation error. Only past inputs enter: in a closed loop u(k) already
 reacts to y(k). x is the output with the current fault estimate removed: while healthy,
@@ -65,26 +65,32 @@ Array = NDArray[np.float64]
 
 #: the longest input memory of any structure
 LMAX = 8
+#: the longest output memory of any structure (na of (L1))
+XMAX = 3
 #: the regressors φ of (L1); a bar marks a term continued linearly outside the calibration
 #: range (:func:`_nonlinear`)
 TERMS: tuple[str, ...] = (
-    "1", "x1", *(f"u{j}" for j in range(1, LMAX + 1)),
+    "1", *(f"x{j}" for j in range(1, XMAX + 1)), *(f"u{j}" for j in range(1, LMAX + 1)),
     "ū1²", "ū2²", "ū1·x̄1", "x̄1²", "ū1·x̄1²",
 )  # fmt: skip
 _T = {t: i for i, t in enumerate(TERMS)}
 _FIR = ("1", "u1", "u2", "u3", "u4", "u5", "u6", "u7", "u8")
 _NL = ("ū1·x̄1", "x̄1²", "ū1²", "ū1·x̄1²")
-#: candidate structures of (L1), by name: the terms each uses
+#: candidate structures of (L1), by name (fir<nb>, [n]arx<na><nb>, q: squared inputs):
+#: the terms each uses
 STRUCTURES: dict[str, tuple[str, ...]] = {
     "fir2": _FIR[:3],
     "fir3": _FIR[:4],
     "fir5": _FIR[:6],
     "fir3q": (*_FIR[:4], "ū1²", "ū2²"),
     "fir8q": (*_FIR, "ū1²", "ū2²"),
-    "arx1": ("1", "x1", "u1"),
-    "arx2": ("1", "x1", "u1", "u2"),
-    "narx1": ("1", "x1", "u1", *_NL),
-    "narx2": ("1", "x1", "u1", "u2", *_NL),
+    "arx11": ("1", "x1", "u1"),
+    "arx12": ("1", "x1", "u1", "u2"),
+    "arx22": ("1", "x1", "x2", "u1", "u2"),
+    "arx33": ("1", "x1", "x2", "x3", "u1", "u2", "u3"),
+    "narx11": ("1", "x1", "u1", *_NL),
+    "narx12": ("1", "x1", "u1", "u2", *_NL),
+    "narx22": ("1", "x1", "x2", "u1", "u2", *_NL),
 }
 #: the quantile of each channel that normalises it in (L5)
 CHANNEL_QUANTILE = 0.95
@@ -119,10 +125,11 @@ class LFDParams:
         The least deviation reported, as a fraction of the output's standard deviation
         in the calibration data: s of (L2) and every channel's alarm level in units of d
         are at least this floor (only noise-free data reach it).
-    structure, coef, u_low, u_high, y_low, y_high, scale, channel_scale, threshold
+    structure, coef, u_low, u_high, y_low, y_high, scale, sim_scale, channel_scale, threshold
         A calibration (:func:`calibrate`), per agent: the structure's name, w of (L1)
         over every term of :data:`TERMS` (0 where the structure has none), the input and
-        output ranges of the clipped terms, s of (L2), q_1…q_3 of (L5), and h.
+        output ranges of the nonlinear terms, s of (L2), the spread s_sim of (L1) run as
+        a simulation (the healthy model of (L6)), q_1…q_3 of (L5), and h.
     """
 
     far: float = 0.001
@@ -140,6 +147,7 @@ class LFDParams:
     y_low: tuple[float, ...] = ()
     y_high: tuple[float, ...] = ()
     scale: tuple[float, ...] = ()
+    sim_scale: tuple[float, ...] = ()
     channel_scale: tuple[tuple[float, ...], ...] = ()
     threshold: tuple[float, ...] = ()
 
@@ -155,9 +163,13 @@ class LFDParams:
         check_positive("exit", self.exit)
         check_positive("resolution", self.resolution, allow_zero=True)
         n = len(self.structure)
-        per_agent = (self.coef, self.u_low, self.u_high, self.y_low, self.y_high, self.scale)
-        if any(len(t) != n for t in (*per_agent, self.channel_scale, self.threshold)):
-            raise ValueError("a calibration needs one entry per agent in every field")
+        short = [k for k in _CALIBRATION if len(getattr(self, k)) != n]
+        if short:
+            raise ValueError(
+                f"a calibration needs one entry per agent in every field; {short[0]} has "
+                f"{len(getattr(self, short[0]))} for {n} agents (a file from another "
+                "mfdiag version? run mfdiag calibrate again)"
+            )
         for i in range(n):
             if self.structure[i] not in STRUCTURES:
                 raise ValueError(
@@ -165,9 +177,12 @@ class LFDParams:
                     f"known: {', '.join(STRUCTURES)}"
                 )
             if len(self.coef[i]) != len(TERMS) or not all(math.isfinite(v) for v in self.coef[i]):
-                raise ValueError(f"agent {i}: coef needs {len(TERMS)} finite values")
-            if not (self.scale[i] > 0 and self.threshold[i] > 0):
-                raise ValueError(f"agent {i}: scale and threshold must be > 0")
+                raise ValueError(
+                    f"agent {i}: coef needs {len(TERMS)} finite values, one per term of (L1) "
+                    "(a file from another mfdiag version? run mfdiag calibrate again)"
+                )
+            if not (self.scale[i] > 0 and self.sim_scale[i] > 0 and self.threshold[i] > 0):
+                raise ValueError(f"agent {i}: scale, sim_scale and threshold must be > 0")
             if not (self.u_low[i] <= self.u_high[i] and self.y_low[i] <= self.y_high[i]):
                 raise ValueError(f"agent {i}: a range's low end is above its high end")
             if len(self.channel_scale[i]) != 3 or min(self.channel_scale[i]) <= 0:
@@ -184,7 +199,7 @@ class LFDParams:
 
 
 _CALIBRATION = ("structure", "coef", "u_low", "u_high", "y_low", "y_high", "scale",
-                "channel_scale", "threshold")  # fmt: skip
+                "sim_scale", "channel_scale", "threshold")  # fmt: skip
 
 
 @dataclass(frozen=True, slots=True)
@@ -232,11 +247,12 @@ def _nonlinear(u1: Array, u2: Array, x: Array, lo: Array, hi: Array, ylo: Array,
     )
 
 
-def _phi(x1: Array, u_lags: Array, lo: Array, hi: Array, ylo: Array, yhi: Array) -> Array:
-    """φ of (L1) for every agent (or row): x1 (M,), u_lags (LMAX, M) -> (len(TERMS), M)."""
-    x1 = _held(x1, ylo, yhi)
-    nl = _nonlinear(u_lags[0], u_lags[1], x1, lo, hi, ylo, yhi)
-    return np.vstack([np.ones_like(x1), x1, u_lags, *nl])
+def _phi(x_lags: Array, u_lags: Array, lo: Array, hi: Array, ylo: Array, yhi: Array) -> Array:
+    """φ of (L1) for every agent (or row): x_lags (XMAX, M) and u_lags (LMAX, M), row j-1
+    holding lag j -> (len(TERMS), M)."""
+    x_lags = _held(x_lags, ylo, yhi)
+    nl = _nonlinear(u_lags[0], u_lags[1], x_lags[0], lo, hi, ylo, yhi)
+    return np.vstack([np.ones_like(x_lags[0]), x_lags, u_lags, *nl])
 
 
 def _lags(u: Array) -> Array:
@@ -267,21 +283,25 @@ def _simulate(w: Array, y: Array, lags: Array, rng: tuple[float, float, float, f
     lo, hi, ylo, yhi = rng
     # the terms that do not involve x, for every row at once
     sq1, sq2 = _square(lags[0], lo, hi), _square(lags[1], lo, hi)
-    base = w[0] + w[2 : 2 + LMAX] @ lags + w[_T["ū1²"]] * sq1 + w[_T["ū2²"]] * sq2
-    w1, wux, wxx, wuxx = (float(w[_T[t]]) for t in ("x1", "ū1·x̄1", "x̄1²", "ū1·x̄1²"))
+    base = w[0] + w[_T["u1"] : _T["u1"] + LMAX] @ lags + w[_T["ū1²"]] * sq1 + w[_T["ū2²"]] * sq2
+    w1, w2, w3, wux, wxx, wuxx = (
+        float(w[_T[t]]) for t in ("x1", "x2", "x3", "ū1·x̄1", "x̄1²", "ū1·x̄1²")
+    )
     a_ = np.clip(lags[0], lo, hi)
     ua, du, b = a_.tolist(), (lags[0] - a_).tolist(), base.tolist()
     margin = EXTRAPOLATE * (yhi - ylo)
     xlo, xhi = ylo - margin, yhi + margin
-    x = float(y[LMAX - 1])
+    # x(k-1), x(k-2), x(k-3), held
+    x1, x2, x3 = (min(max(float(y[LMAX - j]), xlo), xhi) for j in (1, 2, 3))
     out = []
     for k in range(LMAX, len(y)):
-        xr = min(max(x, xlo), xhi)
-        a, c = ua[k], min(max(xr, ylo), yhi)
-        dc = xr - c
-        x = (b[k] + w1 * xr + wux * (a * c + c * du[k] + a * dc) + wxx * (c * c + 2 * c * dc)
+        a, c = ua[k], min(max(x1, ylo), yhi)
+        dc = x1 - c
+        x = (b[k] + w1 * x1 + w2 * x2 + w3 * x3 + wux * (a * c + c * du[k] + a * dc)
+             + wxx * (c * c + 2 * c * dc)
              + wuxx * (a * c * c + c * c * du[k] + 2 * a * c * dc))  # fmt: skip
         out.append(x)
+        x1, x2, x3 = min(max(x, xlo), xhi), x1, x2
     return y[LMAX:] - np.array(out)
 
 
@@ -303,9 +323,12 @@ class _Evidence:
 
 
 def _evidence_step(
-    st: _Evidence, d: Array, s: Array, q: Array, thr: Array, p: LFDParams
+    st: _Evidence, d: Array, s: Array, s_sim: Array, q: Array, thr: Array, p: LFDParams
 ) -> tuple[_Evidence, Array, Array]:
-    """One step of (L3)-(L6) for every agent: (state, a / q of shape (3, N), S / h)."""
+    """One step of (L3)-(L6) for every agent: (state, a / q of shape (3, N), S / h).
+
+    s is the spread of healthy one-step deviations, s_sim that of simulated ones: while
+    an alarm is on, (L1) runs as a simulation, so (L6) judges d against N(0, s_sim²)."""
     z = d / s
     lam = p.lam
     # (L3)-(L4)
@@ -316,14 +339,14 @@ def _evidence_step(
     score = a.max(axis=0) / thr
     on = st.on
     # (L6): ℓ = ln N(d; 0, s²) - ln N(d; μ_f, σ_f²), judged by the fault model so far
-    s2 = s * s
+    s2 = s_sim * s_sim
     fvar = np.maximum(st.var, s2)
     ratio = fvar / s2
     log_ratio = np.log(ratio)
     llr = 0.5 * ((d - st.mu) ** 2 / fvar - d * d / s2 + log_ratio)
     # the instant channel alone above h resets the CUSUM; the smoothed channels still
     # remember a fault that has just ended, so they may raise an alarm but not hold one
-    strong = a[0] > thr
+    strong = np.abs(d) / (s_sim * q[0]) > thr
     g = np.where(on & ~strong, np.maximum(0.0, st.g + llr), 0.0)
     # a fault model that has drifted back to "healthy" explains nothing: the alarm also
     # ends when its Kullback-Leibler divergence from N(0, s²) is below ½ (|μ_f| < s)
@@ -344,7 +367,7 @@ def _evidence_step(
 
 
 def _run_evidence(
-    d: Array, s: Array, q: Array, thr: Array, p: LFDParams
+    d: Array, s: Array, s_sim: Array, q: Array, thr: Array, p: LFDParams
 ) -> tuple[Array, Array, NDArray[np.bool_]]:
     """(L3)-(L6) over a run d (K, N): (a / q (K, 3, N), S / h (K, N), alarms (K, N))."""
     k_n, n = d.shape
@@ -352,7 +375,7 @@ def _run_evidence(
     chans, scores = np.empty((k_n, 3, n)), np.empty((k_n, n))
     alarms = np.empty((k_n, n), dtype=bool)
     for k in range(k_n):
-        st, chans[k], scores[k] = _evidence_step(st, d[k], s, q, thr, p)
+        st, chans[k], scores[k] = _evidence_step(st, d[k], s, s_sim, q, thr, p)
         alarms[k] = st.on
     return chans, scores, alarms
 
@@ -448,6 +471,7 @@ def calibrate(runs: Sequence[tuple[Array, Array]], params: LFDParams | None = No
             fold.append(j)
     cal: dict[str, list[Any]] = {k: [] for k in _CALIBRATION}
     held = [np.empty((len(u) - LMAX, n)) for u, _ in segs]  # one-step d per segment
+    fold_coef: list[list[tuple[float, ...]]] = [[] for _ in range(FOLDS)]  # w per fold
     for i in range(n):
         ui = [u[:, i] for u, _ in segs]
         yi = [y[:, i] for _, y in segs]
@@ -455,35 +479,38 @@ def calibrate(runs: Sequence[tuple[Array, Array]], params: LFDParams | None = No
                min(float(v.min()) for v in yi), max(float(v.max()) for v in yi))  # fmt: skip
         lags = [_lags(v) for v in ui]
         lo, hi, ylo, yhi = (np.array([v]) for v in rng)
-        rows = [_phi(v[LMAX - 1 : -1], lg[:, LMAX:], lo, hi, ylo, yhi).T
+        rows = [_phi(_lags(v)[:XMAX, LMAX:], lg[:, LMAX:], lo, hi, ylo, yhi).T
                 for v, lg in zip(yi, lags, strict=True)]  # fmt: skip
         targets = [v[LMAX:] for v in yi]
-        best: tuple[float, str, list[Array]] | None = None
+        best: tuple[float, str, list[Array], list[Array]] | None = None
         for name, terms in STRUCTURES.items():
             mask = np.isin(np.array(TERMS), terms)
             one_step: list[Array] = [np.empty(0)] * len(segs)
-            sim = []
+            sim, ws = [], []
             for j in range(FOLDS):
                 rest = [s for s, f in enumerate(fold) if f != j]
-                w = _fit([rows[s] for s in rest], [targets[s] for s in rest], mask)
+                ws.append(_fit([rows[s] for s in rest], [targets[s] for s in rest], mask))
                 for s in (s for s, f in enumerate(fold) if f == j):
-                    one_step[s] = targets[s] - rows[s] @ w
-                    sim.append(_simulate(w, yi[s], lags[s], rng))
+                    one_step[s] = targets[s] - rows[s] @ ws[j]
+                    sim.append(_simulate(ws[j], yi[s], lags[s], rng))
             err = float(np.mean(np.concatenate(sim) ** 2))
             if not math.isfinite(err):
                 continue
             if best is None or err < best[0] * (1 - 1e-2):  # a bigger model must earn it
-                best = (err, name, one_step)
+                best = (err, name, one_step, ws)
         if best is None:
             raise ValueError(f"agent {i}: no data model fits the calibration data")
-        _, name, ds = best
+        err, name, ds, ws = best
         for s, dd in enumerate(ds):
             held[s][:, i] = dd
+        for j in range(FOLDS):
+            fold_coef[j].append(tuple(ws[j].tolist()))
         mask = np.isin(np.array(TERMS), STRUCTURES[name])
         w = _fit(rows, targets, mask)
         for key, val in (("structure", name), ("coef", tuple(w.tolist())),
                          ("u_low", rng[0]), ("u_high", rng[1]),
-                         ("y_low", rng[2]), ("y_high", rng[3])):  # fmt: skip
+                         ("y_low", rng[2]), ("y_high", rng[3]),
+                         ("sim_scale", math.sqrt(err))):  # fmt: skip
             cal[key].append(val)
     d_all = np.vstack(held)
     y_all = np.vstack([y for _, y in segs])
@@ -492,38 +519,38 @@ def calibrate(runs: Sequence[tuple[Array, Array]], params: LFDParams | None = No
     # it off the calibrated trajectory then deviates by many s (docs/methods.md)
     floor = np.maximum(p.resolution * y_all.std(axis=0), 1e-12)
     s = np.maximum(np.sqrt(np.mean(d_all * d_all, axis=0)), floor)
+    cal["scale"] = s.tolist()
+    cal["sim_scale"] = np.maximum(cal["sim_scale"], s).tolist()
     # the channels of (L3)-(L4) free of the latch (h = ∞: no alarm restarts them)
     ones, never = np.ones(n), np.full(n, np.inf)
-    chans = np.concatenate([_run_evidence(d, s, ones, never, p)[0] for d in held])
+    chans = np.concatenate([_run_evidence(d, s, s, ones, never, p)[0] for d in held])
     q = np.maximum(np.quantile(chans, CHANNEL_QUANTILE, axis=0), 1e-12)  # (3, N)
-    h = _pooled_threshold(held, (chans / q).max(axis=1).ravel(), s, q, p)
-    # no channel alarms on a deviation below the resolution: its level in units of d is
-    # h q_c s (the energy's h q_3 s²), held at or above the floor
-    level = np.stack([floor / s, floor / s, (floor / s) ** 2]) / h
-    q = np.maximum(q, level)
-    cal["scale"] = s.tolist()
     cal["channel_scale"] = [tuple(c) for c in q.T.tolist()]
-    cal["threshold"] = [h] * n
-    fields: dict[str, Any] = {k: tuple(v) for k, v in cal.items()}
-    return replace(p, **fields)
-
-
-def _pooled_threshold(
-    held_out: list[Array], scores: Array, s: Array, q: Array, p: LFDParams
-) -> float:
-    """h for the requested rate, from ``scores``, S of (L5) of every agent pooled (each
-    normalised by its own calibration) without the latch. The latch lengthens a false
-    alarm beyond the sample that raised it, so the rate asked of S is ``far`` divided by
-    the mean false-alarm length measured at a lower threshold (the 99 % quantile of S)."""
-    n = len(s)
-    probe = float(np.quantile(scores, 0.99))
+    scores = (chans / q).max(axis=1).ravel()
+    # the latch lengthens a false alarm beyond the sample that raised it: the rate asked
+    # of S is far / D, D the mean false-alarm length of the held-out folds' own models
+    # run as the stream does, at a lower threshold (the 99 % quantile of S)
+    cal["threshold"] = [float(np.quantile(scores, 0.99))] * n
+    probe = replace(p, skip=0, **_fields(cal))
     alarmed = entries = 0
-    for d in held_out:
-        a = _run_evidence(d, s, q, np.full(n, probe), p)[2]
+    for (u, y), j in zip(segs, fold, strict=True):
+        det = LFD(replace(probe, coef=tuple(fold_coef[j])), n)
+        a = np.array([det.step(u[k], y[k]).alarm for k in range(len(u))])[LMAX:]
         alarmed += int(a.sum())
         entries += int((a[1:] & ~a[:-1]).sum() + a[0].sum())
     length = max(alarmed / entries, 1.0) if entries else 1.0
-    return max(threshold_for(scores, p.far / length), 1e-9)
+    h = max(threshold_for(scores, p.far / length), 1e-9)
+    # no channel alarms on a deviation below the resolution: its level in units of d is
+    # h q_c s (the energy's h q_3 s²), held at or above the floor
+    level = np.stack([floor / s, floor / s, (floor / s) ** 2]) / h
+    cal["channel_scale"] = [tuple(c) for c in np.maximum(q, level).T.tolist()]
+    cal["threshold"] = [h] * n
+    return replace(p, **_fields(cal))
+
+
+def _fields(cal: dict[str, list[Any]]) -> dict[str, Any]:
+    """The calibration fields of LFDParams from per-agent lists."""
+    return {k: tuple(v) for k, v in cal.items()}
 
 
 # ----- the streaming stage ----------------------------------------------------------------
@@ -564,7 +591,7 @@ class LFD:
         n = self.n_agents
         self._k = 0
         self._u_lags = np.zeros((LMAX, n))  # row j: u(k-1-j)
-        self._x = np.zeros(n)  # x(k-1) of (L2)
+        self._x_lags = np.zeros((XMAX, n))  # row j: x(k-1-j) of (L2)
         self._warm: list[tuple[Array, Array]] = []  # online calibration samples
         self._ev = _Evidence.start(n)
         self._set(self.params if self.params.calibrated else None)
@@ -576,7 +603,7 @@ class LFD:
             return
         self._w = np.array(c.coef).T  # (len(TERMS), N)
         self._rng = tuple(np.array(v) for v in (c.u_low, c.u_high, c.y_low, c.y_high))
-        self._s = np.array(c.scale)
+        self._s, self._s_sim = np.array(c.scale), np.array(c.sim_scale)
         self._q = np.array(c.channel_scale).T  # (3, N)
         self._thr = np.array(c.threshold)
         # a calibration file: ready where calibration data start (skip + LMAX, as in
@@ -598,24 +625,25 @@ class LFD:
                 self._set(calibrate([(us, ys)], replace(p, skip=0)))
             return self._not_ready(u, y)
         # (L1)-(L2): d(k) = y(k) - ŷ(k) from x(k-1) and the inputs before k
-        y_hat = (self._w * _phi(self._x, self._u_lags, *self._rng)).sum(axis=0)
+        y_hat = (self._w * _phi(self._x_lags, self._u_lags, *self._rng)).sum(axis=0)
         d = y - y_hat
         if k < self._ready_from:
             return self._not_ready(u, y)
-        self._ev, _, score = _evidence_step(self._ev, d, self._s, self._q, self._thr, p)
+        self._ev, _, score = _evidence_step(
+            self._ev, d, self._s, self._s_sim, self._q, self._thr, p
+        )
         on = self._ev.on
         # (L7); x(k) = y(k) - F̂(k): the simulated output while the alarm is on
         f_hat = np.where(on, d, 0.0)
-        self._x = y - f_hat
-        self._push(u)
+        self._push(u, y - f_hat)
         return LFDResult(score, d, on, f_hat, True)  # on is a new array every step
 
     def _not_ready(self, u: Array, y: Array) -> LFDResult:
-        self._x = y
-        self._push(u)
+        self._push(u, y)
         z = np.zeros(self.n_agents)
         return LFDResult(z, z, np.zeros(self.n_agents, dtype=bool), z, False)
 
-    def _push(self, u: Array) -> None:
-        self._u_lags[1:] = self._u_lags[:-1]
-        self._u_lags[0] = u
+    def _push(self, u: Array, x: Array) -> None:
+        for lags, v in ((self._u_lags, u), (self._x_lags, x)):
+            lags[1:] = lags[:-1]
+            lags[0] = v
