@@ -1,23 +1,27 @@
-"""``mfdiag calibrate``: learn LFD's data model and threshold from logs of normal operation.
+"""``mfdiag calibrate``: learn, from logs of normal operation, what LFD and the Kalman
+filter need (LFD's data model and threshold; the filter's Q, R and gate).
 
 Each log is read through the same mapping as ``mfdiag replay`` and must be fault-free:
 a log whose ground truth flags a fault anywhere is refused, as is one too short to
-calibrate on. The result is a parameter file (``[monitor.lfd]``) that ``replay``,
-``score`` and ``regress`` accept as ``--params`` (docs/methods.md).
+calibrate on. The result is a parameter file (``[monitor.lfd]``, ``[monitor.kf]``) that
+``replay``, ``score`` and ``regress`` accept as ``--params`` (docs/methods.md).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mfdiag.pipeline.lfd import LFDParams, calibrate
+from mfdiag.pipeline.kalman import calibrate_kf
+from mfdiag.pipeline.lfd import calibrate
+from mfdiag.pipeline.monitor import MonitorParams
 from mfdiag.replay.logs import EXIT_BAD_INPUT, LogError, Mapping, open_log
 
-__all__ = ["CalibrationError", "calibrate_logs", "read_healthy"]
+__all__ = ["CalibrationError", "calibrate_logs", "calibrate_monitor", "read_healthy"]
 
 
 class CalibrationError(Exception):
@@ -54,10 +58,23 @@ def read_healthy(path: Path, mapping: Mapping | None = None) -> tuple[np.ndarray
     return np.array(us), np.array(ys)
 
 
+def calibrate_monitor(
+    runs: Sequence[tuple[np.ndarray, np.ndarray]], monitor: MonitorParams
+) -> MonitorParams:
+    """``monitor`` with every method that learns from normal operation calibrated on
+    ``runs`` ((u, y) of shape (K, N)): LFD (:func:`mfdiag.pipeline.lfd.calibrate`) and the
+    Kalman filter (:func:`mfdiag.pipeline.kalman.calibrate_kf`, its α set to LFD's far).
+    MF-DSMO keeps the paper's threshold (7)/(68). Raises ValueError on unusable runs."""
+    lfd = calibrate(runs, monitor.lfd)
+    kf = calibrate_kf(runs, dataclasses.replace(monitor.kf, alpha=lfd.far), monitor.ppd)
+    return dataclasses.replace(monitor, lfd=lfd, kf=kf)
+
+
 def calibrate_logs(
-    paths: Sequence[Path], mapping: Mapping | None = None, settings: LFDParams | None = None
-) -> tuple[LFDParams, dict[str, Any]]:
-    """LFD calibrated on ``paths`` (``settings``' options kept), and a summary."""
+    paths: Sequence[Path], mapping: Mapping | None = None, settings: MonitorParams | None = None
+) -> tuple[MonitorParams, dict[str, Any]]:
+    """``settings`` (default: MonitorParams()) with LFD and the Kalman filter calibrated
+    on ``paths``, and a summary."""
     runs = [read_healthy(p, mapping) for p in paths]
     n = {u.shape[1] for u, _ in runs}
     if len(n) != 1:
@@ -66,16 +83,17 @@ def calibrate_logs(
             "system on its own logs"
         )
     try:
-        cal = calibrate(runs, settings)
+        cal = calibrate_monitor(runs, settings or MonitorParams())
     except ValueError as exc:
         raise CalibrationError(f"{paths[0]}: {exc}") from None
     summary: dict[str, Any] = {
         "logs": [str(p) for p in paths],
         "steps": [len(u) for u, _ in runs],
         "n_agents": n.pop(),
-        "far": cal.far,
-        "structure": list(cal.structure),
-        "scale": [round(v, 6) for v in cal.scale],
-        "threshold": round(cal.threshold[0], 6),
+        "far": cal.lfd.far,
+        "structure": list(cal.lfd.structure),
+        "scale": [round(v, 6) for v in cal.lfd.scale],
+        "threshold": round(cal.lfd.threshold[0], 6),
+        "kf_gate": round(cal.kf.gate, 6),
     }
     return cal, summary

@@ -442,7 +442,8 @@ def calibrate(
     params: ParamsOption = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
-    """Learn LFD's data model and threshold from fault-free logs; write a parameter file."""
+    """Learn LFD's data model and threshold and the Kalman filter's Q, R and gate from
+    fault-free logs; write a parameter file."""
     import dataclasses
 
     from mfdiag.calibrate import CalibrationError, calibrate_logs
@@ -450,18 +451,18 @@ def calibrate(
 
     base = _params("calibrate", params)
     try:
-        settings = dataclasses.replace(base.monitor.lfd, far=far)
+        lfd = dataclasses.replace(base.monitor.lfd, far=far)
     except ValueError as exc:
         raise _fail("calibrate", str(exc), 2) from None
     mp = _mapping("calibrate", mapping, u, y, None, agents, topology, _columns(
         time_col, time_unit, agent_col, u_col, y_col))  # fmt: skip
     try:
-        cal, summary = calibrate_logs(logs, mp, settings)
+        cal, summary = calibrate_logs(logs, mp, dataclasses.replace(base.monitor, lfd=lfd))
     except CalibrationError as exc:
         raise _fail("calibrate", str(exc), exc.exit_code) from None
     except KeyboardInterrupt:
         raise _fail("calibrate", "interrupted; nothing written", EXIT_INTERRUPTED) from None
-    merged = dataclasses.replace(base, monitor=dataclasses.replace(base.monitor, lfd=cal))
+    merged = dataclasses.replace(base, monitor=cal)
     try:
         write_params(merged, out, "mfdiag calibrate " + " ".join(str(p) for p in logs))
     except OSError as exc:

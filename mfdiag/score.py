@@ -157,7 +157,7 @@ def score(
                 estimator=est,
                 score_from=score_from,
                 background_writer=False,
-                monitor=calibrations[key] if det == "lfd" else base_monitor,
+                monitor=calibrations[key],
             )
             m = replay(open_log(logdir / "log.mcap"), rep_dir, opts).metrics["methods"]
             if det not in figures:
@@ -187,15 +187,16 @@ def score(
 
 
 def calibrated(s: SuiteScenario, monitor: MonitorParams) -> MonitorParams:
-    """``monitor`` with LFD calibrated on fault-free runs of ``s``'s system."""
-    from mfdiag.pipeline.lfd import calibrate
+    """``monitor`` with LFD and the Kalman filter calibrated on fault-free runs of ``s``'s
+    system (:func:`mfdiag.calibrate.calibrate_monitor`)."""
+    from mfdiag.calibrate import calibrate_monitor
 
     runs = []
     for seed in s.calibration_seeds:
         healthy = dataclasses.replace(s.scenario, fault=None, seed=seed)
         r = simulate(healthy)
         runs.append((r.u, r.y))
-    return dataclasses.replace(monitor, lfd=calibrate(runs, monitor.lfd))
+    return calibrate_monitor(runs, monitor)
 
 
 def _aggregate(rows: list[dict[str, Any]], kinds: list[str]) -> dict[str, Any]:

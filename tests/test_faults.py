@@ -150,3 +150,36 @@ def test_kalman_fault_state_tracks_a_bias() -> None:
     f = np.array([e.fault_estimate[0] for e in est])
     assert abs(f[1990]) < 0.05 and f[2005] > 0.05
     assert est[2000].score[0] > bank.threshold, "the step is detected at once"
+
+
+def test_kalman_calibration_on_separate_runs() -> None:
+    """calibrate_kf's q and r are the window estimate's formulas: on the same samples they
+    agree to rounding; its gate holds the requested α on healthy runs of other seeds,
+    where the χ² gate of a Gaussian innovation does not."""
+    from mfdiag.pipeline.kalman import calibrate_kf
+    from mfdiag.pipeline.monitor import Monitor, MonitorParams, run_monitor
+
+    sc, r = run(None, noise=0.01, seed=3)
+    mp = MonitorParams(detector="kf", estimator="kf")
+    mon = Monitor(mp, sc.topology)
+    run_monitor(mon, r.u, r.y)
+    assert mon.kalman is not None
+    n = mp.kf.skip + mp.kf.window  # the window covers steps skip … skip + window - 1
+    cal = calibrate_kf([(r.u[:n], r.y[:n])], mp.kf, mp.ppd)
+    np.testing.assert_allclose(cal.q, mon.kalman.q, rtol=1e-9)
+    np.testing.assert_allclose(cal.r, mon.kalman.r, rtol=1e-9)
+    runs = [run(None, noise=0.01, seed=s)[1] for s in (1000, 1001, 1002, 1003)]
+    cal = calibrate_kf([(x.u, x.y) for x in runs], mp.kf, mp.ppd)
+    assert cal.calibrated and cal.gate > 0
+    rates = {}
+    for name, kf in (("calibrated", cal), ("window", mp.kf)):
+        params = dataclasses.replace(mp, kf=kf)
+        alarms = samples = 0
+        for seed in range(6):
+            x = run(None, noise=0.01, seed=seed)[1]
+            trace = run_monitor(Monitor(params, sc.topology), x.u, x.y)
+            alarms += int(trace.alarm[101:].sum())
+            samples += trace.alarm[101:].size
+        rates[name] = alarms / samples
+    assert rates["calibrated"] <= 0.003, rates
+    assert rates["window"] > rates["calibrated"], rates

@@ -237,11 +237,14 @@ def test_calibrate_command(tmp_path: Path) -> None:
     code, _, err = _cli("calibrate", str(tmp_path / "h101" / "log.mcap"),
                         str(tmp_path / "h102" / "log.parquet"), "--out", str(out))  # fmt: skip
     assert code == 0, err
-    cal = load_params(out).monitor.lfd
-    assert cal.calibrated and cal.far == 0.001
-    code, _, err = _cli("replay", str(tmp_path / "h101" / "log.mcap"), "--params", str(out),
-                        "--out", str(tmp_path / "rep"), "--quiet")  # fmt: skip
-    assert code == 0, err
+    mon = load_params(out).monitor
+    assert mon.lfd.calibrated and mon.lfd.far == 0.001
+    # the Kalman filter is calibrated too, with LFD's rate as its α
+    assert mon.kf.calibrated and len(mon.kf.q) == 3 and mon.kf.alpha == 0.001
+    for flags in ((), ("--detector", "kf", "--estimator", "kf")):
+        code, _, err = _cli("replay", str(tmp_path / "h101" / "log.mcap"), "--params", str(out),
+                            "--out", str(tmp_path / "rep"), "--quiet", *flags)  # fmt: skip
+        assert code == 0, err
 
 
 def test_calibrate_refuses_faulty_or_short_logs(tmp_path: Path) -> None:

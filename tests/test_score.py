@@ -62,14 +62,17 @@ def test_small_suite_scorecard_pinned(card: dict) -> None:
     assert "| bias | mf-dsmo |" in format_markdown(card)
 
 
+# the Kalman filter's figures are those of its calibration on the suite's fault-free runs
+# (seeds 1000-1003; with its window on the scored run's own steps 10-99 they were FAR 0.0,
+# MDR 0.9866, RMSE 0.0491)
 PINNED = {
     "dsmo_delay": 0.0,
     "dsmo_far": 0.1094,
-    "kf_far": 0.0,
-    "kf_mdr": 0.9866,
+    "kf_far": 0.0022,
+    "kf_mdr": 0.9799,
     "mf-dfosme": 0.0387,
     "ref28": 0.0346,
-    "kf": 0.0491,
+    "kf": 0.0479,
 }
 
 

@@ -15,19 +15,25 @@ no filter can split them. φ < 1 says a persistent offset fades into the output 
 time constant 1/(1 - φ); it is the assumption MF-DFOSME's anchor η makes (D9), and the
 default φ = 1 - η = 0.99 makes it the same one.
 
-**Q and R** come from a healthy calibration window at the start: with f = 0 the model gives
+**Q and R** come from healthy data: with f = 0 the model gives
 e(k) = Δy(k) - θ̂(k) Δu(k-1) = w_x(k) + v(k) - v(k-1), so var e = q + 2r and
 cov(e(k), e(k-1)) = -r. Hence r = max(-cov, floor), q = max(var e - 2r, floor), and
 q_f = ``fault_q`` · q. ``floor`` is a sensor-resolution variance: on noise-free data the
-lag-1 covariance of the model mismatch is positive and would give r = 0.
+lag-1 covariance of the model mismatch is positive and would give r = 0. The healthy data
+are either a window at the start of the log itself (the default) or separate fault-free
+runs (:func:`calibrate_kf`, what ``mfdiag calibrate`` and the scorecard use).
 
-**Detection**: the normalized innovation ν/√S against √χ²₁(1 - α): an alarm is
-NIS = ν²/S > χ²₁(1 - α). **Estimation**: the filtered fault state f̂(k).
+**Detection**: the normalized innovation ν/√S against a gate: √χ²₁(1 - α) by default; after
+:func:`calibrate_kf`, the level |ν|/√S exceeds with probability α on the fault-free runs
+(the same empirical-quantile / tail-fit rule as LFD's threshold), since the CFDL model's
+innovations are not Gaussian. **Estimation**: the filtered fault state f̂(k).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -35,13 +41,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mfdiag.pipeline._check import check_fraction, check_positive
+from mfdiag.pipeline.ppd import PPDParams, ppd_init, ppd_step
 
 if TYPE_CHECKING:  # filterpy and scipy.stats load only when a filter is built
     from filterpy.kalman import KalmanFilter
 
-__all__ = ["KFParams", "KFResult", "KalmanBank", "make_filter"]
+__all__ = ["KFParams", "KFResult", "KalmanBank", "calibrate_kf", "make_filter"]
 
 Array = NDArray[np.float64]
+#: steps after the filters start that the calibrated gate leaves out (their start-up)
+SETTLE = 10
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -67,6 +76,10 @@ class KFParams:
         Lower bound of r and q (a sensor-resolution variance).
     q_scale, r_scale
         Factors on the calibrated q and r (1: as calibrated; ``mfdiag tune`` sets them).
+    q, r, gate
+        A calibration on separate fault-free runs (:func:`calibrate_kf`): q and r per agent
+        and the gate on |ν|/√S. Empty: q and r from the log's own first ``window`` steps
+        and the χ² gate.
     """
 
     skip: int = 10
@@ -77,6 +90,9 @@ class KFParams:
     floor: float = 1e-6
     q_scale: float = 1.0
     r_scale: float = 1.0
+    q: tuple[float, ...] = ()
+    r: tuple[float, ...] = ()
+    gate: float = 0.0
 
     def __post_init__(self) -> None:
         if self.skip < 1 or self.window < 3:
@@ -88,10 +104,21 @@ class KFParams:
         check_positive("floor", self.floor)
         check_positive("q_scale", self.q_scale)
         check_positive("r_scale", self.r_scale)
+        if len(self.q) != len(self.r) or min((*self.q, *self.r), default=1.0) <= 0:
+            raise ValueError("a Kalman calibration needs q and r > 0 for every agent")
+        if self.q and not self.gate > 0:
+            raise ValueError(f"a Kalman calibration needs a gate > 0, got {self.gate!r}")
+        check_positive("gate", self.gate, allow_zero=True)
+
+    @property
+    def calibrated(self) -> bool:
+        return bool(self.q)
 
     @property
     def threshold(self) -> float:
-        """√χ²₁(1 - α), the bound on |ν|/√S."""
+        """The bound on |ν|/√S: the calibrated gate, else √χ²₁(1 - α)."""
+        if self.calibrated:
+            return self.gate
         from scipy.stats import chi2
 
         return math.sqrt(float(chi2.ppf(1.0 - self.alpha, 1)))
@@ -121,6 +148,11 @@ class KalmanBank:
     """
 
     def __init__(self, params: KFParams, n_agents: int) -> None:
+        if params.calibrated and len(params.q) != n_agents:
+            raise ValueError(
+                f"the Kalman calibration is for {len(params.q)} agents, the system has "
+                f"{n_agents}: calibrate on logs of this system"
+            )
         self.params = params
         self.n_agents = n_agents
         self.threshold = params.threshold
@@ -148,25 +180,23 @@ class KalmanBank:
                 score[i] = kf.y[0, 0] / math.sqrt(kf.S[0, 0])
                 f_hat[i] = kf.x[1, 0]
             return KFResult(score, f_hat, True)
+        if p.calibrated:
+            if k == p.skip:
+                self._start(y, np.array(p.q), np.array(p.r))
+            return KFResult(zeros, zeros, False)
         if self._y_prev is not None and p.skip <= k < p.skip + p.window:
             e = (y - self._y_prev) - theta * du_prev
             first = k == p.skip
             self._sums += [np.ones(n), e, e * e, zeros if first else e * self._e_prev]
             self._e_prev = e
         if k == p.skip + p.window:
-            self._start(y)
+            self._start(y, *_noise(self._sums, p.floor))
         self._y_prev = y
         return KFResult(zeros, zeros, False)
 
-    def _start(self, y: Array) -> None:
-        """Set R and Q from the calibration window and start the filters at z = [y, 0]."""
+    def _start(self, y: Array, q0: Array, r0: Array) -> None:
+        """Set Q and R from calibrated q0, r0 and start the filters at z = [y, 0]."""
         p = self.params
-        c, s1, s2, s12 = self._sums
-        mean = s1 / c
-        var = s2 / c - mean * mean
-        cov1 = s12 / (c - 1) - mean * mean
-        r0 = np.maximum(-cov1, p.floor)
-        q0 = np.maximum(var - 2 * r0, p.floor)
         self.r, self.q = p.r_scale * r0, p.q_scale * q0
         f_mat = np.array([[1.0, 0.0], [0.0, p.persistence]])
         h_mat = np.array([[1.0, 1.0]])
@@ -175,6 +205,60 @@ class KalmanBank:
             # x starts at the measurement, f at zero: both with the measurement's variance
             x0, p0 = np.array([y[i], 0.0]), np.diag([r, r])
             self.filters.append(make_filter(f_mat, h_mat, np.diag([q, p.fault_q * q]), r, x0, p0))
+
+
+def _noise(sums: Array, floor: float) -> tuple[Array, Array]:
+    """(q, r) per agent from the moments (count, Σe, Σe², Σe(k)e(k-1)) of e(k)."""
+    c, s1, s2, s12 = sums
+    mean = s1 / c
+    var = s2 / c - mean * mean
+    cov1 = s12 / (c - 1) - mean * mean
+    r = np.maximum(-cov1, floor)
+    return np.maximum(var - 2 * r, floor), r
+
+
+def calibrate_kf(runs: Sequence[tuple[Array, Array]], params: KFParams, ppd: PPDParams) -> KFParams:
+    """``params`` with q, r and the gate learnt from fault-free runs (u, y of shape (K, N)).
+
+    q and r come from the moments of e(k) pooled over the runs (from step ``skip`` on); the
+    gate is the level |ν|/√S of the calibrated filters exceeds with probability ``alpha``
+    on the same runs, every agent pooled (ν/√S is already normalised). The filters'
+    first ``SETTLE`` steps after ``skip`` are left out of the gate: their start-up.
+
+    Raises ValueError if the runs are too short.
+    """
+    from mfdiag.pipeline.lfd import threshold_for
+
+    p = dataclasses.replace(params, q=(), r=(), gate=0.0)
+    n = runs[0][0].shape[1]
+    sums = np.zeros((4, n))
+    thetas = []
+    for u, y in runs:
+        if len(u) < p.skip + 5 * SETTLE:
+            raise ValueError(
+                f"the Kalman calibration needs {p.skip + 5 * SETTLE} steps per run, got {len(u)}"
+            )
+        state, theta = ppd_init(ppd, n), np.empty_like(y)
+        du = np.diff(u, axis=0, prepend=0.0)  # Δu(k), u(-1) = 0 as in the monitor
+        for k in range(len(y)):
+            state, res = ppd_step(ppd, state, y[k], du[k - 1] if k else np.zeros(n))
+            theta[k] = res.theta
+        thetas.append(theta)
+        # e(k) = Δy(k) - θ̂(k) Δu(k-1) for k >= skip, as the window of the bank sums it
+        e = np.diff(y, axis=0)[p.skip - 1 :] - theta[p.skip :] * du[p.skip - 1 : -1]
+        sums += [np.full(n, len(e)), e.sum(0), (e * e).sum(0), (e[1:] * e[:-1]).sum(0)]
+    q, r = _noise(sums, p.floor)
+    cal = dataclasses.replace(p, q=tuple(q.tolist()), r=tuple(r.tolist()), gate=1.0)
+    scores = []
+    for (u, y), theta in zip(runs, thetas, strict=True):
+        bank = KalmanBank(cal, n)
+        du = np.diff(u, axis=0, prepend=0.0)  # Δu(k), u(-1) = 0 as in the monitor
+        for k in range(len(y)):
+            out = bank.step(y[k], theta[k], du[k - 1] if k else np.zeros(n))
+            if k > p.skip + SETTLE:
+                scores.append(np.abs(out.score))
+    gate = threshold_for(np.concatenate(scores), p.alpha)
+    return dataclasses.replace(cal, gate=max(gate, 1e-9))
 
 
 def make_filter(f: Array, h: Array, q: Array, r: float, x0: Array, p0: Array) -> KalmanFilter:
