@@ -119,6 +119,21 @@ def test_observer_switching_band_D7():
     assert np.abs(r[-1]) == pytest.approx(0.005 / (1 - c), rel=1e-3)
 
 
+def test_observer_follows_params_swapped_while_running():
+    """Tuning (rl.py) sets new λ4/λ5 on a running observer: the error recursion must use
+    them at once, as a fresh observer with them does (c was cached in __init__: 0.787
+    stayed in use against 0.667 from the new λ)."""
+    old, new = MFDSMOParams(lam6=0.0), MFDSMOParams(lam4=0.75, lam5=0.45, lam6=0.0)
+    swapped, fresh = MFDSMO(old, Topology.paper()), MFDSMO(new, Topology.paper())
+    swapped.params = new
+    ys = [np.ones(3), np.full(3, 1.5)] + [np.full(3, 1.5)] * 3
+    for y in ys:
+        a = swapped.step(y, np.full(3, 1.5), np.zeros(3)).residual
+        b = fresh.step(y, np.full(3, 1.5), np.zeros(3)).residual
+        np.testing.assert_array_equal(a, b)
+    assert b[0] == pytest.approx(0.5 * (-(0.75 - 0.45) / 0.45) ** 3)
+
+
 @pytest.mark.parametrize(
     ("factory", "kwargs", "name"),
     [

@@ -7,7 +7,10 @@ Model of agent i, state z = [x, f]ᵀ (fault-free output x, sensor fault f), inp
     w ~ N(0, diag(q, q_f)),   v ~ N(0, r)
 
 x follows the CFDL data model (1) with the same PPD estimate θ̂(k) of (3) as the
-model-free stages, causal as in D10.
+model-free stages. Not strictly a one-step predictor: θ̂(k) has already been updated with
+y(k) when the filter predicts y(k) from it (the monitor steps the PPD first). The
+innovation is then slightly smaller than a causal one; we keep the order so that every
+CFDL-based stage sees the same θ̂(k), and say so here.
 
 **Observability.** [H; HF] = [[1, 1], [1, φ]] has determinant φ - 1: the pair is observable
 iff φ ≠ 1. With φ = 1 (F = I, "an output bias") x and f only ever appear as their sum, and

@@ -8,9 +8,12 @@ the sliding surface (34) of the distributed estimation error (32):
     Ô(k+1) = y(k) + θ̂(k) Δu(k) + c q(k)
              - (1 - q_r) [q(k) + c q(k-1)] + λ6 sign(σ_p(k))  (38), (41), c = (λ4 - λ5)/λ5
 
-from the reaching law σ_p(k+1) = (1 - q_r) σ_p(k) - λ6 sign(σ_p(k)) (D3). With a perfect
-model the error obeys q(k+1) = -c q(k) for q_r = 1 (|c| < 1: it converges), while the
-paper's q_r = 0 leaves a unit root (D7).
+The equivalent part solves (35) for the reaching law σ_p(k+1) = (1 - q_r) σ_p(k) (D3,
+``reach`` = q_r, default 1; the paper prints σ_p(k+1) = σ_p(k), q_r = 0). The switching
+term is added to the prediction with the printed magnitude λ6 and the derived sign (D7),
+so in σ-space it acts as M λ5 λ6 sign(σ_p), not as the -λ6 sign(σ_p) of Gao's law. With a
+perfect model the error obeys q(k+1) = -c q(k) for q_r = 1 (|c| < 1: it converges), while
+the paper's q_r = 0 leaves a unit root (D7).
 """
 
 from __future__ import annotations
@@ -91,8 +94,6 @@ class MFDSMO:
         self.params = params
         self.topology = topology
         self._m = step_operator(topology.observer_matrix())
-        p = params
-        self._c = (p.lam4 - p.lam5) / p.lam5
         self.reset()
 
     def reset(self) -> None:
@@ -100,7 +101,9 @@ class MFDSMO:
         self.state = ObserverState(np.full(n, np.nan), np.zeros(n))
 
     def step(self, y: Array, theta: Array, du: Array) -> ObserverResult:
-        p, s, c = self.params, self.state, self._c
+        p, s = self.params, self.state
+        # from the current params, every step: tuning may swap them on a running observer
+        c = (p.lam4 - p.lam5) / p.lam5
         o_hat = s.o_hat if not math.isnan(s.o_hat.flat[0]) else y
         # (42): r(k) = y(k) - Ô(k)
         q = y - o_hat
@@ -108,7 +111,7 @@ class MFDSMO:
         sigma = self._m @ (p.lam5 * q + (p.lam4 - p.lam5) * s.q_prev)
         # (38)/(41) as derived (D3, D7): one-step CFDL prediction plus sliding correction
         nxt = y + theta * du + c * q + p.lam6 * np.sign(sigma)
-        if p.reach != 1.0:  # the reaching term vanishes at the paper's q = 1 (D7)
+        if p.reach != 1.0:  # vanishes at the default q_r = 1 (the paper prints q_r = 0, D3)
             nxt -= (1.0 - p.reach) * (q + c * s.q_prev)
         self.state = ObserverState(nxt, q)
         return ObserverResult(q, sigma, nxt)
