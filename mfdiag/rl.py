@@ -4,7 +4,7 @@ torch CPU). ``mfdiag tune --method ddpg`` uses it; the CMA-ES default does not.
 The environment (``TuningEnv``): one episode is one run of the stage over the scenario
 (a closed loop for a controller, a pass over the recorded run for the observer or an
 estimator). At every step the action is the λ vector, mapped linearly from [-1, 1] onto the
-bounds of :data:`mfdiag.tune.KNOBS`; the observation is the stage's error signals (its
+bounds of :data:`mfdiag.knobs.KNOBS`; the observation is the stage's error signals (its
 error and the error's increment, per agent); the reward is -Σ_i |error_i(k)|, the paper's.
 An episode is terminated, with reward -100, when an output leaves ±``BOUND``.
 
@@ -27,9 +27,9 @@ from typing import Any
 import numpy as np
 
 from mfdiag.datasets.scenario import BatchLoop, Scenario, SimResult
+from mfdiag.knobs import KNOBS, Knob, values_of, with_values
 from mfdiag.params import Params
 from mfdiag.pipeline.monitor import Monitor
-from mfdiag.tune import KNOBS, Knob, values_of, with_values
 
 __all__ = ["BOUND", "ddpg_tune"]
 

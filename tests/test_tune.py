@@ -12,11 +12,12 @@ from typer.testing import CliRunner
 
 from mfdiag.cli import app
 from mfdiag.datasets.scenario import Scenario
+from mfdiag.knobs import KNOBS
 from mfdiag.params import Params, load_params, write_params
 from mfdiag.pipeline.controller import MFDSMCParams
 from mfdiag.pipeline.estimator import Ref28Params
 from mfdiag.pipeline.monitor import MonitorParams
-from mfdiag.tune import KNOBS, objective, tune
+from mfdiag.tune import objective, tune
 
 SHORT = dataclasses.replace(Scenario.paper(), n_steps=250)
 
