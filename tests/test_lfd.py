@@ -22,9 +22,9 @@ from mfdiag.pipeline.lfd import (
     _evidence_step,
     _phi,
     calibrate,
-    threshold_for,
 )
 from mfdiag.pipeline.monitor import Monitor, MonitorParams, run_monitor
+from mfdiag.pipeline.tail import threshold_for
 from mfdiag.pipeline.topology import Topology
 from mfdiag.replay.metrics import first_alarm_steps, rmse
 from mfdiag.score import load_suite

@@ -45,6 +45,7 @@ from numpy.typing import NDArray
 
 from mfdiag.pipeline._check import check_fraction, check_positive
 from mfdiag.pipeline.ppd import PPDParams, ppd_init, ppd_step
+from mfdiag.pipeline.tail import threshold_for
 
 if TYPE_CHECKING:  # filterpy and scipy.stats load only when a filter is built
     from filterpy.kalman import KalmanFilter
@@ -230,8 +231,6 @@ def calibrate_kf(runs: Sequence[tuple[Array, Array]], params: KFParams, ppd: PPD
 
     Raises ValueError if the runs are too short.
     """
-    from mfdiag.pipeline.lfd import threshold_for
-
     p = dataclasses.replace(params, q=(), r=(), gate=0.0)
     n = runs[0][0].shape[1]
     sums = np.zeros((4, n))
