@@ -16,6 +16,8 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
+from mfdiag.exits import EXIT_BAD_INPUT, EXIT_DAMAGED_LOG, EXIT_INTERRUPTED, EXIT_USAGE
+
 if TYPE_CHECKING:
     from mfdiag.datasets.scenario import Scenario
     from mfdiag.params import Params
@@ -23,10 +25,6 @@ if TYPE_CHECKING:
     from mfdiag.replay.logs import Mapping
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
-
-EXIT_BAD_INPUT = 3
-EXIT_DAMAGED_LOG = 4
-EXIT_INTERRUPTED = 130
 
 
 ParamsOption = Annotated[
@@ -373,7 +371,7 @@ def replay(
             monitor=_params("replay", params).monitor,
         )
     except ValueError as exc:
-        raise _fail("replay", str(exc), 2) from None
+        raise _fail("replay", str(exc), EXIT_USAGE) from None
     mp = _mapping("replay", mapping, u, y, reference, agents, topology, _columns(
         time_col, time_unit, agent_col, u_col, y_col))  # fmt: skip
     show = not quiet and sys.stderr.isatty()
@@ -453,7 +451,7 @@ def calibrate(
     try:
         lfd = dataclasses.replace(base.monitor.lfd, far=far)
     except ValueError as exc:
-        raise _fail("calibrate", str(exc), 2) from None
+        raise _fail("calibrate", str(exc), EXIT_USAGE) from None
     mp = _mapping("calibrate", mapping, u, y, None, agents, topology, _columns(
         time_col, time_unit, agent_col, u_col, y_col))  # fmt: skip
     try:

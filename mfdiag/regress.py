@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from mfdiag import __version__
+from mfdiag.exits import EXIT_MISMATCH, EXIT_OK, EXIT_REGRESSION
 from mfdiag.params import Params
 from mfdiag.pipeline.monitor import MonitorParams
 from mfdiag.score import APPLIES, SuiteScenario, score
@@ -57,8 +58,6 @@ TOLERANCE = {
     "alarms_in_healthy_window": (0.0, 0.0),
 }
 TABLE1 = "table1/paper"
-
-EXIT_OK, EXIT_REGRESSION, EXIT_MISMATCH = 0, 1, 3
 
 
 class RegressError(Exception):

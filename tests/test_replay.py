@@ -16,12 +16,11 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from mfdiag.datasets.scenario import Scenario, closed_loop
+from mfdiag.exits import EXIT_BAD_INPUT, EXIT_DAMAGED_LOG
 from mfdiag.pipeline.monitor import Monitor, MonitorParams
 from mfdiag.replay import engine
 from mfdiag.replay.engine import ReplayOptions, replay
 from mfdiag.replay.logs import (
-    EXIT_BAD_INPUT,
-    EXIT_DAMAGED_LOG,
     LogError,
     LogStep,
     LogWriter,

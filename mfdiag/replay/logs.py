@@ -30,12 +30,10 @@ from numpy.typing import NDArray
 from mfdiag import __version__
 from mfdiag._config import ConfigError, load_toml
 from mfdiag.datasets.scenario import Scenario, SimStep
+from mfdiag.exits import EXIT_BAD_INPUT, EXIT_DAMAGED_LOG
 from mfdiag.pipeline.topology import Topology
 
 __all__ = [
-    "EXIT_BAD_INPUT",
-    "EXIT_DAMAGED_LOG",
-    "EXIT_INTERRUPTED",
     "TOPIC_IO",
     "TOPIC_TRUTH",
     "LogError",
@@ -48,13 +46,6 @@ __all__ = [
 
 Array = NDArray[np.float64]
 
-#: a file that cannot be used at all: missing, not a log, a mapping or schema that does not fit
-EXIT_BAD_INPUT = 3
-#: a log damaged part-way (cut, bad CRC, steps out of order, NaN, missing samples); the
-#: outputs hold everything before the damage
-EXIT_DAMAGED_LOG = 4
-#: stopped by Ctrl-C; the outputs are valid and hold every step replayed
-EXIT_INTERRUPTED = 130
 
 TOPIC_IO = "/mfdiag/io"
 TOPIC_TRUTH = "/mfdiag/truth"
