@@ -438,3 +438,26 @@ def test_pacing_follows_log_time_without_drift(monkeypatch: pytest.MonkeyPatch) 
     # targets are 5 ms apart from the first step; overshoot is absorbed, not accumulated
     assert clock[0] == pytest.approx(100.0 + 0.050 + 0.003, abs=1e-9)
     assert sleeps[0] == pytest.approx(0.005) and sleeps[1] == pytest.approx(0.002)
+
+
+def test_flipped_parquet_byte_is_damage_not_a_result(logdir: Path, tmp_path: Path) -> None:
+    """mfdiag writes page CRCs and checks them on read: a bit flipped anywhere in the data
+    pages of log.parquet is exit 4 with one line, never a diagnosis of changed numbers
+    (before, most such flips gave exit 0 and moved the first alarms)."""
+    src = logdir / "log.parquet"
+    data = src.read_bytes()
+    footer = int.from_bytes(data[-8:-4], "little")
+    pages_end = len(data) - 8 - footer
+    rng = np.random.default_rng(1)
+    for i, pos in enumerate(rng.integers(4, pages_end, 12)):
+        flipped = bytearray(data)
+        flipped[pos] ^= 1 << int(rng.integers(0, 8))
+        bad = tmp_path / f"flip{i}.parquet"
+        bad.write_bytes(bytes(flipped))
+        err: LogError | None
+        try:  # a flip in the first batch is found when the log is opened
+            err = replay(open_log(bad), tmp_path / f"out{i}", PAPER).error
+        except LogError as exc:
+            err = exc
+        assert err is not None and err.exit_code == EXIT_DAMAGED_LOG, (i, pos)
+        assert str(bad) in str(err) and "\n" not in str(err)

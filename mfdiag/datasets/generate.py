@@ -301,7 +301,8 @@ def run_task(spec_dict: dict[str, Any], task: Task, out: Path, mcap: bool) -> di
         name = rel / f"part-{task.id}.parquet"
         tmp = out / f"{name}.tmp"
         # dictionary-encode the ids only: trying it on the float columns costs time for nothing
-        pq.write_table(table, tmp, compression="zstd", use_dictionary=["scenario_id"])
+        pq.write_table(table, tmp, compression="zstd", use_dictionary=["scenario_id"],
+                       write_page_checksum=True)  # fmt: skip
         os.replace(tmp, out / name)
         files.append({"path": str(name), "rows": table.num_rows, "sha256": _sha256(out / name)})
         for i in idx:
@@ -427,7 +428,7 @@ def _finish(spec: GridSpec, out: Path) -> dict[str, Any]:
         ]
     )
     tmp = out / "scenarios.parquet.tmp"
-    pq.write_table(table, tmp)
+    pq.write_table(table, tmp, write_page_checksum=True)
     os.replace(tmp, out / "scenarios.parquet")
     _write_json(out / "manifest.json", manifest)
     return manifest

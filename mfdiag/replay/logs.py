@@ -196,7 +196,11 @@ class LogWriter:
         meta = {b"mfdiag": json.dumps(self.metadata).encode()}
         self._schema = _parquet_schema(meta)
         self._pq = (
-            pq.ParquetWriter(self._pq_tmp, self._schema, compression="zstd") if parquet else None
+            pq.ParquetWriter(
+                self._pq_tmp, self._schema, compression="zstd", write_page_checksum=True
+            )
+            if parquet
+            else None
         )
         self._batch_steps = batch_steps or max(1, 65536 // self._n)
         self._rows: list[SimStep] = []
@@ -885,7 +889,9 @@ def _open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) ->
         if kind == "parquet":
             import pyarrow.parquet as pq
 
-            pf = pq.ParquetFile(path)
+            # a page whose CRC does not match is an error (exit 4), not wrong numbers; pages
+            # written without a CRC (other writers' default) cannot be checked
+            pf = pq.ParquetFile(path, page_checksum_verification=True)
             schema = pf.schema_arrow
             total = pf.metadata.num_rows
             raw_meta = (schema.metadata or {}).get(b"mfdiag")
@@ -1188,8 +1194,13 @@ class DiagnosisWriter:
             metadata=pmeta,
         )  # fmt: skip
         self.tmp = {name: out / f"{name}.tmp" for name in DIAGNOSIS_FILES}
-        self.est_pq = pq.ParquetWriter(self.tmp["estimates.parquet"], self.est_schema)
-        self.alarm_pq = pq.ParquetWriter(self.tmp["alarms.parquet"], self.alarm_schema)
+        # page CRCs, verified by every reader that asks (pyarrow: page_checksum_verification)
+        self.est_pq = pq.ParquetWriter(
+            self.tmp["estimates.parquet"], self.est_schema, write_page_checksum=True
+        )
+        self.alarm_pq = pq.ParquetWriter(
+            self.tmp["alarms.parquet"], self.alarm_schema, write_page_checksum=True
+        )
         self.mcap_file: IO[bytes] = open(self.tmp["diagnosis.mcap"], "wb")
         w = Writer(self.mcap_file, compression=CompressionType.ZSTD)
         w.start(profile=PROFILE, library=f"mfdiag {__version__}")
