@@ -461,3 +461,19 @@ def test_flipped_parquet_byte_is_damage_not_a_result(logdir: Path, tmp_path: Pat
             err = exc
         assert err is not None and err.exit_code == EXIT_DAMAGED_LOG, (i, pos)
         assert str(bad) in str(err) and "\n" not in str(err)
+
+
+def test_text_agent_labels_in_natural_order(tmp_path: Path) -> None:
+    """robot1, robot2, robot10: agent i is the i-th robot, not the i-th string (robot10
+    sorted before robot2 and took its topology row)."""
+    labels = ["robot10", "robot2", "robot1"]  # as a foreign log may list them
+    rows = [
+        {"t": k * 0.1, "agent": a, "u": 0.0, "y": float(a.removeprefix("robot")) + k}
+        for k in range(5)
+        for a in labels
+    ]
+    csv = tmp_path / "fleet.csv"
+    pd.DataFrame(rows).to_csv(csv, index=False)
+    src = open_log(csv, Mapping(time_column="t", time_unit="s"))
+    ys = [step.y.tolist() for step in src.steps]
+    assert ys[0] == [1.0, 2.0, 10.0] and ys[4] == [5.0, 6.0, 14.0]

@@ -15,6 +15,7 @@ import itertools
 import json
 import math
 import os
+import re
 import struct
 import time
 from collections.abc import Callable, Iterator
@@ -935,7 +936,7 @@ def _open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) ->
         raise LogError(f"{path}: the log has no rows", EXIT_BAD_INPUT)
     t0 = first.column(cols["time"]).to_numpy(zero_copy_only=False)
     a0 = first.column(cols["agent"]).to_numpy(zero_copy_only=False)
-    labels = np.unique(a0[t0 == t0[0]])
+    labels = _natural_order(np.unique(a0[t0 == t0[0]]))
     n = int(mapping.n_agents or (int(metadata["n_agents"]) if native else len(labels)))
     if len(labels) != n:
         raise LogError(
@@ -1028,6 +1029,29 @@ def _tidy_steps(
             return
 
 
+def _natural_order(labels: NDArray[Any]) -> NDArray[Any]:
+    """Agent labels in natural order: numbers by value, and text with its runs of digits
+    compared as numbers (robot2 before robot10), so agent i is the i-th robot of the fleet
+    and the topology's row i lands on it."""
+    if labels.dtype.kind in "iuf":
+        return labels  # np.unique already sorted them by value
+
+    def key(label: Any) -> tuple[tuple[int, int | str], ...]:
+        parts = re.split(r"(\d+)", str(label))
+        return tuple((0, int(p)) if p.isdigit() else (1, p) for p in parts if p)
+
+    return np.array(sorted(labels.tolist(), key=key), dtype=labels.dtype)
+
+
+def _rank(labels: NDArray[Any], agents: NDArray[Any]) -> NDArray[np.int64]:
+    """The index in ``labels`` of every row's agent (len(labels) for an unknown one)."""
+    lex = np.argsort(labels, kind="stable")
+    ordered = labels[lex]
+    pos = np.minimum(np.searchsorted(ordered, agents), len(labels) - 1)
+    known = ordered[pos] == agents
+    return np.where(known, lex[pos], len(labels))
+
+
 def _tidy_check(
     path: Path,
     rows: dict[str, NDArray[Any]],
@@ -1064,7 +1088,7 @@ def _tidy_check(
     n_ok = min([g for g, _ in problems], default=len(starts))
     m = int(starts[n_ok]) if n_ok < len(starts) else len(t)
     gid = np.repeat(np.arange(n_ok), n)
-    order = np.lexsort((rows["agent"][:m], gid))
+    order = np.lexsort((_rank(labels, rows["agent"][:m]), gid))
     shaped = {c: v[:m][order].reshape(n_ok, n) for c, v in rows.items()}
     first(
         ~(shaped["agent"] == labels).all(axis=1),
