@@ -402,6 +402,14 @@ def replay(
         ) from None
     if show:
         _summary(result)
+    uses_graph = opts.detector == "mf-dsmo" or opts.estimator in ("mf-dfosme", "ref28")
+    if source.topology_source == "default" and uses_graph:
+        typer.echo(
+            "mfdiag replay: note: the log names no topology; the paper's methods used the "
+            "default (every agent hears every other, agent 0 pinned; metrics.json: "
+            '"topology": "default"); give the real one with --topology FILE',
+            err=True,
+        )
     if as_json:
         sys.stdout.write(json.dumps(result.metrics, indent=2) + "\n")
     if result.error is not None:

@@ -477,3 +477,19 @@ def test_text_agent_labels_in_natural_order(tmp_path: Path) -> None:
     src = open_log(csv, Mapping(time_column="t", time_unit="s"))
     ys = [step.y.tolist() for step in src.steps]
     assert ys[0] == [1.0, 2.0, 10.0] and ys[4] == [5.0, 6.0, 14.0]
+
+
+def test_nothing_diagnosed_is_an_error_and_defaults_are_said(logdir: Path, tmp_path: Path) -> None:
+    """--start past the end diagnoses nothing: exit 3, not a success with 0 steps; a log
+    without a topology says in metrics.json that the default one was used."""
+    opts = dataclasses.replace(PAPER, start=10_000)
+    res = replay(open_log(logdir / "log.mcap"), tmp_path / "late", opts)
+    assert res.error is not None and res.error.exit_code == EXIT_BAD_INPUT
+    assert "no step to diagnose" in str(res.error) and not res.metrics["complete"]
+    assert res.metrics["topology"] == "log"
+    csv = tmp_path / "log.csv"
+    pd.read_parquet(logdir / "log.parquet", columns=["t_ns", "agent", "u", "y"]).to_csv(
+        csv, index=False
+    )
+    res = replay(open_log(csv), tmp_path / "csv", PAPER)
+    assert res.error is None and res.metrics["topology"] == "default"

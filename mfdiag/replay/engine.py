@@ -22,6 +22,7 @@ import numpy as np
 
 from mfdiag import __version__
 from mfdiag._config import to_dict
+from mfdiag.exits import EXIT_BAD_INPUT
 from mfdiag.pipeline.monitor import (
     DetectorName,
     EstimatorName,
@@ -215,6 +216,14 @@ def replay(
             flush()
         finally:
             files = outputs.close()
+    if done == 0 and error is None and not interrupted:
+        # nothing diagnosed is never a success: a mapping that binds no message of the
+        # log, or a --start past its end
+        error = LogError(
+            f"{source.path}: no step to diagnose (from step {opts.start}); check that the "
+            "mapping's topics and fields are in the log and that --start is before its end",
+            EXIT_BAD_INPUT,
+        )
     metrics = {
         "mfdiag_version": __version__,
         "log": str(source.path),
@@ -223,6 +232,7 @@ def replay(
         "complete": error is None and not interrupted,
         "stopped_by": str(error) if error else ("interrupted" if interrupted else None),
         "has_truth": source.has_truth,
+        "topology": source.topology_source,
         "detector": opts.detector,
         "estimator": opts.estimator,
         "methods": _merge(

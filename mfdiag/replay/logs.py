@@ -362,6 +362,9 @@ class Source:
     progress: Callable[[], tuple[int, int]] = field(repr=False)
     """(done, total) in bytes (MCAP) or rows (Parquet, CSV), for progress bars."""
     has_truth: bool = False
+    topology_source: Literal["log", "mapping", "default"] = "log"
+    """Where the topology came from: the log's metadata, the mapping or ``--topology``,
+    or :func:`default_topology` (said in metrics.json: it changes the paper's methods)."""
 
 
 def open_log(
@@ -576,8 +579,9 @@ def _mcap_source(path: Path, records: _Records, mapping: Mapping) -> Source:
                 EXIT_BAD_INPUT,
             )
         topo = default_topology(n)
+    topo_from: Literal["log", "mapping", "default"] = "log" if native else "default"
     if mapping.topology is not None:
-        topo = mapping.topology
+        topo, topo_from = mapping.topology, "mapping"
     if topo.n_agents != n:
         raise LogError(f"{path}: topology has {topo.n_agents} agents, the log {n}", EXIT_BAD_INPUT)
     bindings: dict[str, list[_Binding]] = {}
@@ -605,6 +609,7 @@ def _mcap_source(path: Path, records: _Records, mapping: Mapping) -> Source:
         steps=steps,
         progress=lambda: (records.offset, max(path.stat().st_size, records.offset)),
         has_truth=native,
+        topology_source=topo_from,
     )
 
 
@@ -942,12 +947,13 @@ def _open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) ->
         raise LogError(
             f"{path}: the first step has {len(labels)} agents, expected {n}", EXIT_DAMAGED_LOG
         )
+    topo_from: Literal["log", "mapping", "default"]
     if mapping.topology is not None:
-        topo = mapping.topology
+        topo, topo_from = mapping.topology, "mapping"
     elif native:
-        topo = Topology.from_dict(metadata["scenario"]["topology"])
+        topo, topo_from = Topology.from_dict(metadata["scenario"]["topology"]), "log"
     else:
-        topo = default_topology(n)
+        topo, topo_from = default_topology(n), "default"
     if topo.n_agents != n:
         raise LogError(f"{path}: topology has {topo.n_agents} agents, the log {n}", EXIT_BAD_INPUT)
 
@@ -956,7 +962,8 @@ def _open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) ->
         yield from batches
 
     steps = _tidy_steps(path, kind, chained(), cols, labels, scale, native, done)
-    return Source(path, kind, n, topo, metadata, steps, lambda: (done[0], total), native)
+    return Source(path, kind, n, topo, metadata, steps, lambda: (done[0], total), native,
+                  topo_from)  # fmt: skip
 
 
 def _first_batch(path: Path, batches: Iterator[Any], kind: str) -> Any:
