@@ -513,6 +513,8 @@ def score(
         card = run_score(scenarios, out, score_from, progress=not as_json, monitor=p.monitor)
         card["suite"] = name
         paths = write_card(card, out)
+    except KeyboardInterrupt:
+        raise _fail("score", "interrupted; no scorecard written", EXIT_INTERRUPTED) from None
     except OSError as exc:
         raise _fail(
             "score", f"cannot write to {out}: {exc.strerror or exc}; choose another --out"
@@ -554,6 +556,10 @@ def regress(
         code, findings, _ = run_regress(
             suite, baseline, out, update_baseline, params=_params("regress", params)
         )
+    except KeyboardInterrupt:
+        raise _fail(
+            "regress", "interrupted; no report and no baseline written", EXIT_INTERRUPTED
+        ) from None
     except RegressError as exc:
         raise _fail("regress", str(exc)) from None
     except OSError as exc:
@@ -715,5 +721,14 @@ def _summary(result: ReplayResult) -> None:
     Console(stderr=True).print(table)
 
 
+def _stop(signum: int, _frame: object) -> None:
+    """SIGTERM and SIGHUP stop a command as Ctrl-C does: valid outputs, exit 130."""
+    raise KeyboardInterrupt
+
+
 def main() -> None:
+    import signal
+
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, _stop)
     app()

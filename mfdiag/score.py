@@ -159,7 +159,12 @@ def score(
                 background_writer=False,
                 monitor=calibrations[key],
             )
-            m = replay(open_log(logdir / "log.mcap"), rep_dir, opts).metrics["methods"]
+            res = replay(open_log(logdir / "log.mcap"), rep_dir, opts)
+            if res.interrupted:  # a cut-short replay's metrics must never reach a scorecard
+                raise KeyboardInterrupt
+            if res.error is not None:
+                raise ValueError(f"{s.name}: {res.error}")
+            m = res.metrics["methods"]
             if det not in figures:
                 d = m[det]
                 figures[det] = {k: d.get(k) for k in DETECTION if k != "isolation"}

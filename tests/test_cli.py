@@ -110,8 +110,10 @@ def test_bad_input_is_one_line_and_an_exit_code(
         assert len(est) == 3 * m["steps"]
 
 
-def test_ctrl_c_on_follow_exits_130_with_valid_outputs(tmp_path: Path) -> None:
-    """A real SIGINT to `mfdiag replay --follow` of a log that is still being written."""
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
+def test_ctrl_c_on_follow_exits_130_with_valid_outputs(tmp_path: Path, signame: str) -> None:
+    """A real SIGINT (or SIGTERM, handled alike) to `mfdiag replay --follow` of a log that
+    is still being written; its background writer process ends with it."""
     import os
     import signal
     import subprocess
@@ -129,8 +131,13 @@ def test_ctrl_c_on_follow_exits_130_with_valid_outputs(tmp_path: Path) -> None:
          str(tmp_path / "out")],
         env=env, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    time.sleep(2.0)  # about 100-150 of the 400 steps are written by then
-    rep.send_signal(signal.SIGINT)
+    deadline = time.monotonic() + 20
+    while not _children(rep.pid) and time.monotonic() < deadline:
+        time.sleep(0.05)  # replaying: its background writer is running (Linux)
+    time.sleep(1.0)  # about 50-100 of the 400 steps are written by then
+    children = _children(rep.pid)
+    assert children or not sys.platform.startswith("linux")  # the background writer
+    rep.send_signal(getattr(signal, signame))
     _, err = rep.communicate(timeout=30)
     sim.kill()
     sim.wait()
@@ -141,3 +148,11 @@ def test_ctrl_c_on_follow_exits_130_with_valid_outputs(tmp_path: Path) -> None:
     est = pd.read_parquet(tmp_path / "out" / "estimates.parquet")
     assert len(est) == 3 * m["steps"] and list(est["k"].unique()) == list(range(m["steps"]))
     assert not list((tmp_path / "out").glob("*.tmp"))
+    time.sleep(0.5)
+    assert not [c for c in children if os.path.exists(f"/proc/{c}")], children
+
+
+def _children(pid: int) -> list[int]:
+    """The child processes of ``pid`` (Linux /proc; empty elsewhere)."""
+    task = Path(f"/proc/{pid}/task/{pid}/children")
+    return [int(c) for c in task.read_text().split()] if task.exists() else []

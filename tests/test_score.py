@@ -96,3 +96,29 @@ def test_replay_with_the_kalman_baseline(tmp_path: Path) -> None:
     assert res.exit_code == 0, res.output
     kf = json.loads(res.stdout)["methods"]["kf"]
     assert kf["first_alarm_step"] == [151, 151, 151] and "estimation_rmse" in kf
+
+
+def test_interrupted_score_writes_no_scorecard(tmp_path: Path) -> None:
+    """SIGTERM (handled as Ctrl-C) stops `mfdiag score`: exit 130, one line, and no
+    scorecard built from cut-short replays."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    (tmp_path / "s.toml").write_text(small_suite(seed=5, n_steps=3000))
+    exe = [sys.executable, "-c", "from mfdiag.cli import main; main()"]
+    proc = subprocess.Popen(
+        [*exe, "score", str(tmp_path / "s.toml"), "--out", str(tmp_path / "o"), "--json"],
+        env={**os.environ, "TERM": "dumb"}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 60
+    while not (tmp_path / "o" / "replays").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)  # wait until it is replaying
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted; no scorecard written" in err and "Traceback" not in err
+    assert not (tmp_path / "o" / "scorecard.json").exists() and out == ""

@@ -1371,9 +1371,16 @@ class BackgroundWriter:
 def _writer_main(
     out: Path, n: int, method: str, meta: dict[str, str], blocks: Any, reply: Any
 ) -> None:
+    import ctypes
     import signal
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+    # the parent decides when to stop: Ctrl-C, TERM and HUP go to it, and it closes us
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_IGN)
+    try:  # and if the parent is killed outright, we die with it (Linux prctl PDEATHSIG)
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))
+    except (OSError, AttributeError):
+        pass
     try:
         w = DiagnosisWriter(out, n, method, meta)
         while True:
