@@ -493,3 +493,22 @@ def test_nothing_diagnosed_is_an_error_and_defaults_are_said(logdir: Path, tmp_p
     )
     res = replay(open_log(csv), tmp_path / "csv", PAPER)
     assert res.error is None and res.metrics["topology"] == "default"
+
+
+def test_csv_cut_inside_its_last_row_is_damage(logdir: Path, full: dict, tmp_path: Path) -> None:
+    """A CSV cut inside a row: its number is never read short (0.8 for 0.8345); every step
+    before it is diagnosed as from the whole log, then exit 4 says where it was cut."""
+    df = pd.read_parquet(logdir / "log.parquet", columns=["t_ns", "agent", "u", "y"])
+    whole = tmp_path / "log.csv"
+    df.to_csv(whole, index=False)
+    data = whole.read_bytes()
+    last_row = data.rstrip(b"\n").rfind(b"\n") + 1
+    cut = tmp_path / "cut.csv"
+    cut.write_bytes(data[: last_row + 12])  # inside the last row's y
+    res = replay(open_log(cut), tmp_path / "out", PAPER)
+    assert res.error is not None and res.error.exit_code == EXIT_DAMAGED_LOG
+    assert "cut inside its last row" in str(res.error) and "\n" not in str(res.error)
+    assert res.steps == 399 and not res.metrics["complete"]
+    got = pd.read_parquet(tmp_path / "out" / "estimates.parquet")
+    ref = full["estimates"][full["estimates"]["k"] < 399]
+    np.testing.assert_allclose(got["residual"], ref["residual"], atol=1e-12)

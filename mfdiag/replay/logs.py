@@ -11,6 +11,7 @@ caller can finish its outputs for the part of the log that was sound.
 
 from __future__ import annotations
 
+import io
 import itertools
 import json
 import math
@@ -905,9 +906,12 @@ def _open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) ->
         else:
             import pyarrow.csv as pcsv
 
-            reader = pcsv.open_csv(path)
-            schema = reader.schema
             total = os.path.getsize(path)
+            # a row is whole only once its newline is written: read up to the last one,
+            # and say at the end that the log was cut inside a row (never a short number)
+            whole_to = _last_newline(path, total)
+            reader = pcsv.open_csv(_Prefix(path, whole_to))
+            schema = reader.schema
             raw_meta = None
             batches = iter(reader)
     except (pa.ArrowException, OSError) as exc:
@@ -961,7 +965,8 @@ def _open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) ->
         yield first
         yield from batches
 
-    steps = _tidy_steps(path, kind, chained(), cols, labels, scale, native, done)
+    cut_at = whole_to if kind == "csv" and whole_to < total else None
+    steps = _tidy_steps(path, kind, chained(), cols, labels, scale, native, done, cut_at)
     return Source(path, kind, n, topo, metadata, steps, lambda: (done[0], total), native,
                   topo_from)  # fmt: skip
 
@@ -987,11 +992,13 @@ def _tidy_steps(
     scale: int,
     native: bool,
     done: list[int],
+    cut_at: int | None = None,
 ) -> Iterator[LogStep]:
     """Group (time, agent) rows into steps, a record batch at a time (vectorised).
 
     The rows of the batch's last log time are carried into the next batch: that step
-    may continue there.
+    may continue there. ``cut_at``: the CSV ends inside a row after that byte (the rows
+    before it are read); raise once every step before it is out.
     """
     import pyarrow as pa
 
@@ -1026,6 +1033,8 @@ def _tidy_steps(
         steps, err = _tidy_check(path, rows, labels, row0, k, t_last, native)
         yield from steps
         k += len(steps)
+        if err is not None and batch is None and cut_at is not None:
+            err = None  # the last step is short because the file was cut inside it
         if err is not None:
             raise err
         if steps:
@@ -1033,7 +1042,47 @@ def _tidy_steps(
         row0 += cut
         carry = {c: v[cut:] for c, v in data.items()}
         if batch is None:
+            if cut_at is not None:
+                raise LogError(
+                    f"{path}: cut inside its last row (no newline after byte {cut_at}); the "
+                    f"{k} whole steps before it were diagnosed; a whole CSV ends with a newline"
+                )
             return
+
+
+def _last_newline(path: Path, size: int) -> int:
+    """The offset just after the last newline of the file (0 if it has none)."""
+    with open(path, "rb") as fh:
+        end = size
+        while end > 0:
+            start = max(0, end - 65536)
+            fh.seek(start)
+            hit = fh.read(end - start).rfind(b"\n")
+            if hit >= 0:
+                return start + hit + 1
+            end = start
+    return 0
+
+
+class _Prefix(io.RawIOBase):
+    """The first ``limit`` bytes of a file, as a readable stream."""
+
+    def __init__(self, path: Path, limit: int) -> None:
+        self._fh = open(path, "rb")  # closed with the stream
+        self._left = limit
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, buf: Any) -> int:
+        view = memoryview(buf)[: self._left]
+        n = self._fh.readinto(view)
+        self._left -= n
+        return n
+
+    def close(self) -> None:
+        self._fh.close()
+        super().close()
 
 
 def _natural_order(labels: NDArray[Any]) -> NDArray[Any]:
