@@ -512,3 +512,24 @@ def test_csv_cut_inside_its_last_row_is_damage(logdir: Path, full: dict, tmp_pat
     got = pd.read_parquet(tmp_path / "out" / "estimates.parquet")
     ref = full["estimates"][full["estimates"]["k"] < 399]
     np.testing.assert_allclose(got["residual"], ref["residual"], atol=1e-12)
+
+
+def test_flipped_metadata_byte_is_damage(logdir: Path, tmp_path: Path) -> None:
+    """The MCAP metadata record has no CRC of its own; its digest covers the scenario and
+    the topology, so a byte changed in them is exit 4, never a replay on a changed graph
+    (before: exit 0, agent 2's first alarm 151 -> 188)."""
+    data = (logdir / "log.mcap").read_bytes()
+    start = data.find(b"topology")
+    assert start > 0
+    for i, off in enumerate(range(start, start + 120, 10)):
+        flipped = bytearray(data)
+        flipped[off] ^= 0x01
+        bad = tmp_path / f"m{i}.mcap"
+        bad.write_bytes(bytes(flipped))
+        err: LogError | None
+        try:
+            err = replay(open_log(bad), tmp_path / f"o{i}", PAPER).error
+        except LogError as exc:
+            err = exc
+        assert err is not None and err.exit_code in (EXIT_BAD_INPUT, EXIT_DAMAGED_LOG), off
+        assert "\n" not in str(err)

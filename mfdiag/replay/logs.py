@@ -11,6 +11,7 @@ caller can finish its outputs for the part of the log that was sound.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import itertools
 import json
@@ -178,6 +179,8 @@ class LogWriter:
             "period_ns": str(scenario.period_ns),
             "n_agents": str(scenario.topology.n_agents),
         }
+        # MCAP metadata records carry no CRC: the digest covers scenario and topology
+        self.metadata["digest"] = _metadata_digest(self.metadata)
         self._n = scenario.topology.n_agents
         self._period_ns = scenario.period_ns
         self._file: IO[bytes] = open(self._mcap_tmp, "wb")
@@ -614,9 +617,22 @@ def _mcap_source(path: Path, records: _Records, mapping: Mapping) -> Source:
     )
 
 
+def _metadata_digest(meta: dict[str, str]) -> str:
+    """SHA-256 of the metadata's other keys, canonically encoded."""
+    body = {k: v for k, v in meta.items() if k != "digest"}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def _decode_metadata(path: Path, meta: dict[str, str]) -> dict[str, Any]:
     if not meta:
         return {}
+    if "digest" in meta and meta["digest"] != _metadata_digest(meta):
+        raise LogError(
+            f"{path}: the mfdiag metadata is damaged (its digest does not match): its "
+            "scenario and topology cannot be trusted; use an undamaged copy of the log",
+            EXIT_DAMAGED_LOG,
+        )
     try:
         out: dict[str, Any] = dict(meta)
         out["scenario"] = json.loads(meta["scenario"])
@@ -919,7 +935,13 @@ def _open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) ->
         raise LogError(
             f"{path}: cannot read as {kind}: {exc}; {hint}".rstrip("; "), EXIT_BAD_INPUT
         ) from None
-    metadata = _decode_metadata(path, json.loads(raw_meta)) if raw_meta else {}
+    try:
+        meta = json.loads(raw_meta) if raw_meta else {}
+        if not isinstance(meta, dict):
+            raise ValueError("not a JSON object")
+    except ValueError as exc:
+        raise LogError(f"{path}: mfdiag metadata unreadable ({exc})", EXIT_DAMAGED_LOG) from None
+    metadata = _decode_metadata(path, meta)
     cols = {
         "time": mapping.time_column,
         "agent": mapping.agent_column,
