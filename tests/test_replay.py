@@ -533,3 +533,20 @@ def test_flipped_metadata_byte_is_damage(logdir: Path, tmp_path: Path) -> None:
             err = exc
         assert err is not None and err.exit_code in (EXIT_BAD_INPUT, EXIT_DAMAGED_LOG), off
         assert "\n" not in str(err)
+
+
+@pytest.mark.parametrize("opcode", [0x00, 0x05, 0x07, 0xFF])
+def test_damaged_chunk_opcode_is_never_skipped(logdir: Path, tmp_path: Path, opcode: int) -> None:
+    """A chunk whose opcode byte is damaged must not be skipped silently (MCAP lets readers
+    skip unknown records; mfdiag writes none, so in its logs it is damage): exit 4 for the
+    first, a middle and the last chunk (before: the first gave exit 0 with 0 steps)."""
+    data = (logdir / "log.mcap").read_bytes()
+    chunks = _chunks(logdir / "log.mcap")
+    for idx in (0, len(chunks) // 2, len(chunks) - 1):
+        damaged = bytearray(data)
+        damaged[chunks[idx][0]] = opcode
+        bad = tmp_path / f"c{idx}.mcap"
+        bad.write_bytes(bytes(damaged))
+        res = replay(open_log(bad), tmp_path / f"o{idx}", PAPER)
+        assert res.error is not None and res.error.exit_code == EXIT_DAMAGED_LOG, idx
+        assert not res.metrics["complete"] and res.steps < 400

@@ -603,7 +603,8 @@ def _mcap_source(path: Path, records: _Records, mapping: Mapping) -> Source:
         bind(f"{TOPIC_IO}:k", "k", None)
         for kind in ("fault", "faulty", "output"):
             bind(f"{TOPIC_TRUTH}:{kind}", kind, slice(0, n))
-    steps = _mcap_steps(path, records, pending, it, bindings, n, native, deferred)
+    expected = int(metadata["scenario"].get("n_steps", 0)) if native else 0
+    steps = _mcap_steps(path, records, pending, it, bindings, n, native, deferred, expected)
     return Source(
         path=path,
         kind="mcap",
@@ -678,6 +679,11 @@ class _Assembler:
 
     def message(self, cid: int, t: int, data: bytes) -> LogStep | None:
         bs = self.channels.get(cid)
+        if bs is None and self.native:  # mfdiag declares every channel first
+            raise LogError(
+                f"{self.path}: step {self.k}: a message on channel {cid}, which no channel "
+                "record declared: the log is damaged"
+            )
         if not bs:
             return None
         if self.t != t:
@@ -859,7 +865,10 @@ def _mcap_steps(
     n: int,
     native: bool,
     deferred: LogError | None,
+    expected: int = 0,
 ) -> Iterator[LogStep]:
+    """The steps of the MCAP records; ``expected``: the steps an mfdiag log's scenario
+    says it holds (0: unknown), checked at its data end."""
     from mcap.data_stream import ReadDataStream
     from mcap.records import Channel, Message
 
@@ -893,10 +902,22 @@ def _mcap_steps(
                         yield step
             elif opcode in (_OP_DATA_END, _OP_FOOTER):
                 break
+            elif native and not _OP_HEADER <= opcode <= _OP_DATA_END:
+                # other writers may add records of their own (MCAP says skip them);
+                # mfdiag writes none, so here a chunk's opcode byte was damaged
+                raise LogError(
+                    f"{path}: byte {offset}: record opcode {opcode:#04x} is not MCAP's and "
+                    "mfdiag writes none: the log is damaged (a chunk is lost)"
+                )
         else:
             raise LogError(f"{path}: log ends without its data-end record (cut?); "
                            "every complete chunk was replayed")  # fmt: skip
         asm.finish()
+        if expected and asm.k != expected:
+            raise LogError(
+                f"{path}: the log ends after {asm.k} steps, its scenario has {expected}: "
+                "steps are lost (a damaged chunk, or a run stopped early)"
+            )
     finally:
         records.close()
 
