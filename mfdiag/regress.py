@@ -88,6 +88,8 @@ def run_regress(
     if baseline_path.exists() or not update:
         try:
             old = json.loads(baseline_path.read_text(encoding="utf-8"))
+            if not isinstance(old, dict):
+                raise ValueError("not a JSON object")
             if not isinstance(old.get("metrics"), dict) or "suite_hash" not in old:
                 raise ValueError("no 'metrics' table or 'suite_hash'")
         except FileNotFoundError:

@@ -76,9 +76,10 @@ def test_mismatches_block_with_exit_3(small: tuple[Path, Path], tmp_path: Path) 
     changed.write_text(SMALL.replace("magnitude = 0.1", "magnitude = 0.2"))
     with pytest.raises(RegressError, match="changed since this baseline"):
         run_regress(changed, baseline, tmp_path / "r")
-    (tmp_path / "bad.json").write_text("{not json")
-    with pytest.raises(RegressError, match="not a baseline file"):
-        run_regress(suite, tmp_path / "bad.json", tmp_path / "r")
+    for text in ("{not json", "[1, 2, 3]"):  # the list raised AttributeError before
+        (tmp_path / "bad.json").write_text(text)
+        with pytest.raises(RegressError, match="not a baseline file"):
+            run_regress(suite, tmp_path / "bad.json", tmp_path / "r")
 
 
 def test_cli_exit_codes(small: tuple[Path, Path], tmp_path: Path) -> None:

@@ -249,7 +249,7 @@ def _write_parquet(df: pd.DataFrame, path: Path, like: Path) -> None:
         ("swap", 200, "out of order"),
         ("repeat", 120, "rows for 3 agents"),
         ("drop", 300, "rows for 3 agents"),
-        ("nan", 250, "NaN or infinite"),
+        ("nan", 250, "NaN, infinite or not a number"),
         ("agent", 50, "not the log's"),
     ],
 )
@@ -550,3 +550,23 @@ def test_damaged_chunk_opcode_is_never_skipped(logdir: Path, tmp_path: Path, opc
         res = replay(open_log(bad), tmp_path / f"o{idx}", PAPER)
         assert res.error is not None and res.error.exit_code == EXIT_DAMAGED_LOG, idx
         assert not res.metrics["complete"] and res.steps < 400
+
+
+def test_bad_fields_and_options_are_one_line_errors(logdir: Path, tmp_path: Path) -> None:
+    """A text value in a number column stops at its step (exit 4); an index that is not a
+    number in --u, and a --rate whose sleeps cannot be represented, are refused up front
+    (before: tracebacks)."""
+    df = pd.read_parquet(logdir / "log.parquet", columns=["t_ns", "agent", "u", "y"])
+    df["y"] = df["y"].astype(str)
+    df.loc[df.index[df.index // 3 == 7][1], "y"] = "abc"  # step 7, agent 1
+    csv = tmp_path / "text.csv"
+    df.to_csv(csv, index=False)
+    res = replay(open_log(csv), tmp_path / "o", PAPER)
+    assert res.error is not None and res.error.exit_code == EXIT_DAMAGED_LOG
+    assert res.steps == 7 and "not a number" in str(res.error)
+    with pytest.raises(LogError, match="whole number") as err:
+        open_log(logdir / "log.mcap", Mapping(u=("/mfdiag/io:u[x]",), y=("/mfdiag/io:y[x]",),
+                                              n_agents=3))  # fmt: skip
+    assert err.value.exit_code == EXIT_BAD_INPUT
+    with pytest.raises(ValueError, match="multiple of log time"):
+        ReplayOptions(rate=1e-300)

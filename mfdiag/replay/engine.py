@@ -39,6 +39,10 @@ __all__ = ["ReplayOptions", "ReplayResult", "replay"]
 FLUSH_ROWS = 65536
 
 
+#: the --rate range: slower or faster than this, a step's sleep is not representable
+RATES = (1e-6, 1e6)
+
+
 @dataclass(frozen=True, kw_only=True)
 class ReplayOptions:
     """What to run on the log, over which steps, how fast.
@@ -63,8 +67,11 @@ class ReplayOptions:
         self.monitor_params  # noqa: B018 - MonitorParams checks the detector and estimator
         if self.start < 0 or (self.end is not None and self.end <= self.start):
             raise ValueError(f"need 0 <= start < end, got start={self.start}, end={self.end}")
-        if self.rate is not None and not (np.isfinite(self.rate) and self.rate > 0):
-            raise ValueError(f"rate must be > 0, got {self.rate}")
+        if self.rate is not None and not (RATES[0] <= self.rate <= RATES[1]):
+            raise ValueError(
+                f"rate must be a multiple of log time from {RATES[0]:g} to {RATES[1]:g}, "
+                f"got {self.rate}"
+            )
 
     @property
     def monitor_params(self) -> MonitorParams:

@@ -592,7 +592,14 @@ def _mcap_source(path: Path, records: _Records, mapping: Mapping) -> Source:
 
     def bind(spec: str, kind: str, agents: slice | int | None) -> None:
         topic, fld = _split_field(spec, str(path))
-        bindings.setdefault(topic, []).append(_Binding(kind, _getter(fld), agents, spec))
+        try:
+            get = _getter(fld)
+        except ValueError:
+            raise LogError(
+                f"{path}: {spec!r}: an index in [ ] must be a whole number, as in y[2]",
+                EXIT_BAD_INPUT,
+            ) from None
+        bindings.setdefault(topic, []).append(_Binding(kind, get, agents, spec))
 
     for kind, specs in (("u", u_specs), ("y", y_specs)):
         for i, spec in enumerate(specs):
@@ -1128,6 +1135,21 @@ class _Prefix(io.RawIOBase):
         super().close()
 
 
+def _numbers(values: NDArray[Any]) -> NDArray[np.float64]:
+    """``values`` as floats; a value that is not a number becomes NaN, so the check for
+    finite samples stops at its step with one line (a text column would raise)."""
+    try:
+        return values.astype(np.float64)
+    except (TypeError, ValueError):
+        out = np.full(values.shape, np.nan)
+        for idx, v in np.ndenumerate(values):
+            try:
+                out[idx] = float(v)
+            except (TypeError, ValueError):
+                pass
+        return out
+
+
 def _natural_order(labels: NDArray[Any]) -> NDArray[Any]:
     """Agent labels in natural order: numbers by value, and text with its runs of digits
     compared as numbers (robot2 before robot10), so agent i is the i-th robot of the fleet
@@ -1195,12 +1217,11 @@ def _tidy_check(
             f"agents {shaped['agent'][g].tolist()} are not the log's {labels.tolist()} each once"
         ),
     )
-    u = shaped["u"].astype(np.float64)
-    y = shaped["y"].astype(np.float64)
+    u, y = _numbers(shaped["u"]), _numbers(shaped["y"])  # NaN where a field is no number
     first(
         ~(np.isfinite(u).all(axis=1) & np.isfinite(y).all(axis=1)),
         lambda g: (
-            "u or y is NaN or infinite; the monitor needs finite samples "
+            "u or y is NaN, infinite or not a number; the monitor needs finite samples "
             f"(u={u[g].tolist()}, y={y[g].tolist()})"[:160]
         ),
     )
