@@ -85,6 +85,9 @@ PINNED_ID = "2389324d22385730"
         (GRID.replace("onset = [151]", "onset = [400]"), "not before n_steps"),
         (GRID.replace("noise_std = [0.0, 0.01]", "noise_std = [-0.1]"), "axis noise_std"),
         (GRID + "reach = [1.5]\n", "axis reach"),
+        (GRID + 'n_agents = ["3"]\n', "axis n_agents: '3' is not a number"),
+        (GRID.replace("onset = [151]", 'onset = ["x"]'), "axis onset: 'x' is not a number"),
+        (GRID + "magnitude = [true]\n", "axis magnitude: True is not a number"),
     ],
 )
 def test_bad_specs_are_refused_naming_the_key(tmp_path: Path, text: str, words: str) -> None:

@@ -146,6 +146,13 @@ def _check(path: Path, spec: GridSpec, memory_mb: float) -> None:
             raise ConfigError(f"{path}: axis controller: unknown {c!r}; use {CONTROLLERS}")
     if ax["reference"] != ["paper"]:
         raise ConfigError(f"{path}: axis reference: only 'paper' (64) is available")
+    for name in ("n_agents", "magnitude", "onset"):
+        for v in ax[name]:  # numbers, not text or true/false (TOML keeps them apart)
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                raise ConfigError(f"{path}: axis {name}: {v!r} is not a number")
+    for n in ax["n_agents"]:
+        if not (isinstance(n, int) and n >= 1):
+            raise ConfigError(f"{path}: axis n_agents: {n!r} is not a whole number >= 1")
     for topo, n in itertools.product(ax["topology"], ax["n_agents"]):
         try:
             Topology.named(topo, int(n), seed=spec.topology_seed)
