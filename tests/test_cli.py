@@ -78,6 +78,8 @@ def test_simulate_scenario_file_with_overrides(tmp_path: Path) -> None:
         (["simulate", "--out", "{tmp}/s", "--scenario", "{bad_toml}"], 3, "not valid TOML"),
         (["simulate", "--out", "{tmp}/s", "--scenario", "{bad_key}"], 3, "unknown key 'lam9'"),
         (["simulate", "--out", "{tmp}/s", "--scenario", "{diverging}"], 3, "diverged at step"),
+        # refused before allocating (it asked for 7.28 TiB)
+        (["simulate", "--out", "{tmp}/s", "--steps", "1000000000000"], 3, "n_steps must be"),
     ],
 )
 def test_bad_input_is_one_line_and_an_exit_code(

@@ -36,6 +36,8 @@ ControllerName = Literal["mf-dsmc", "mfac"]
 CONTROLLERS: tuple[ControllerName, ...] = ("mf-dsmc", "mfac")
 #: a plant output beyond this (or not finite) means the closed loop has diverged
 DIVERGED = 1e6
+#: the longest run: its reference (64) is precomputed, 8 bytes a step
+MAX_STEPS = 10**8
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -68,8 +70,11 @@ class Scenario:
                 f"scenario {self.name!r}: topology has {n} agents, plant "
                 f"{self.plant.n_agents}, o0 {len(self.o0)}"
             )
-        if self.n_steps < 2:
-            raise ValueError(f"n_steps must be >= 2, got {self.n_steps}")
+        if not 2 <= self.n_steps <= MAX_STEPS:
+            raise ValueError(
+                f"n_steps must be from 2 to {MAX_STEPS:,} (the reference is built whole: "
+                f"{MAX_STEPS * 8 / 2**30:.1f} GiB at most), got {self.n_steps:,}"
+            )
         if not (np.isfinite(self.noise_std) and self.noise_std >= 0):
             raise ValueError(f"noise_std must be finite and >= 0, got {self.noise_std}")
         if not (np.isfinite(self.period) and self.period > 0):
