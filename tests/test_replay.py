@@ -570,3 +570,21 @@ def test_bad_fields_and_options_are_one_line_errors(logdir: Path, tmp_path: Path
     assert err.value.exit_code == EXIT_BAD_INPUT
     with pytest.raises(ValueError, match="multiple of log time"):
         ReplayOptions(rate=1e-300)
+
+
+def test_non_finite_diagnosis_is_an_error(logdir: Path, tmp_path: Path) -> None:
+    """Outputs in absurd units overflow a stage: the replay stops with one line at that
+    step (exit 3), never writes inf or NaN as a diagnosis, and metrics.json stays JSON."""
+    df = pd.read_parquet(logdir / "log.parquet", columns=["t_ns", "agent", "u", "y"])
+    df["y"] *= 1e306
+    csv = tmp_path / "huge.csv"
+    df.to_csv(csv, index=False)
+    for det, est in (("kf", "kf"), ("lfd", "lfd")):
+        opts = ReplayOptions(detector=det, estimator=est)
+        res = replay(open_log(csv), tmp_path / det, opts)
+        assert res.error is not None and res.error.exit_code == EXIT_BAD_INPUT, det
+        assert "\n" not in str(res.error) and not res.metrics["complete"]
+        text = (tmp_path / det / "metrics.json").read_text()
+        assert "NaN" not in text and "Infinity" not in text and json.loads(text)
+        got = pd.read_parquet(tmp_path / det / "estimates.parquet")
+        assert np.isfinite(got[["residual", "fault_estimate"]].to_numpy()).all()

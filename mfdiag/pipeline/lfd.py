@@ -391,12 +391,15 @@ def calibrate(runs: Sequence[tuple[Array, Array]], params: LFDParams | None = No
     identical when there is no noise; time blocks still differ in operating point). Per
     agent, the structure of :data:`STRUCTURES` with the least held-out *simulation* error
     is chosen (the alarm runs (L1) as a simulation); s, the channel scales and h come from
-    the held-out one-step deviations (healthy operation runs (L1) one step ahead), so the
-    model's in-sample optimism does not lower them; the final model is refitted on all
-    the data.
-
-    Raises ValueError if a run is too short or the agents differ between runs.
+    the held-out one-step deviations, so in-sample optimism does not lower them; the
+    final model is refitted on all the data. Raises ValueError on unusable runs.
     """
+    # data that overflow are refused by the checks ("no data model fits"), not by warnings
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        return _calibrate(runs, params)
+
+
+def _calibrate(runs: Sequence[tuple[Array, Array]], params: LFDParams | None) -> LFDParams:
     p = (params or LFDParams()).uncalibrated()
     if not runs:
         raise ValueError("calibration needs at least one run")

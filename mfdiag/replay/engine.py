@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import time
 from collections.abc import Callable
@@ -200,20 +201,34 @@ def replay(
     error: LogError | None = None
     interrupted = False
     done = 0
+    # overflow in a stage gives a non-finite diagnosis, which stops the replay below with
+    # one line; numpy's warnings would only add noise to stderr
     try:
-        for step in source.steps:
-            if step.k < opts.start:
-                continue
-            if opts.end is not None and step.k >= opts.end:
-                break
-            if pacer is not None:
-                pacer.wait(step.t_ns)
-            block.add(step, monitor.step(step.k - opts.start, step.u, step.y))
-            done += 1
-            if block.rows == block.cap:
-                flush()
-            if on_progress is not None and done % 256 == 0:
-                on_progress(done)
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            for step in source.steps:
+                if step.k < opts.start:
+                    continue
+                if opts.end is not None and step.k >= opts.end:
+                    break
+                if pacer is not None:
+                    pacer.wait(step.t_ns)
+                try:
+                    res = monitor.step(step.k - opts.start, step.u, step.y)
+                except ValueError as exc:  # e.g. an online calibration the data cannot support
+                    raise LogError(f"{source.path}: step {step.k}: {exc}", EXIT_BAD_INPUT) from None
+                # one dot product (~1 µs): NaN and ±inf in either, or absurd sizes, show
+                if not math.isfinite(float(res.residual @ res.fault_estimate)):
+                    raise LogError(  # a result that may be wrong is never written as one
+                        f"{source.path}: step {step.k}: the diagnosis is not finite (|y| up to "
+                        f"{float(np.abs(step.y).max()):.3g}); rescale the log's units",
+                        EXIT_BAD_INPUT,
+                    )
+                block.add(step, res)
+                done += 1
+                if block.rows == block.cap:
+                    flush()
+                if on_progress is not None and done % 256 == 0:
+                    on_progress(done)
     except LogError as exc:
         error = exc
     except KeyboardInterrupt:
@@ -255,7 +270,7 @@ def replay(
     }
     path = out / "metrics.json"
     tmp = out / "metrics.json.tmp"
-    tmp.write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
+    tmp.write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     os.replace(tmp, path)
     return ReplayResult(metrics, done, error, interrupted, (*files, path))
 
@@ -270,4 +285,4 @@ def _merge(*per_method: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
 
 
 def _round(v: float | None) -> float | None:
-    return None if v is None else round(v, 6)
+    return None if v is None or not math.isfinite(v) else round(v, 6)
