@@ -167,9 +167,13 @@ def tune(
     """Tune one stage's parameters (reward -Σ|error|, the paper's objective)."""
     import os
 
+    from mfdiag.knobs import ALIASES, TARGETS
     from mfdiag.tune import tune as run_tune
     from mfdiag.tune import write_outputs
 
+    if target not in (*ALIASES, *TARGETS):  # an option value: exit 2, like --detector
+        raise _fail("tune", f"--target must be one of {(*ALIASES, *TARGETS)}, got {target!r}",
+                    EXIT_USAGE)  # fmt: skip
     sc = _scenario(scenario, None, None, None)
     base = _params("tune", params)
     workers = workers or os.cpu_count() or 1
@@ -287,11 +291,16 @@ def _mapping(
     """The mapping of ``--mapping`` and the mapping options; errors exit 3 naming
     ``command``. ``columns``: the tidy-log column options by Mapping field."""
     import dataclasses
+    from typing import get_args
 
     from mfdiag._config import ConfigError, load_toml
     from mfdiag.pipeline.topology import Topology
-    from mfdiag.replay.logs import Mapping
+    from mfdiag.replay.logs import Mapping, TimeUnit
 
+    unit = columns.get("time_unit")
+    if unit is not None and unit not in get_args(TimeUnit):  # an option value: exit 2
+        raise _fail(command, f"--time-unit must be one of {get_args(TimeUnit)}, got {unit!r}",
+                    EXIT_USAGE)  # fmt: skip
     try:
         m = Mapping.load(mapping) if mapping else Mapping()
         changes: dict[str, Any] = {k: v for k, v in columns.items() if v is not None}

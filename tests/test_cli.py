@@ -78,6 +78,9 @@ def test_simulate_scenario_file_with_overrides(tmp_path: Path) -> None:
         (["simulate", "--out", "{tmp}/s", "--scenario", "{bad_toml}"], 3, "not valid TOML"),
         (["simulate", "--out", "{tmp}/s", "--scenario", "{bad_key}"], 3, "unknown key 'lam9'"),
         (["simulate", "--out", "{tmp}/s", "--scenario", "{diverging}"], 3, "diverged at step"),
+        # option values are usage errors (exit 2) for every option (were 3 for these two)
+        (["tune", "--target", "nope", "--out", "{tmp}/t"], 2, "--target must be one of"),
+        (["replay", "{mcap}", "--time-unit", "years"], 2, "--time-unit must be one of"),
         # refused before allocating (it asked for 7.28 TiB)
         (["simulate", "--out", "{tmp}/s", "--steps", "1000000000000"], 3, "n_steps must be"),
     ],

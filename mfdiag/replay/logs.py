@@ -44,6 +44,7 @@ __all__ = [
     "LogWriter",
     "Mapping",
     "Source",
+    "TimeUnit",
     "open_log",
 ]
 
