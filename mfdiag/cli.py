@@ -738,6 +738,7 @@ def _stop(signum: int, _frame: object) -> None:
 def main() -> None:
     import signal
 
-    for sig in (signal.SIGTERM, signal.SIGHUP):
-        signal.signal(sig, _stop)
+    for name in ("SIGTERM", "SIGHUP"):  # SIGHUP is not on every platform
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), _stop)
     app()

@@ -1489,8 +1489,9 @@ def _writer_main(
     import signal
 
     # the parent decides when to stop: Ctrl-C, TERM and HUP go to it, and it closes us
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        signal.signal(sig, signal.SIG_IGN)
+    for name in ("SIGINT", "SIGTERM", "SIGHUP"):
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), signal.SIG_IGN)
     try:  # and if the parent is killed outright, we die with it (Linux prctl PDEATHSIG)
         ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))
     except (OSError, AttributeError):
