@@ -72,8 +72,21 @@ def _fail(command: str, message: str, code: int = EXIT_BAD_INPUT) -> typer.Exit:
     return typer.Exit(code)
 
 
+def _version(value: bool) -> None:
+    if value:
+        from mfdiag import __version__
+
+        typer.echo(f"mfdiag {__version__}")
+        raise typer.Exit()
+
+
 @app.callback()
-def _root() -> None:
+def _root(
+    version: Annotated[
+        bool,
+        typer.Option("--version", callback=_version, is_eager=True, help="Print the version."),
+    ] = False,
+) -> None:
     """mfdiag: model-free distributed control and fault diagnosis of multi-agent systems."""
 
 

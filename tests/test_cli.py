@@ -161,3 +161,17 @@ def _children(pid: int) -> list[int]:
     """The child processes of ``pid`` (Linux /proc; empty elsewhere)."""
     task = Path(f"/proc/{pid}/task/{pid}/children")
     return [int(c) for c in task.read_text().split()] if task.exists() else []
+
+
+def test_version_and_python_m() -> None:
+    """`mfdiag --version` and `python -m mfdiag` (CLI conventions)."""
+    import subprocess
+    import sys
+
+    from mfdiag import __version__
+
+    got, out, _ = run("--version")
+    assert got == 0 and out.strip() == f"mfdiag {__version__}"
+    res = subprocess.run([sys.executable, "-m", "mfdiag", "--version"], capture_output=True,
+                         text=True, check=False)  # fmt: skip
+    assert res.returncode == 0 and res.stdout.strip() == f"mfdiag {__version__}"

@@ -15,6 +15,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
+from mfdiag._config import ConfigError
 from mfdiag.datasets.scenario import Scenario, closed_loop
 from mfdiag.exits import EXIT_BAD_INPUT, EXIT_DAMAGED_LOG
 from mfdiag.pipeline.monitor import Monitor, MonitorParams
@@ -588,3 +589,21 @@ def test_non_finite_diagnosis_is_an_error(logdir: Path, tmp_path: Path) -> None:
         assert "NaN" not in text and "Infinity" not in text and json.loads(text)
         got = pd.read_parquet(tmp_path / det / "estimates.parquet")
         assert np.isfinite(got[["residual", "fault_estimate"]].to_numpy()).all()
+
+
+def test_mapping_hints_for_common_mistakes(logdir: Path, tmp_path: Path) -> None:
+    """A fleet field given as one string is one field (it was split into characters); rows
+    sorted by agent instead of time get a hint to sort them."""
+    f = tmp_path / "m.toml"
+    f.write_text('[mcap]\nu = "/fleet:u"\ny = "/fleet:y"\n')
+    m = Mapping.load(f)
+    assert m.u == ("/fleet:u",) and m.y == ("/fleet:y",)
+    f.write_text("[mcap]\nu = 3\n")
+    with pytest.raises(ConfigError, match="TOPIC:FIELD"):
+        Mapping.load(f)
+    df = pd.read_parquet(logdir / "log.parquet", columns=["t_ns", "agent", "u", "y"])
+    csv = tmp_path / "by_agent.csv"
+    df.sort_values(["agent", "t_ns"]).to_csv(csv, index=False)
+    res = replay(open_log(csv), tmp_path / "o", PAPER)
+    assert res.error is not None and "sort the rows by time" in str(res.error)
+    assert "\n" not in str(res.error)

@@ -329,8 +329,8 @@ class Mapping:
         try:
             return cls(
                 n_agents=data.get("agents"),
-                u=tuple(mc.get("u", ())),
-                y=tuple(mc.get("y", ())),
+                u=_fields(mc.get("u", ()), path, "u"),
+                y=_fields(mc.get("y", ()), path, "y"),
                 reference=mc.get("reference"),
                 time_column=co.get("time", "t_ns"),
                 time_unit=co.get("time_unit", "ns"),
@@ -342,6 +342,16 @@ class Mapping:
             )
         except ConfigError as exc:
             raise ConfigError(f"{path}: {exc}") from None
+
+
+def _fields(value: Any, path: Path, key: str) -> tuple[str, ...]:
+    """[mcap] u or y of a mapping file: one "TOPIC:FIELD" string (a fleet field) or a list
+    of them (one per agent); a string is one field, not a list of its characters."""
+    if isinstance(value, str):
+        return (value,)
+    if isinstance(value, list | tuple) and all(isinstance(v, str) for v in value):
+        return tuple(value)
+    raise ConfigError(f'{path}: [mcap] {key} must be "TOPIC:FIELD" or a list of them')
 
 
 def default_topology(n: int) -> Topology:
@@ -1206,7 +1216,10 @@ def _tidy_check(
             "sort the rows by time"
         ),
     )
-    first(sizes != n, lambda g: f"{sizes[g]} rows for {n} agents; every step needs each agent once")
+    first(sizes != n, lambda g: (
+        f"{sizes[g]} rows for {n} agents; every step needs each agent once, its rows "
+        "together (sort the rows by time, then agent; a float time column in seconds needs "
+        "--time-unit s)"))  # fmt: skip
     n_ok = min([g for g, _ in problems], default=len(starts))
     m = int(starts[n_ok]) if n_ok < len(starts) else len(t)
     gid = np.repeat(np.arange(n_ok), n)
