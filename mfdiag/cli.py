@@ -55,6 +55,13 @@ AgentColOption = Annotated[
 ]
 UColOption = Annotated[str | None, typer.Option("--u-col", help="Parquet/CSV input column.")]
 YColOption = Annotated[str | None, typer.Option("--y-col", help="Parquet/CSV output column.")]
+FaultColOption = Annotated[
+    str | None, typer.Option("--fault-col", help="Parquet/CSV true fault column (truth).")
+]
+FaultyColOption = Annotated[
+    str | None,
+    typer.Option("--faulty-col", help="Parquet/CSV column: is the agent faulty (truth)."),
+]
 
 
 def _params(command: str, path: Path | None) -> Params:
@@ -337,10 +344,13 @@ def _columns(
     agent_col: str | None,
     u_col: str | None,
     y_col: str | None,
+    fault_col: str | None = None,
+    faulty_col: str | None = None,
 ) -> dict[str, str | None]:
     """The tidy-log column options as Mapping fields."""
     return {"time_column": time_col, "time_unit": time_unit, "agent_column": agent_col,
-            "u_column": u_col, "y_column": y_col}  # fmt: skip
+            "u_column": u_col, "y_column": y_col, "fault_column": fault_col,
+            "faulty_column": faulty_col}  # fmt: skip
 
 
 @app.command()
@@ -376,6 +386,8 @@ def replay(
     agent_col: AgentColOption = None,
     u_col: UColOption = None,
     y_col: YColOption = None,
+    fault_col: FaultColOption = None,
+    faulty_col: FaultyColOption = None,
     params: ParamsOption = None,
 ) -> None:
     """Diagnose a log sample by sample: alarms, fault estimates and metrics."""
@@ -395,7 +407,7 @@ def replay(
     except ValueError as exc:
         raise _fail("replay", str(exc), EXIT_USAGE) from None
     mp = _mapping("replay", mapping, u, y, reference, agents, topology, _columns(
-        time_col, time_unit, agent_col, u_col, y_col))  # fmt: skip
+        time_col, time_unit, agent_col, u_col, y_col, fault_col, faulty_col))  # fmt: skip
     show = not quiet and sys.stderr.isatty()
     try:
         source = open_log(log, mp, follow=follow)
@@ -467,6 +479,8 @@ def calibrate(
     agent_col: AgentColOption = None,
     u_col: UColOption = None,
     y_col: YColOption = None,
+    fault_col: FaultColOption = None,
+    faulty_col: FaultyColOption = None,
     params: ParamsOption = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
@@ -483,7 +497,7 @@ def calibrate(
     except ValueError as exc:
         raise _fail("calibrate", str(exc), EXIT_USAGE) from None
     mp = _mapping("calibrate", mapping, u, y, None, agents, topology, _columns(
-        time_col, time_unit, agent_col, u_col, y_col))  # fmt: skip
+        time_col, time_unit, agent_col, u_col, y_col, fault_col, faulty_col))  # fmt: skip
     try:
         cal, summary = calibrate_logs(logs, mp, dataclasses.replace(base.monitor, lfd=lfd))
     except CalibrationError as exc:

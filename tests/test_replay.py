@@ -607,3 +607,26 @@ def test_mapping_hints_for_common_mistakes(logdir: Path, tmp_path: Path) -> None
     res = replay(open_log(csv), tmp_path / "o", PAPER)
     assert res.error is not None and "sort the rows by time" in str(res.error)
     assert "\n" not in str(res.error)
+
+
+def test_users_own_truth_columns_are_scored(logdir: Path, full: dict, tmp_path: Path) -> None:
+    """A foreign table with its own truth columns, named by the mapping, gets the same
+    metrics as mfdiag's own log of the same data; a faulty column alone scores detection."""
+    df = pd.read_parquet(logdir / "log.parquet")
+    csv = tmp_path / "own.csv"
+    df[["t_ns", "agent", "u", "y", "true_fault", "faulty"]].rename(
+        columns={"true_fault": "f_true", "faulty": "is_bad"}
+    ).to_csv(csv, index=False)
+    own = replay(open_log(csv, Mapping(fault_column="f_true", faulty_column="is_bad")),
+                 tmp_path / "own", PAPER)  # fmt: skip
+    assert own.error is None and own.metrics["has_truth"]
+    ref = full["metrics"]["methods"]
+    for method in ("mf-dsmo", "mf-dfosme"):
+        for key, value in ref[method].items():
+            if key != "tracking_rmse":
+                assert own.metrics["methods"][method][key] == pytest.approx(value), key
+    flags = replay(open_log(csv, Mapping(faulty_column="is_bad")), tmp_path / "flags", PAPER)
+    assert flags.metrics["methods"]["mf-dsmo"] == own.metrics["methods"]["mf-dsmo"]
+    assert flags.metrics["methods"]["mf-dfosme"]["estimation_rmse"] is None
+    with pytest.raises(LogError, match="needs a faulty column"):
+        open_log(csv, Mapping(fault_column="f_true"))

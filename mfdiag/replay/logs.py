@@ -291,6 +291,10 @@ class Mapping:
     u_column: str = "u"
     y_column: str = "y"
     reference_column: str | None = None
+    fault_column: str | None = None
+    """Parquet/CSV ground truth (optional): the true fault per row, and whether the agent
+    is faulty; with ``faulty_column`` the metrics score the log as one of mfdiag's."""
+    faulty_column: str | None = None
     topology: Topology | None = None
 
     def __post_init__(self) -> None:
@@ -318,7 +322,11 @@ class Mapping:
         mc, co = data.get("mcap", {}), data.get("columns", {})
         for name, table, keys in (
             ("mcap", mc, {"u", "y", "reference"}),
-            ("columns", co, {"time", "time_unit", "agent", "u", "y", "reference"}),
+            (
+                "columns",
+                co,
+                {"time", "time_unit", "agent", "u", "y", "reference", "fault", "faulty"},
+            ),
         ):
             bad = sorted(set(table) - keys)
             if bad:
@@ -338,6 +346,8 @@ class Mapping:
                 u_column=co.get("u", "u"),
                 y_column=co.get("y", "y"),
                 reference_column=co.get("reference"),
+                fault_column=co.get("fault"),
+                faulty_column=co.get("faulty"),
                 topology=topo,
             )
         except ConfigError as exc:
@@ -992,6 +1002,17 @@ def _open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) ->
     native = bool(metadata)
     if native:
         cols.update({"k": "k", **{v: c for c, v in _NATIVE_TRUTH.items()}})
+    elif mapping.faulty_column:  # the user's own truth
+        cols["faulty"] = mapping.faulty_column
+        if mapping.fault_column:
+            cols["fault"] = mapping.fault_column
+    elif mapping.fault_column:
+        raise LogError(
+            f"{path}: a fault column needs a faulty column too (--faulty-col): which agent is "
+            "faulty when is the truth every metric scores",
+            EXIT_BAD_INPUT,
+        )
+    truth = native or "faulty" in cols
     missing = [c for c in cols.values() if c not in schema.names]
     if missing:
         raise LogError(
@@ -1028,7 +1049,7 @@ def _open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) ->
 
     cut_at = whole_to if kind == "csv" and whole_to < total else None
     steps = _tidy_steps(path, kind, chained(), cols, labels, scale, native, done, cut_at)
-    return Source(path, kind, n, topo, metadata, steps, lambda: (done[0], total), native,
+    return Source(path, kind, n, topo, metadata, steps, lambda: (done[0], total), truth,
                   topo_from)  # fmt: skip
 
 
@@ -1250,6 +1271,11 @@ def _tidy_check(
         n_ok = min(n_ok, g)
         err = LogError(f"{path}: step {k + g} at row {row0 + int(starts[g])}: {msg}")
     ref = shaped.get("reference")
+    # the true fault: the user's own column may be absent (faulty alone), then NaN, so the
+    # estimation metrics are left out rather than scored against zeros
+    fault = _numbers(shaped["fault"]) if "fault" in shaped else None
+    if fault is None and "faulty" in shaped:
+        fault = np.full(shaped["faulty"].shape, np.nan)
     steps = [
         LogStep(
             k + g,
@@ -1257,8 +1283,8 @@ def _tidy_check(
             u[g],
             y[g],
             float(ref[g, 0]) if ref is not None else float("nan"),
-            shaped["fault"][g].astype(np.float64) if native else None,
-            shaped["faulty"][g].astype(bool) if native else None,
+            fault[g] if fault is not None else None,
+            shaped["faulty"][g].astype(bool) if "faulty" in shaped else None,
             shaped["output"][g].astype(np.float64) if native else None,
         )
         for g in range(n_ok)
