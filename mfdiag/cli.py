@@ -44,8 +44,17 @@ AgentsOption = Annotated[
     int | None, typer.Option("--agents", help="Number of agents, where the log does not say.")
 ]
 TopologyOption = Annotated[
-    Path | None, typer.Option("--topology", help="Topology TOML (docs/files.md).")
+    Path | None,
+    typer.Option(
+        "--topology",
+        help="Topology: TOML, or CSV (an adjacency matrix, or an edge list under a header).",
+    ),
 ]
+PinnedOption = Annotated[
+    list[int] | None,
+    typer.Option("--pinned", help="With a CSV --topology: an agent that hears the reference "
+                 "(repeat it; default 0)."),
+]  # fmt: skip
 TimeColOption = Annotated[str | None, typer.Option("--time-col", help="Parquet/CSV time column.")]
 TimeUnitOption = Annotated[
     str | None, typer.Option("--time-unit", help="Unit of the time column: ns, us, ms, s.")
@@ -305,7 +314,7 @@ def _mapping(
     y: list[str] | None,
     reference: str | None,
     agents: int | None,
-    topology: Path | None,
+    graph: tuple[Path | None, list[int] | None],
     columns: dict[str, str | None],
 ) -> Mapping:
     """The mapping of ``--mapping`` and the mapping options; errors exit 3 naming
@@ -330,7 +339,13 @@ def _mapping(
             changes["reference"] = reference
         if agents is not None:
             changes["n_agents"] = agents
-        if topology is not None:
+        topology, pinned = graph
+        if topology is not None and topology.suffix.lower() == ".csv":
+            changes["topology"] = Topology.from_csv(str(topology), tuple(pinned or (0,)))
+        elif topology is not None:
+            if pinned:
+                raise _fail(command, "--pinned goes with a CSV --topology; a TOML topology "
+                            "says its own pinning", EXIT_USAGE)  # fmt: skip
             data = load_toml(topology, "topology")
             changes["topology"] = Topology.from_dict(data.get("topology", data), str(topology))
         return dataclasses.replace(m, **changes) if changes else m
@@ -381,6 +396,7 @@ def replay(
     ] = None,
     agents: AgentsOption = None,
     topology: TopologyOption = None,
+    pinned: PinnedOption = None,
     time_col: TimeColOption = None,
     time_unit: TimeUnitOption = None,
     agent_col: AgentColOption = None,
@@ -406,7 +422,7 @@ def replay(
         )
     except ValueError as exc:
         raise _fail("replay", str(exc), EXIT_USAGE) from None
-    mp = _mapping("replay", mapping, u, y, reference, agents, topology, _columns(
+    mp = _mapping("replay", mapping, u, y, reference, agents, (topology, pinned), _columns(
         time_col, time_unit, agent_col, u_col, y_col, fault_col, faulty_col))  # fmt: skip
     show = not quiet and sys.stderr.isatty()
     try:
@@ -474,6 +490,7 @@ def calibrate(
     y: YOption = None,
     agents: AgentsOption = None,
     topology: TopologyOption = None,
+    pinned: PinnedOption = None,
     time_col: TimeColOption = None,
     time_unit: TimeUnitOption = None,
     agent_col: AgentColOption = None,
@@ -496,7 +513,7 @@ def calibrate(
         lfd = dataclasses.replace(base.monitor.lfd, far=far)
     except ValueError as exc:
         raise _fail("calibrate", str(exc), EXIT_USAGE) from None
-    mp = _mapping("calibrate", mapping, u, y, None, agents, topology, _columns(
+    mp = _mapping("calibrate", mapping, u, y, None, agents, (topology, pinned), _columns(
         time_col, time_unit, agent_col, u_col, y_col, fault_col, faulty_col))  # fmt: skip
     try:
         cal, summary = calibrate_logs(logs, mp, dataclasses.replace(base.monitor, lfd=lfd))

@@ -81,6 +81,7 @@ def test_simulate_scenario_file_with_overrides(tmp_path: Path) -> None:
         # option values are usage errors (exit 2) for every option (were 3 for these two)
         (["tune", "--target", "nope", "--out", "{tmp}/t"], 2, "--target must be one of"),
         (["replay", "{mcap}", "--time-unit", "years"], 2, "--time-unit must be one of"),
+        (["replay", "{mcap}", "--topology", "{bad_toml}", "--pinned", "1"], 2, "--pinned goes"),
         # refused before allocating (it asked for 7.28 TiB)
         (["simulate", "--out", "{tmp}/s", "--steps", "1000000000000"], 3, "n_steps must be"),
     ],

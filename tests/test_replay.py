@@ -630,3 +630,28 @@ def test_users_own_truth_columns_are_scored(logdir: Path, full: dict, tmp_path: 
     assert flags.metrics["methods"]["mf-dfosme"]["estimation_rmse"] is None
     with pytest.raises(LogError, match="needs a faulty column"):
         open_log(csv, Mapping(fault_column="f_true"))
+
+
+def test_csv_topology_files(logdir: Path, full: dict, tmp_path: Path) -> None:
+    """--topology as CSV: an edge list under a header, or an adjacency matrix; the paper's
+    graph either way replays exactly as the log's own topology."""
+    from mfdiag.pipeline.topology import Topology
+
+    edges = tmp_path / "edges.csv"
+    edges.write_text("source,target\n0,1\n0,2\n1,0\n1,2\n2,0\n2,1\n")
+    matrix = tmp_path / "matrix.csv"
+    matrix.write_text("0,1,1\n1,0,1\n1,1,0\n")
+    paper = Topology.paper()
+    for f in (edges, matrix):
+        topo = Topology.from_csv(str(f), (0,))
+        np.testing.assert_array_equal(topo.adjacency.toarray(), paper.adjacency.toarray())
+        np.testing.assert_array_equal(topo.pinning, paper.pinning)
+        res = replay(open_log(logdir / "log.mcap", Mapping(topology=topo)), tmp_path / f.stem,
+                     PAPER)  # fmt: skip
+        assert res.metrics["topology"] == "mapping"
+        got = pd.read_parquet(tmp_path / f.stem / "estimates.parquet")
+        np.testing.assert_array_equal(got["residual"], full["estimates"]["residual"])
+    bad = tmp_path / "bad.csv"
+    bad.write_text("0,1\n1,0\n2,2\n")  # 3 rows of 2 numbers, no header
+    with pytest.raises(ConfigError, match="not a square adjacency matrix"):
+        Topology.from_csv(str(bad))

@@ -193,6 +193,56 @@ class Topology:
             missing = f"missing key {exc}" if isinstance(exc, KeyError) else str(exc)
             raise ConfigError(f"{where}: {missing}") from None
 
+    @classmethod
+    def from_csv(cls, path: str, pinned: tuple[int, ...] = (0,)) -> Topology:
+        """A topology from a CSV file: an edge list under a header line of names (rows
+        ``i,j`` or ``i,j,a_ij``: agent i hears agent j; agents 0 … N-1, N the largest index
+        + 1), or, without a header, an N×N adjacency matrix of numbers a_ij. ``pinned``:
+        the agents that hear the reference, with pinning gain 1 (the file has none).
+
+        Examples
+        --------
+        >>> import tempfile, os
+        >>> f = os.path.join(tempfile.mkdtemp(), "ring.csv")
+        >>> _ = open(f, "w").write("source,target\n0,1\n1,0\n1,2\n2,1\n")
+        >>> Topology.from_csv(f).n_agents
+        3
+        """
+        try:
+            with open(path, encoding="utf-8") as fh:
+                rows = [line.strip() for line in fh if line.strip()]
+            edges = bool(rows) and not _numeric(rows[0])  # a header: an edge list
+            table = np.array([[float(v) for v in r.split(",")] for r in rows[edges:]])
+            if table.ndim != 2 or table.size == 0:
+                raise ValueError("no rows of numbers")
+            n_rows, n_cols = table.shape
+            a: Any
+            if edges:
+                if n_cols not in (2, 3):
+                    raise ValueError(f"an edge list has 2 or 3 columns (i,j[,a_ij]), not {n_cols}")
+                i, j = table[:, 0].astype(int), table[:, 1].astype(int)
+                if (
+                    (i != table[:, 0]).any()
+                    or (j != table[:, 1]).any()
+                    or min(i.min(), j.min()) < 0
+                ):
+                    raise ValueError("edge rows need agent indices 0, 1, …")
+                w = table[:, 2] if n_cols == 3 else np.ones(n_rows)
+                n = int(max(i.max(), j.max())) + 1
+                a = sp.csr_array((w, (i, j)), shape=(n, n))
+            elif n_rows == n_cols:
+                a = table
+            else:
+                raise ValueError(
+                    f"{n_rows} rows of {n_cols} numbers: not a square adjacency matrix (an edge "
+                    "list needs a header line, e.g. source,target,weight)"
+                )
+            pin = np.zeros(a.shape[0])
+            pin[list(pinned)] = 1.0
+            return cls(a, pin)
+        except (OSError, ValueError, IndexError, TypeError) as exc:
+            raise ConfigError(f"{path}: not a topology CSV ({exc})") from None
+
     # ----- named graphs -------------------------------------------------------------
     @classmethod
     def paper(cls) -> Topology:
@@ -324,3 +374,12 @@ def _check_spanning_tree(a: sp.csr_array, b: NDArray[np.float64]) -> None:
             f"no spanning tree rooted at a pinned agent: agent(s) {shown}{more} receive no "
             "information from any pinned agent (Lemma 1); add edges or pin them"
         )
+
+
+def _numeric(line: str) -> bool:
+    """Whether every comma-separated field of ``line`` is a number."""
+    try:
+        [float(v) for v in line.split(",")]
+    except ValueError:
+        return False
+    return True
