@@ -655,3 +655,12 @@ def test_csv_topology_files(logdir: Path, full: dict, tmp_path: Path) -> None:
     bad.write_text("0,1\n1,0\n2,2\n")  # 3 rows of 2 numbers, no header
     with pytest.raises(ConfigError, match="not a square adjacency matrix"):
         Topology.from_csv(str(bad))
+
+
+def test_topic_typo_names_the_topics_of_the_log(logdir: Path, tmp_path: Path) -> None:
+    """A mapped topic that is not in the log says so and lists the log's topics (it read
+    as "... is 'None'")."""
+    m = Mapping(u=("/mfdiag/iox:u",), y=("/mfdiag/io:y",), n_agents=3)
+    res = replay(open_log(logdir / "log.mcap", m), tmp_path / "o", PAPER)
+    assert res.error is not None and res.error.exit_code == EXIT_BAD_INPUT
+    assert "no topic '/mfdiag/iox'" in str(res.error) and "/mfdiag/io," in str(res.error)

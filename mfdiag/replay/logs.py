@@ -685,6 +685,7 @@ class _Assembler:
         self.bindings = {t: [(index[id(b)], b) for b in bs] for t, bs in bindings.items()}
         self.channels: dict[int, list[tuple[int, _Binding]]] = {}
         self.seen: set[int] = set()  # bindings on channels seen so far: a step needs them all
+        self.topics: set[str] = set()  # every channel's topic, for the hint on a typo
         self.of_kind: dict[str, list[int]] = {}
         for i, b in enumerate(self.order):
             self.of_kind.setdefault(b.kind, []).append(i)
@@ -695,6 +696,7 @@ class _Assembler:
         self.filled = 0
 
     def channel(self, cid: int, topic: str) -> None:
+        self.topics.add(topic)
         bs = self.bindings.get(topic, [])
         self.channels[cid] = bs
         self.seen |= {i for i, _ in bs}
@@ -763,8 +765,18 @@ class _Assembler:
             else [slots[i] for i in idx]
         )
         if type(v) is not list or len(v) != self.n:
+            label = self.order[idx[0]].label
+            topic = label.rpartition(":")[0]
+            if v is None and topic not in self.topics:  # a typo in the mapping, most often
+                known = ", ".join(sorted(self.topics)) or "none"
+                raise LogError(
+                    f"{self.where(t)}: no topic {topic!r} in the log up to here (its topics: "
+                    f"{known}); "
+                    "fix the mapping",
+                    EXIT_BAD_INPUT,
+                )
             raise LogError(
-                f"{self.where(t)}: {self.order[idx[0]].label} is {str(v)[:40]!r}, expected "
+                f"{self.where(t)}: {label} is {str(v)[:40]!r}, expected "
                 f"{self.n} numbers; fix the mapping or the log"
             )
         return v
