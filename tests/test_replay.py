@@ -359,7 +359,8 @@ def test_unusable_inputs_fail_before_replay(tmp_path: Path, logdir: Path) -> Non
         (tmp_path / "missing.mcap", None, "no such file"),
         (tmp_path / "x.txt", None, "not an MCAP, Parquet or .csv file"),
         (tmp_path / "short.parquet", None, "cannot read as parquet"),
-        (logdir / "log.mcap", Mapping(u=("/mfdiag/io:u",), y=("/mfdiag/io:y",)), "--agents"),
+        # a fleet field whose topic has no message to count the agents from
+        (logdir / "log.mcap", Mapping(u=("/nope:u",), y=("/nope:y",)), "--agents"),
         (logdir / "log.parquet", Mapping(u_column="cmd"), "no column 'cmd'"),
     ]
     for path, mapping, words in cases:
@@ -664,3 +665,12 @@ def test_topic_typo_names_the_topics_of_the_log(logdir: Path, tmp_path: Path) ->
     res = replay(open_log(logdir / "log.mcap", m), tmp_path / "o", PAPER)
     assert res.error is not None and res.error.exit_code == EXIT_BAD_INPUT
     assert "no topic '/mfdiag/iox'" in str(res.error) and "/mfdiag/io," in str(res.error)
+
+
+def test_fleet_field_infers_the_number_of_agents(logdir: Path, full: dict, tmp_path: Path) -> None:
+    """One fleet field of arrays: N comes from its first message (--agents was required)."""
+    m = Mapping(u=("/mfdiag/io:u",), y=("/mfdiag/io:y",))
+    src = open_log(logdir / "log.mcap", m)
+    assert src.n_agents == 3
+    res = replay(src, tmp_path / "o", PAPER)
+    assert res.error is None and res.steps == 400

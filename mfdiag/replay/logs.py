@@ -593,9 +593,13 @@ def _mcap_source(path: Path, records: _Records, mapping: Mapping) -> Source:
             )
         u_specs, y_specs, ref_spec = mapping.u, mapping.y, mapping.reference
         n = mapping.n_agents or (len(u_specs) if len(u_specs) > 1 else 0)
+        if n == 0 and u_specs:  # one fleet field: its first message says how many agents
+            n = _fleet_size(path, pending, u_specs[0])
         if n == 0:
             raise LogError(
-                f"{path}: one u field for all agents: say how many with --agents N", EXIT_BAD_INPUT
+                f"{path}: one u field for all agents and no message of it in the first "
+                "chunk: say how many with --agents N",
+                EXIT_BAD_INPUT,
             )
         if len(u_specs) not in (1, n):
             raise LogError(
@@ -840,6 +844,42 @@ class _Assembler:
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, len(compression)
 _RECORD_HEAD = struct.Struct("<BQ")
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel, sequence, log time, publish time
+
+
+def _fleet_size(path: Path, pending: list[tuple[int, int, bytes]], spec: str) -> int:
+    """The length of the array in the first message of ``spec``'s topic, if the records
+    read so far (up to the first chunk) hold one; else 0."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Channel, Message
+
+    topic, fld = _split_field(spec, str(path))
+    ids: set[int] = set()
+
+    def on_channel(cid: int, t: str) -> None:
+        if t == topic:
+            ids.add(cid)
+
+    try:
+        get = _getter(fld)
+        for _, opcode, body in pending:
+            if opcode == _OP_CHANNEL:
+                ch = Channel.read(ReadDataStream(BytesIO(body)))
+                on_channel(ch.id, ch.topic)
+            elif opcode == _OP_MESSAGE:
+                m = Message.read(ReadDataStream(BytesIO(body)), len(body))
+                found = [(m.channel_id, m.log_time, m.data)]
+            elif opcode == _OP_CHUNK:
+                found = _chunk_messages(body, on_channel)
+            else:
+                continue
+            if opcode != _OP_CHANNEL:
+                for cid, _, data in found:
+                    if cid in ids:
+                        value = get(orjson.loads(data))
+                        return len(value) if isinstance(value, list) else 0
+    except Exception:  # a peek only: the replay itself reports a damaged record
+        return 0
+    return 0
 
 
 def _chunk_messages(
