@@ -195,17 +195,17 @@ class Topology:
 
     @classmethod
     def from_csv(cls, path: str, pinned: tuple[int, ...] = (0,)) -> Topology:
-        """A topology from a CSV file: an edge list under a header line of names (rows
+        r"""A topology from a CSV file: an edge list under a header line of names (rows
         ``i,j`` or ``i,j,a_ij``: agent i hears agent j; agents 0 … N-1, N the largest index
         + 1), or, without a header, an N×N adjacency matrix of numbers a_ij. ``pinned``:
         the agents that hear the reference, with pinning gain 1 (the file has none).
 
         Examples
         --------
-        >>> import tempfile, os
-        >>> f = os.path.join(tempfile.mkdtemp(), "ring.csv")
-        >>> _ = open(f, "w").write("source,target\n0,1\n1,0\n1,2\n2,1\n")
-        >>> Topology.from_csv(f).n_agents
+        >>> import tempfile, pathlib
+        >>> f = pathlib.Path(tempfile.mkdtemp()) / "ring.csv"
+        >>> _ = f.write_text("source,target\n0,1\n1,0\n1,2\n2,1\n")
+        >>> Topology.from_csv(str(f)).n_agents
         3
         """
         try:
