@@ -147,8 +147,10 @@ def test_alarm_events_and_foxglove_log(full: dict, logdir: Path, tmp_path: Path)
     with open(tmp_path / "diagnosis.mcap", "rb") as f:
         reader = make_reader(f)
         logs = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/mfdiag/alarms"])]
-        n_diag = sum(1 for _ in reader.iter_messages(topics=["/mfdiag/diagnosis"]))
-    assert n_diag == 400 and len(logs) == len(alarms)
+        diag = [m for _, _, m in reader.iter_messages(topics=["/mfdiag/diagnosis"])]
+    assert len(diag) == 400 and len(logs) == len(alarms)
+    # Foxglove shows a message's sequence: it is the step k
+    assert [m.sequence for m in diag] == [json.loads(m.data)["k"] for m in diag]
     assert logs[0]["level"] == 3 and "raised" in logs[0]["message"]
 
 

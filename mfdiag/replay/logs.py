@@ -1496,7 +1496,7 @@ class DiagnosisWriter:
         for i in range(m):
             msg = {"k": ks[i], "residual": res[i], "threshold": thr[i], "alarm": al[i],
                    "fault_estimate": est[i], "ready": rdy[i]}  # fmt: skip
-            add(diag, ts[i], dumps(msg), ts[i])
+            add(diag, ts[i], dumps(msg), ts[i], ks[i])  # sequence = k
             for a in events.get(i, ()):
                 self._log(ks[i], ts[i], a, al[i][a], res[i][a], thr[i])
 
@@ -1511,7 +1511,7 @@ class DiagnosisWriter:
             "file": "",
             "line": 0,
         }
-        self.mcap.add_message(self.alarm_ch, t_ns, _dumps(log), t_ns)
+        self.mcap.add_message(self.alarm_ch, t_ns, _dumps(log), t_ns, k)
 
     def close(self) -> tuple[Path, ...]:
         """Finish every file and give it its final name."""
