@@ -386,6 +386,10 @@ def replay(
         float | None, typer.Option(help="Pace at R x log time (default: as fast as possible).")
     ] = None,
     follow: Annotated[bool, typer.Option(help="Diagnose an MCAP log still being written.")] = False,
+    idle_timeout: Annotated[
+        float | None,
+        typer.Option(help="With --follow: stop (exit 4) when the log has not grown for S s."),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print metrics.json on stdout.")] = False,
     quiet: Annotated[bool, typer.Option(help="No progress bar or summary.")] = False,
     mapping: MappingFileOption = None,
@@ -426,7 +430,7 @@ def replay(
         time_col, time_unit, agent_col, u_col, y_col, fault_col, faulty_col))  # fmt: skip
     show = not quiet and sys.stderr.isatty()
     try:
-        source = open_log(log, mp, follow=follow)
+        source = open_log(log, mp, follow=follow, idle=idle_timeout)
     except LogError as exc:
         raise _fail("replay", str(exc), exc.exit_code) from None
     except KeyboardInterrupt:

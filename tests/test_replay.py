@@ -676,3 +676,16 @@ def test_fleet_field_infers_the_number_of_agents(logdir: Path, full: dict, tmp_p
     assert src.n_agents == 3
     res = replay(src, tmp_path / "o", PAPER)
     assert res.error is None and res.steps == 400
+
+
+def test_follow_gives_up_on_a_log_that_stops_growing(logdir: Path, tmp_path: Path) -> None:
+    """--follow with --idle-timeout: a log whose writer died (it stopped growing before its
+    end) stops the replay after that long with exit 4; it used to wait forever."""
+    data = (logdir / "log.mcap").read_bytes()
+    cut = tmp_path / "stalled.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    t0 = time.monotonic()
+    res = replay(open_log(cut, follow=True, poll=0.01, idle=0.3), tmp_path / "o", PAPER)
+    assert time.monotonic() - t0 < 20
+    assert res.error is not None and res.error.exit_code == EXIT_DAMAGED_LOG
+    assert "has not grown for 0.3 s" in str(res.error) and 0 < res.steps < 400

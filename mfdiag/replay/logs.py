@@ -398,14 +398,20 @@ def open_log(
     *,
     follow: bool = False,
     poll: float = 0.05,
+    idle: float | None = None,
 ) -> Source:
     """Open an MCAP, Parquet or CSV log for replay; errors raise :class:`LogError`.
 
     ``follow`` (MCAP only) waits for data at the end of the file until the writer
-    finishes it. Metadata, agents and topology are known on return; steps are read lazily.
+    finishes it, or, with ``idle`` seconds, until the file has not grown for that long (a
+    writer that died). Metadata, agents and topology are known on return; steps are read
+    lazily.
     """
     mapping = mapping or Mapping()
+    since = time.monotonic()
     while follow and not path.exists():  # the writer has not created it yet
+        if idle is not None and time.monotonic() - since > idle:
+            raise LogError(f"{path}: no such file after {idle:g} s of waiting", EXIT_BAD_INPUT)
         time.sleep(poll)
     try:
         with open(path, "rb") as f:
@@ -417,7 +423,7 @@ def open_log(
     except OSError as exc:
         raise LogError(f"{path}: cannot open: {exc.strerror or exc}", EXIT_BAD_INPUT) from None
     if head == MCAP_MAGIC or (follow and MCAP_MAGIC.startswith(head)):
-        return _open_mcap(path, mapping, follow, poll)
+        return _open_mcap(path, mapping, follow, poll, idle)
     if follow:
         raise LogError(f"{path}: --follow needs an MCAP log, this is not one", EXIT_BAD_INPUT)
     if head[:4] == PARQUET_MAGIC:
@@ -440,10 +446,11 @@ class _Records:
     """The top-level records of an MCAP file, read by hand so that a cut or a growing
     file is detected at a record boundary and reported with its byte offset."""
 
-    def __init__(self, path: Path, follow: bool, poll: float) -> None:
+    def __init__(self, path: Path, follow: bool, poll: float, idle: float | None = None) -> None:
         self.path = path
         self.follow = follow
         self.poll = poll
+        self.idle = idle
         self.f: IO[bytes] = open(path, "rb")
         self.offset = 0
         try:
@@ -459,6 +466,7 @@ class _Records:
     def _read_exact(self, n: int, at: int, what: str) -> bytes:
         """``n`` bytes from byte ``at`` (the current position); waits for them in follow mode."""
         buf = self.f.read(n)
+        grew = time.monotonic()
         while len(buf) < n:
             if not self.follow:
                 raise LogError(
@@ -466,8 +474,16 @@ class _Records:
                     "complete chunk before it was replayed; re-copy the file if it should "
                     "be whole"
                 )
+            if self.idle is not None and time.monotonic() - grew > self.idle:
+                raise LogError(
+                    f"{self.path}: the log has not grown for {self.idle:g} s (at byte "
+                    f"{at + len(buf)}, inside {what}): its writer stopped? every complete "
+                    "chunk before it was replayed"
+                )
             time.sleep(self.poll)
-            buf += self.f.read(n - len(buf))
+            more = self.f.read(n - len(buf))
+            if more:
+                buf, grew = buf + more, time.monotonic()
         return buf
 
     def __iter__(self) -> Iterator[tuple[int, int, bytes]]:
@@ -540,8 +556,10 @@ def _split_field(spec: str, where: str) -> tuple[str, str]:
     return topic, fld
 
 
-def _open_mcap(path: Path, mapping: Mapping, follow: bool, poll: float) -> Source:
-    records = _Records(path, follow, poll)
+def _open_mcap(
+    path: Path, mapping: Mapping, follow: bool, poll: float, idle: float | None = None
+) -> Source:
+    records = _Records(path, follow, poll, idle)
     try:
         return _mcap_source(path, records, mapping)
     except BaseException:
