@@ -115,8 +115,8 @@ class Scenario:
     @classmethod
     def from_dict(cls, data: dict[str, Any], where: str = "scenario") -> Scenario:
         """A scenario from the table of docs/files.md; a bad key or value raises
-        :class:`~mfdiag._config.ConfigError` naming it. ``fault.onset`` absent or
-        ``false`` means no fault."""
+        :class:`~mfdiag._config.ConfigError` naming it. ``fault.onset = false`` means no
+        fault; without a ``[fault]`` table the paper's fault (67) applies (docs/files.md)."""
         known = {"name", "n_steps", "o0", "noise_std", "seed", "period"}
         known |= {"topology", "plant", "fault", "mf_dsmc", "mfac"}
         unknown = sorted(set(data) - known)
