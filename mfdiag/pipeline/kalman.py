@@ -234,29 +234,29 @@ def calibrate_kf(runs: Sequence[tuple[Array, Array]], params: KFParams, ppd: PPD
     p = dataclasses.replace(params, q=(), r=(), gate=0.0)
     n = runs[0][0].shape[1]
     sums = np.zeros((4, n))
-    thetas = []
+    inputs = []  # per run: y, θ̂(k) and Δu(k-1), as the monitor feeds the filters
     for u, y in runs:
         if len(u) < p.skip + 5 * SETTLE:
             raise ValueError(
                 f"the Kalman calibration needs {p.skip + 5 * SETTLE} steps per run, got {len(u)}"
             )
+        # Δu(k-1), with u(-1) = 0 and Δu(-1) = 0 as in the monitor
+        du_prev = np.vstack([np.zeros((1, n)), np.diff(u, axis=0, prepend=0.0)[:-1]])
         state, theta = ppd_init(ppd, n), np.empty_like(y)
-        du = np.diff(u, axis=0, prepend=0.0)  # Δu(k), u(-1) = 0 as in the monitor
         for k in range(len(y)):
-            state, res = ppd_step(ppd, state, y[k], du[k - 1] if k else np.zeros(n))
+            state, res = ppd_step(ppd, state, y[k], du_prev[k])
             theta[k] = res.theta
-        thetas.append(theta)
+        inputs.append((y, theta, du_prev))
         # e(k) = Δy(k) - θ̂(k) Δu(k-1) for k >= skip, as the window of the bank sums it
-        e = np.diff(y, axis=0)[p.skip - 1 :] - theta[p.skip :] * du[p.skip - 1 : -1]
+        e = np.diff(y, axis=0)[p.skip - 1 :] - theta[p.skip :] * du_prev[p.skip :]
         sums += [np.full(n, len(e)), e.sum(0), (e * e).sum(0), (e[1:] * e[:-1]).sum(0)]
     q, r = _noise(sums, p.floor)
     cal = dataclasses.replace(p, q=tuple(q.tolist()), r=tuple(r.tolist()), gate=1.0)
     scores = []
-    for (u, y), theta in zip(runs, thetas, strict=True):
+    for y, theta, du_prev in inputs:
         bank = KalmanBank(cal, n)
-        du = np.diff(u, axis=0, prepend=0.0)  # Δu(k), u(-1) = 0 as in the monitor
         for k in range(len(y)):
-            out = bank.step(y[k], theta[k], du[k - 1] if k else np.zeros(n))
+            out = bank.step(y[k], theta[k], du_prev[k])
             if k > p.skip + SETTLE:
                 scores.append(np.abs(out.score))
     gate = threshold_for(np.concatenate(scores), p.alpha)
