@@ -36,9 +36,9 @@ QUICK = {"N=3, 100k steps": (3, 100_000), "N=1000, 2k steps": (1000, 2_000)}
 def make_log(cache: Path, n: int, steps: int) -> Path:
     from mfdiag.datasets.faults import Fault
     from mfdiag.datasets.scenario import Scenario, closed_loop
-    from mfdiag.pipeline.controller import MFDSMCParams
+    from mfdiag.logs import LogWriter
+    from mfdiag.pipeline.dsmc import MFDSMCParams
     from mfdiag.pipeline.topology import Topology
-    from mfdiag.replay.logs import LogWriter
 
     out = cache / f"n{n}-k{steps}"
     if (out / "log.mcap").exists():
@@ -58,7 +58,7 @@ def make_log(cache: Path, n: int, steps: int) -> Path:
             mf_dsmc=MFDSMCParams(reach=0.5),
         )
     print(f"simulating {sc.name}: {n} agents, {steps} steps ...", file=sys.stderr)
-    w = LogWriter(out, sc, "mf-dsmc")
+    w = LogWriter(out, sc.log_meta("mf-dsmc"))
     for s in closed_loop(sc):
         w.write(s)
     w.close()
@@ -94,7 +94,7 @@ REPLAY = (
 import json, resource, sys, time
 from pathlib import Path
 from mfdiag.replay.engine import replay
-from mfdiag.replay.logs import open_log
+from mfdiag.logs import open_log
 t = time.perf_counter()
 res = replay(open_log(Path(sys.argv[1])), Path(sys.argv[2]))
 dt = time.perf_counter() - t

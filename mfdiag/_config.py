@@ -11,10 +11,11 @@ import dataclasses
 import tomllib
 import types
 import typing
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any, TypeVar
 
-__all__ = ["ConfigError", "from_dict", "load_toml", "to_dict"]
+__all__ = ["ConfigError", "check_keys", "from_dict", "load_toml", "to_dict"]
 
 T = TypeVar("T")
 
@@ -33,6 +34,17 @@ def load_toml(path: Path, what: str) -> dict[str, Any]:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
 
 
+def check_keys(data: Any, known: Iterable[str], where: str, what: str = "key") -> None:
+    """Refuse a table that is not one, or has a key not in ``known``: ConfigError naming
+    ``where``, the first unknown key and the known ones (the one check for every file)."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a table, got {type(data).__name__}")
+    names = list(known)
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise ConfigError(f"{where}: unknown {what} {unknown[0]!r}; known: {', '.join(names)}")
+
+
 def to_dict(obj: Any) -> dict[str, Any]:
     """A dataclass instance as a JSON/TOML-ready dict (tuples become lists)."""
     return {f.name: _plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
@@ -48,13 +60,9 @@ def _plain(v: Any) -> Any:
 
 def from_dict(cls: type[T], data: Any, where: str) -> T:
     """Build ``cls`` from ``data``; any problem raises :class:`ConfigError` naming ``where``."""
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where}: expected a table, got {type(data).__name__}")
-    hints = typing.get_type_hints(cls)
     names = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
-    unknown = sorted(set(data) - set(names))
-    if unknown:
-        raise ConfigError(f"{where}: unknown key {unknown[0]!r}; known keys: {', '.join(names)}")
+    check_keys(data, names, where)
+    hints = typing.get_type_hints(cls)
     kwargs = {k: _convert(hints[k], v, f"{where}.{k}") for k, v in data.items()}
     try:
         return cls(**kwargs)

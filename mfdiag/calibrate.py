@@ -17,10 +17,10 @@ from typing import Any
 import numpy as np
 
 from mfdiag.exits import EXIT_BAD_INPUT
+from mfdiag.logs import LogError, Mapping, open_log
 from mfdiag.pipeline.kalman import calibrate_kf
 from mfdiag.pipeline.lfd import calibrate
 from mfdiag.pipeline.monitor import MonitorParams
-from mfdiag.replay.logs import LogError, Mapping, open_log
 
 __all__ = ["CalibrationError", "calibrate_logs", "calibrate_monitor", "read_healthy"]
 

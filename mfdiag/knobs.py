@@ -1,84 +1,57 @@
-"""The tuning knobs of every target: where each tuned parameter lives in a parameter file
-(:class:`mfdiag.params.Params`) and its bounds. ``mfdiag tune`` (CMA-ES, ``mfdiag.tune``)
-and its DDPG mode (``mfdiag.rl``) both read them here.
+"""The tuning knobs of every target, from the methods registry: where each tuned parameter
+lives in a parameter file (:class:`mfdiag.params.Params`) and its bounds. ``mfdiag tune``
+(CMA-ES, ``mfdiag.tune``) and its DDPG mode (``mfdiag.rl``) both read them here.
+
+A target is a registered method with knobs (its :attr:`~mfdiag.pipeline.registry.Method.knobs`);
+its role says what tuning minimises (module docstring of ``mfdiag.tune``).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 from mfdiag.params import Params
+from mfdiag.pipeline.monitor import MonitorParams
+from mfdiag.pipeline.registry import Knob, Method, Role, methods, names
 
-__all__ = ["ALIASES", "KNOBS", "TARGETS", "Knob", "values_of", "with_values"]
-
-
-@dataclass(frozen=True)
-class Knob:
-    """One tuned parameter: where it lives in :class:`Params`, and its bounds."""
-
-    path: tuple[str, ...]
-    low: float
-    high: float
-    log: bool = False
-
-    @property
-    def name(self) -> str:
-        return ".".join(self.path)
-
-    def value(self, x: float) -> float:
-        """The parameter at the normalised coordinate x ∈ [0, 1]."""
-        x = min(max(x, 0.0), 1.0)
-        if self.log:
-            return float(
-                math.exp(math.log(self.low) + x * (math.log(self.high) - math.log(self.low)))
-            )
-        return self.low + x * (self.high - self.low)
-
-    def coordinate(self, v: float) -> float:
-        if self.log:
-            return (math.log(v) - math.log(self.low)) / (math.log(self.high) - math.log(self.low))
-        return (v - self.low) / (self.high - self.low)
-
-
-def _ppd(stage: str) -> list[Knob]:
-    return [Knob((stage, "ppd", "nu"), 0.01, 2.0), Knob((stage, "ppd", "rho"), 0.01, 5.0)]
-
+__all__ = [
+    "ALIASES",
+    "KNOBS",
+    "ROLE",
+    "TARGETS",
+    "Knob",
+    "monitor_roles",
+    "values_of",
+    "with_values",
+]
 
 #: target: the parameters it tunes (a λ > 0 lower bound is 1e-3; a switching gain may be 0)
-KNOBS: dict[str, list[Knob]] = {
-    "mf-dsmc": [
-        Knob(("mf_dsmc", "lam1"), 1e-3, 5.0),
-        Knob(("mf_dsmc", "lam2"), 1e-3, 5.0),
-        Knob(("mf_dsmc", "lam3"), 0.0, 0.05),
-        *_ppd("mf_dsmc"),
-    ],
-    "mfac": [Knob(("mfac", "xi"), 1e-3, 2.0), *_ppd("mfac")],
-    "mf-dsmo": [
-        Knob(("monitor", "observer", "lam4"), 1e-3, 2.0),
-        Knob(("monitor", "observer", "lam5"), 1e-3, 2.0),
-        Knob(("monitor", "observer", "lam6"), 0.0, 0.05),
-    ],
-    "mf-dfosme": [
-        Knob(("monitor", "mf_dfosme", "lam7"), 1e-3, 2.0),
-        Knob(("monitor", "mf_dfosme", "lam8"), 1e-3, 2.0),
-        Knob(("monitor", "mf_dfosme", "lam9"), 0.0, 0.05),
-        Knob(("monitor", "mf_dfosme", "alpha"), 0.01, 1.0),
-    ],
-    "ref28": [
-        Knob(("monitor", "ref28", "ell"), 1e-3, 2.0),
-        Knob(("monitor", "ref28", "phi"), 1e-3, 5.0),
-    ],
-    "kf": [
-        Knob(("monitor", "kf", "q_scale"), 1e-2, 1e2, log=True),
-        Knob(("monitor", "kf", "r_scale"), 1e-2, 1e2, log=True),
-    ],
-}
+KNOBS: dict[str, list[Knob]] = {m.name: list(m.knobs) for m in methods() if m.knobs}
 TARGETS = tuple(KNOBS)
+#: target: its role
+ROLE: dict[str, Role] = {m.name: m.role for m in methods() if m.knobs}
 ALIASES = {"controller": "mf-dsmc", "detector": "mf-dsmo", "estimator": "mf-dfosme"}
+
+
+def monitor_roles(mp: MonitorParams, target: str) -> MonitorParams:
+    """``mp`` set up to tune ``target``: a detector target as the detector; an estimator
+    target as the estimator, with the detector of its own engine where there is one (one
+    state, stepped once), else the paper's."""
+    if ROLE[target] == "detector":
+        return dataclasses.replace(mp, detector=target)
+    det = target if target in names("detector") else MonitorParams().detector
+    return dataclasses.replace(mp, estimator=target, detector=det)
+
+
+def _controller(table: str) -> Method:
+    return next(m for m in methods("controller") if m.tables == (table,))
+
+
+def _controller_params(params: Params, table: str) -> Any:
+    """The controller parameters of ``table`` in ``params`` (its defaults if the file has none)."""
+    return getattr(params, table) or _controller(table).params[0]()
 
 
 def with_values(params: Params, knobs: Sequence[Knob], values: Sequence[float]) -> Params:
@@ -92,9 +65,7 @@ def with_values(params: Params, knobs: Sequence[Knob], values: Sequence[float]) 
             mon = dataclasses.replace(out.monitor, **{table: dataclasses.replace(sub, **{key: v})})
             out = dataclasses.replace(out, monitor=mon)
         else:
-            from mfdiag.pipeline.controller import MFACParams, MFDSMCParams
-
-            ctl = getattr(out, top) or (MFDSMCParams() if top == "mf_dsmc" else MFACParams())
+            ctl = _controller_params(out, top)
             if len(knob.path) == 3:
                 ctl = dataclasses.replace(
                     ctl, ppd=dataclasses.replace(ctl.ppd, **{knob.path[2]: v})
@@ -108,15 +79,12 @@ def with_values(params: Params, knobs: Sequence[Knob], values: Sequence[float]) 
 
 def values_of(params: Params, knobs: Sequence[Knob]) -> list[float]:
     """The current value of each knob in ``params`` (defaults where the file has none)."""
-    from mfdiag.pipeline.controller import MFACParams, MFDSMCParams
-
     out = []
     for knob in knobs:
         if knob.path[0] == "monitor":
             out.append(float(getattr(getattr(params.monitor, knob.path[1]), knob.path[2])))
             continue
-        top = knob.path[0]
-        ctl = getattr(params, top) or (MFDSMCParams() if top == "mf_dsmc" else MFACParams())
+        ctl = _controller_params(params, knob.path[0])
         obj = ctl.ppd if len(knob.path) == 3 else ctl
         out.append(float(getattr(obj, knob.path[-1])))
     return out

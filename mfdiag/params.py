@@ -10,21 +10,28 @@ keys keep their defaults. ``mfdiag tune`` and ``mfdiag calibrate`` write this fo
 from __future__ import annotations
 
 import dataclasses
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import tomli_w
 
-from mfdiag._config import ConfigError, from_dict, load_toml, to_dict
+from mfdiag._config import check_keys, from_dict, load_toml, to_dict
+from mfdiag._io import write_text
 from mfdiag.datasets.scenario import Scenario
-from mfdiag.pipeline.controller import MFACParams, MFDSMCParams
+from mfdiag.pipeline.dsmc import MFDSMCParams
+from mfdiag.pipeline.mfac import MFACParams
 from mfdiag.pipeline.monitor import MonitorParams
+from mfdiag.pipeline.registry import methods
 
 __all__ = ["Params", "load_params", "write_params"]
 
-_MONITOR_TABLES = ("ppd", "observer", "threshold", "mf_dfosme", "ref28", "kf", "lfd")
+#: the [monitor] tables: the monitor's PPD and every registered detector's and estimator's
+_MONITOR_TABLES = tuple(
+    dict.fromkeys(["ppd", *(t for m in methods() if m.role != "controller" for t in m.tables)])
+)
+#: the controllers' tables
+_CONTROLLER_TABLES = tuple(m.tables[0] for m in methods("controller"))
 
 
 @dataclass(frozen=True)
@@ -37,7 +44,7 @@ class Params:
 
     def apply(self, scenario: Scenario) -> Scenario:
         """``scenario`` with these controller parameters where the file gives them."""
-        pairs = (("mf_dsmc", self.mf_dsmc), ("mfac", self.mfac))
+        pairs = ((t, getattr(self, t)) for t in _CONTROLLER_TABLES)
         changes: dict[str, Any] = {k: v for k, v in pairs if v is not None}
         return dataclasses.replace(scenario, **changes) if changes else scenario
 
@@ -45,28 +52,23 @@ class Params:
 def load_params(path: Path) -> Params:
     """Read a parameter file; problems raise ConfigError naming the file and key."""
     data = load_toml(path, "parameter file")
-    bad = sorted(set(data) - {"mf_dsmc", "mfac", "monitor"})
-    if bad:
-        raise ConfigError(f"{path}: unknown table {bad[0]!r}; known: mf_dsmc, mfac, monitor")
+    check_keys(data, (*_CONTROLLER_TABLES, "monitor"), str(path), what="table")
     mon = data.get("monitor", {})
-    bad = sorted(set(mon) - set(_MONITOR_TABLES))
-    if bad:
-        raise ConfigError(f"{path}: unknown table monitor.{bad[0]}; known: {_MONITOR_TABLES}")
+    check_keys(mon, _MONITOR_TABLES, f"{path}: monitor", what="table")
     where = str(path)
-    return Params(
-        mf_dsmc=from_dict(MFDSMCParams, data["mf_dsmc"], f"{where}: mf_dsmc")
-        if "mf_dsmc" in data
-        else None,
-        mfac=from_dict(MFACParams, data["mfac"], f"{where}: mfac") if "mfac" in data else None,
-        monitor=from_dict(MonitorParams, mon, f"{where}: monitor"),
-    )
+    controllers: dict[str, Any] = {
+        m.tables[0]: from_dict(m.params[0], data[m.tables[0]], f"{where}: {m.tables[0]}")
+        for m in methods("controller")
+        if m.tables[0] in data
+    }
+    return Params(**controllers, monitor=from_dict(MonitorParams, mon, f"{where}: monitor"))
 
 
 def write_params(params: Params, path: Path, header: str = "") -> None:
     """Write ``params`` as a parameter file (only what differs from the defaults)."""
     doc: dict[str, Any] = {}
-    for name, value in (("mf_dsmc", params.mf_dsmc), ("mfac", params.mfac)):
-        if value is not None:
+    for name in _CONTROLLER_TABLES:
+        if (value := getattr(params, name)) is not None:
             doc[name] = to_dict(value)
     mon, base = to_dict(params.monitor), to_dict(MonitorParams())
     changed = {name: mon[name] for name in _MONITOR_TABLES if mon[name] != base[name]}
@@ -74,6 +76,4 @@ def write_params(params: Params, path: Path, header: str = "") -> None:
         doc["monitor"] = changed
     lines = [f"# {line}" for line in header.splitlines()]
     text = "\n".join(lines) + ("\n" if lines else "") + tomli_w.dumps(doc)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    write_text(path, text)

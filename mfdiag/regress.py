@@ -11,13 +11,13 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import xml.etree.ElementTree as ET
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 from mfdiag import __version__
+from mfdiag._io import write_text
 from mfdiag.exits import EXIT_MISMATCH, EXIT_OK, EXIT_REGRESSION
 from mfdiag.params import Params
 from mfdiag.pipeline.monitor import MonitorParams
@@ -113,9 +113,7 @@ def run_regress(
     if update:
         fresh = new_baseline(current, old, name, digest)
         baseline_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = baseline_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(fresh, indent=2) + "\n", encoding="utf-8")
-        os.replace(tmp, baseline_path)
+        write_text(baseline_path, json.dumps(fresh, indent=2) + "\n")
         findings = compare(fresh["metrics"], current)
     else:
         assert old is not None
@@ -273,9 +271,7 @@ def write_reports(findings: list[Finding], out: Path, header: dict[str, Any]) ->
     }
     paths = []
     for name, text in files.items():
-        tmp = out / f"{name}.tmp"
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, out / name)
+        write_text(out / name, text)
         paths.append(out / name)
     return paths
 

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from mfdiag import __version__
+from mfdiag._io import write_text
 from mfdiag.datasets.scenario import Scenario, SimResult, simulate
 from mfdiag.pipeline.monitor import Monitor, MonitorParams, MonitorTrace, run_monitor
 from mfdiag.replay.metrics import first_alarm_steps, rmse
@@ -182,9 +183,7 @@ def write_figures(rep: Reproduction, out: Path) -> list[Path]:
 def write_table(table: dict[str, Any], out: Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     path = out / "table1.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(table, indent=2) + "\n")
-    tmp.replace(path)
+    write_text(path, json.dumps(table, indent=2) + "\n")
     return path
 
 

@@ -21,20 +21,21 @@ actions: DDPG keeps α at its base value and does not tune the Kalman filter.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import numpy as np
 
 from mfdiag.datasets.scenario import BatchLoop, Scenario, SimResult
-from mfdiag.knobs import KNOBS, Knob, values_of, with_values
+from mfdiag.knobs import KNOBS, ROLE, Knob, monitor_roles, values_of, with_values
 from mfdiag.params import Params
 from mfdiag.pipeline.monitor import Monitor
+from mfdiag.pipeline.registry import methods
 
 __all__ = ["BOUND", "ddpg_tune"]
 
 BOUND = 10.0
-PER_STEP = {"mf-dsmc", "mfac", "mf-dsmo", "mf-dfosme", "ref28"}
+#: the targets whose parameters act from step to step (the registry's ``per_step``)
+PER_STEP = {m.name for m in methods() if m.knobs and m.per_step}
 
 
 def _action_knobs(target: str) -> list[Knob]:
@@ -64,12 +65,11 @@ def _make_env(target: str, scenario: Scenario, base: Params, data: SimResult | N
             super().reset(seed=seed)
             self.k, self.total = 0, 0.0
             self.prev = np.zeros(scenario.topology.n_agents)
-            if target in ("mf-dsmc", "mfac"):
-                self.loop = BatchLoop([scenario], target)  # type: ignore[arg-type]
+            if ROLE[target] == "controller":
+                self.loop = BatchLoop([scenario], target)
                 self.it = iter(self.loop)
             else:
-                role: dict[str, Any] = {} if target == "mf-dsmo" else {"estimator": target}
-                self.monitor = Monitor(dataclasses.replace(base.monitor, **role), scenario.topology)
+                self.monitor = Monitor(monitor_roles(base.monitor, target), scenario.topology)
             return np.zeros(self.observation_space.shape, np.float32), {}
 
         def step(self, action: Any) -> tuple[Any, float, bool, bool, dict]:
@@ -77,13 +77,12 @@ def _make_env(target: str, scenario: Scenario, base: Params, data: SimResult | N
                 p = self._params(action)
             except ValueError:  # a point the stage refuses (λ4 >= 2 λ5)
                 return self._end(-100.0)
-            if target in ("mf-dsmc", "mfac"):
+            if ROLE[target] == "controller":
                 # the loop builds its controller at its first step, k = 0, which applies u0
                 # and uses no λ; from k = 1 on the action's λ drive each step
                 if hasattr(self.loop, "ctl"):
-                    self.loop.ctl.params = (
-                        p.mf_dsmc if target == "mf-dsmc" else p.mfac
-                    ) or self.loop.ctl.params
+                    table = self.loop.method.tables[0]
+                    self.loop.ctl.params = getattr(p, table) or self.loop.ctl.params
                 s = next(self.it)
                 err = s.reference - s.o[0]
                 done = self.k + 1 >= scenario.n_steps
@@ -91,14 +90,11 @@ def _make_env(target: str, scenario: Scenario, base: Params, data: SimResult | N
             else:
                 assert data is not None
                 mon = self.monitor
-                if target == "mf-dsmo":
-                    mon.observer.params = p.monitor.observer
-                else:
-                    assert mon.estimator is not None
-                    mon.estimator.params = getattr(p.monitor, target.replace("-", "_"))
+                mon.params = monitor_roles(p.monitor, target)  # the monitor's next step uses them
                 with np.errstate(all="ignore"):
                     r = mon.step(self.k, data.u[self.k], data.y[self.k])
-                err = r.residual if target == "mf-dsmo" else r.fault_estimate - data.fault[self.k]
+                is_det = ROLE[target] == "detector"
+                err = r.residual if is_det else r.fault_estimate - data.fault[self.k]
                 done = self.k + 1 >= len(data.u)
                 bad = not np.all(np.abs(err) < BOUND)
             if bad:
@@ -143,7 +139,7 @@ def ddpg_tune(
         action_noise=NormalActionNoise(np.zeros(d), 0.1 * np.ones(d)), learning_starts=0,
         buffer_size=200_000, device="cpu",
     )  # fmt: skip
-    steps = scenario.n_steps if target in ("mf-dsmc", "mfac") else len(data.u)  # type: ignore[union-attr]
+    steps = scenario.n_steps if ROLE[target] == "controller" else len(data.u)  # type: ignore[union-attr]
     model.learn(total_timesteps=budget * steps)
     history = list(env.episode_errors[:budget])
     # the constant set: the mean action of the deterministic policy over one episode

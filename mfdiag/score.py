@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import sys
 from dataclasses import dataclass
 from importlib.resources import files
@@ -25,28 +24,41 @@ from typing import Any
 import numpy as np
 
 from mfdiag import __version__
-from mfdiag._config import ConfigError, from_dict, load_toml
+from mfdiag._config import ConfigError, check_keys, from_dict, load_toml
+from mfdiag._io import atomic, write_text
 from mfdiag.datasets.faults import Fault
 from mfdiag.datasets.scenario import Scenario, closed_loop, simulate
 from mfdiag.pipeline.monitor import DetectorName, EstimatorName, MonitorParams
+from mfdiag.pipeline.registry import names, rank
 
 __all__ = ["METHODS", "SuiteScenario", "format_markdown", "load_suite", "score", "write_chart"]
 
+
+def _runs() -> tuple[tuple[DetectorName, EstimatorName], ...]:
+    """Every registered estimator with the detector of its own engine where it has one,
+    else with the paper's MF-DSMO; then any detector not in a pair yet, with the paper's
+    estimator: so every detector and estimator of the registry is scored."""
+    paper = MonitorParams()
+    runs = [(e if e in names("detector") else paper.detector, e) for e in names("estimator")]
+    runs += [(d, paper.estimator) for d in names("detector") if d not in {r[0] for r in runs}]
+    return tuple(runs)
+
+
 #: (detector, estimator) pairs replayed on every log
-RUNS: tuple[tuple[DetectorName, EstimatorName], ...] = (
-    ("mf-dsmo", "mf-dfosme"),
-    ("mf-dsmo", "ref28"),
-    ("kf", "kf"),
-    ("lfd", "lfd"),
-)
-METHODS = ("mf-dsmo", "kf", "mf-dfosme", "ref28", "lfd")
+RUNS = _runs()
+#: every scored method, in the registry's listing order
+METHODS = tuple(sorted({name for pair in RUNS for name in pair}, key=rank))
 #: the pair ``mfdiag replay`` runs by default, and the scorecard's recommendation
 RECOMMENDED = {"detector": "lfd", "estimator": "lfd"}
 DETECTION = ("detection_delay_steps", "false_alarm_rate", "missed_detection_rate", "isolation")
 ESTIMATION = ("estimation_rmse", "relative_rmse")
 METRICS = DETECTION + ESTIMATION
-APPLIES = {"mf-dsmo": DETECTION, "kf": METRICS, "mf-dfosme": ESTIMATION, "ref28": ESTIMATION,
-           "lfd": METRICS}  # fmt: skip
+#: method: the metrics it is scored on (a detector's, an estimator's, or both)
+APPLIES = {
+    name: (DETECTION if name in names("detector") else ())
+    + (ESTIMATION if name in names("estimator") else ())
+    for name in METHODS
+}
 
 
 @dataclass(frozen=True)
@@ -71,9 +83,7 @@ def load_suite(path: Path | None = None) -> tuple[str, int, list[SuiteScenario]]
         data, where = load_toml(path, "suite"), str(path)
     known = {"name", "noise_std", "seed", "score_from", "base", "fault", "calibration_runs",
              "calibration_seed"}  # fmt: skip
-    bad = sorted(set(data) - known)
-    if bad:
-        raise ConfigError(f"{where}: unknown key {bad[0]!r}; known: {sorted(known)}")
+    check_keys(data, sorted(known), where)
     bases, faults = data.get("base", {}), data.get("fault", {})
     if not bases or not faults:
         raise ConfigError(f"{where}: a suite needs at least one [base.NAME] and [fault.NAME]")
@@ -132,8 +142,8 @@ def score(
 
     ``monitor`` is the one parameter set of every method (default: ``MonitorParams()``).
     """
+    from mfdiag.logs import LogWriter, open_log
     from mfdiag.replay.engine import ReplayOptions, replay
-    from mfdiag.replay.logs import LogWriter, open_log
 
     rows: list[dict[str, Any]] = []
     base_monitor = monitor or MonitorParams()
@@ -142,7 +152,7 @@ def score(
         if progress:
             print(f"[{i + 1}/{len(scenarios)}] {s.name}", file=sys.stderr)
         logdir = out / "logs" / s.name.replace("/", "_")
-        w = LogWriter(logdir, s.scenario, "mf-dsmc")
+        w = LogWriter(logdir, s.scenario.log_meta("mf-dsmc"))
         for step in closed_loop(s.scenario):
             w.write(step)
         w.close()
@@ -272,10 +282,9 @@ def write_chart(card: dict[str, Any], path: Path) -> None:
     axes[-1].set_xticks(np.arange(len(groups)), groups, rotation=20)
     fig.suptitle("mfdiag score: per fault kind and overall (means over scenarios)")
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=110)
+    with atomic(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 def write_card(card: dict[str, Any], out: Path) -> list[Path]:
@@ -284,8 +293,6 @@ def write_card(card: dict[str, Any], out: Path) -> list[Path]:
     paths = [out / "scorecard.json", out / "scorecard.md", out / "scorecard.png"]
     texts = (json.dumps(card, indent=2) + "\n", format_markdown(card) + "\n")
     for p, text in zip(paths[:2], texts, strict=True):
-        tmp = p.with_suffix(p.suffix + ".tmp")
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, p)
+        write_text(p, text)
     write_chart(card, paths[2])
     return paths

@@ -13,10 +13,8 @@ closed loop that diverges, or a point the stage refuses (λ4 ≥ 2 λ5), scores 
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
-import os
 import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -26,8 +24,18 @@ from typing import Any
 
 import numpy as np
 
+from mfdiag._io import write_text
 from mfdiag.datasets.scenario import BatchLoop, Scenario, SimResult, simulate
-from mfdiag.knobs import ALIASES, KNOBS, TARGETS, Knob, values_of, with_values
+from mfdiag.knobs import (
+    ALIASES,
+    KNOBS,
+    ROLE,
+    TARGETS,
+    Knob,
+    monitor_roles,
+    values_of,
+    with_values,
+)
 from mfdiag.params import Params
 from mfdiag.pipeline.monitor import Monitor, run_monitor
 
@@ -41,8 +49,9 @@ def objective(target: str, scenario: Scenario, params: Params, data: SimResult |
 
     ``data`` is the closed-loop run the monitor stages are scored on.
     """
-    if target in ("mf-dsmc", "mfac"):
-        loop = BatchLoop([params.apply(scenario)], target)  # type: ignore[arg-type]
+    role = ROLE[target]
+    if role == "controller":
+        loop = BatchLoop([params.apply(scenario)], target)
         err = 0.0
         for s in loop:
             err += float(np.abs(s.reference - s.o).sum())
@@ -52,13 +61,11 @@ def objective(target: str, scenario: Scenario, params: Params, data: SimResult |
             return PENALTY * (2.0 - max(k_div, 0) / scenario.n_steps)
         return err
     assert data is not None
-    if target == "mf-dsmo":
-        mp = dataclasses.replace(params.monitor, detector="mf-dsmo")
+    mp = monitor_roles(params.monitor, target)
+    if role == "detector":
         return float(
             np.abs(run_monitor(Monitor(mp, scenario.topology), data.u, data.y).residual).sum()
         )
-    roles: dict[str, Any] = {"estimator": target, "detector": "kf" if target == "kf" else "mf-dsmo"}
-    mp = dataclasses.replace(params.monitor, **roles)
     est = run_monitor(Monitor(mp, scenario.topology), data.u, data.y).fault_estimate
     err = float(np.abs(est - data.fault).sum())
     return err if math.isfinite(err) else PENALTY
@@ -141,7 +148,7 @@ def tune(
         raise ValueError(f"budget must be >= 1 evaluation, got {budget}")
     base = base or Params()
     knobs = KNOBS[target]
-    if data is None and target not in ("mf-dsmc", "mfac"):
+    if data is None and ROLE[target] != "controller":
         data = simulate(base.apply(scenario), "mf-dsmc")
     x0 = [k.coordinate(v) for k, v in zip(knobs, start or values_of(base, knobs), strict=True)]
     _init(target, scenario, base, data)
@@ -217,9 +224,7 @@ def write_outputs(result: TuneResult, out: Path) -> list[Path]:
                  f"mfdiag tune --target {result.target} --method {result.method}: "
                  f"objective {result.start_objective:.6g} -> {result.best_objective:.6g} "
                  f"in {result.evaluations} evaluations")  # fmt: skip
-    tmp = out / "tuning.json.tmp"
-    tmp.write_text(json.dumps({**s, "history": result.history}, indent=2) + "\n")
-    os.replace(tmp, out / "tuning.json")
+    write_text(out / "tuning.json", json.dumps({**s, "history": result.history}, indent=2) + "\n")
     best = np.minimum.accumulate(np.minimum(result.history, PENALTY))
     fig, ax = plt.subplots(figsize=(7, 4))
     ax.semilogy(np.arange(1, len(best) + 1), best, label="best so far")

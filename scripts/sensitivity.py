@@ -9,9 +9,10 @@ import dataclasses
 
 from mfdiag.datasets.faults import Fault
 from mfdiag.datasets.scenario import Scenario
-from mfdiag.pipeline.estimator import MFDFOSMEParams, Ref28Params
+from mfdiag.pipeline.dfosme import MFDFOSMEParams
 from mfdiag.pipeline.monitor import MonitorParams
 from mfdiag.pipeline.observer import MFDSMOParams
+from mfdiag.pipeline.ref28 import Ref28Params
 from mfdiag.reproduce import reproduce
 
 

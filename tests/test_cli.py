@@ -137,9 +137,14 @@ def test_ctrl_c_on_follow_exits_130_with_valid_outputs(tmp_path: Path, signame: 
          str(tmp_path / "out")],
         env=env, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    deadline = time.monotonic() + 20
-    while not _children(rep.pid) and time.monotonic() < deadline:
-        time.sleep(0.05)  # replaying: its background writer is running (Linux)
+    # replaying: its background writer is running (Linux). A start-up helper process (a
+    # library probing the system) can be a child for a moment: wait for one that stays
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        first = set(_children(rep.pid))
+        time.sleep(0.3)
+        if first & set(_children(rep.pid)):
+            break
     time.sleep(1.0)  # about 50-100 of the 400 steps are written by then
     children = _children(rep.pid)
     assert children or not sys.platform.startswith("linux")  # the background writer
@@ -176,3 +181,33 @@ def test_version_and_python_m() -> None:
     res = subprocess.run([sys.executable, "-m", "mfdiag", "--version"], capture_output=True,
                          text=True, check=False)  # fmt: skip
     assert res.returncode == 0 and res.stdout.strip() == f"mfdiag {__version__}"
+
+
+def test_methods_lists_the_registry() -> None:
+    """``mfdiag methods --json``: every registered method with role and parameters, the
+    tuning bounds where a parameter is a knob; the choices of --detector come from it."""
+    res = CliRunner().invoke(app, ["methods", "--json"])
+    assert res.exit_code == 0, res.output
+    listing = json.loads(res.output)
+    pairs = {(m["name"], m["role"]) for m in listing}
+    assert pairs == {
+        ("mf-dsmc", "controller"), ("mfac", "controller"), ("mf-dsmo", "detector"),
+        ("kf", "detector"), ("lfd", "detector"), ("mf-dfosme", "estimator"),
+        ("ref28", "estimator"), ("kf", "estimator"), ("lfd", "estimator"),
+    }  # fmt: skip
+    dsmo = next(m for m in listing if m["name"] == "mf-dsmo")
+    lam4 = next(p for p in dsmo["params"] if p["name"] == "lam4")
+    assert lam4 == {"table": "observer", "name": "lam4", "default": 0.84,
+                    "bounds": {"low": 0.001, "high": 2.0, "log": False}}  # fmt: skip
+    assert any(p["name"] == "delta0" and "bounds" not in p for p in dsmo["params"])
+    dsmc = next(m for m in listing if m["name"] == "mf-dsmc")
+    assert {p["name"] for p in dsmc["params"] if "bounds" in p} >= {"lam1", "ppd.nu"}
+    assert all(m["equations"] and m["summary"] for m in listing)
+    table = CliRunner().invoke(app, ["methods"], env={"TERM": "dumb", "COLUMNS": "200"})
+    assert table.exit_code == 0 and "mf-dfosme" in table.output
+
+
+def test_unknown_method_is_a_usage_error(tmp_path: Path) -> None:
+    res = CliRunner().invoke(app, ["replay", str(tmp_path / "x.mcap"), "--detector", "nope"])
+    assert res.exit_code == 2
+    assert "detector must be one of ('mf-dsmo', 'kf', 'lfd'), got 'nope'" in res.output

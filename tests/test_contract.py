@@ -1,7 +1,8 @@
-"""One contract battery over every streaming stage.
+"""One contract battery over every streaming stage and every registered method.
 
 reset restores the initial state, the same inputs give the same outputs, nothing looks
-ahead, and renumbering the agents renumbers the outputs.
+ahead, and renumbering the agents renumbers the outputs. Every method of the registry
+(``mfdiag methods``) is in the battery through its own init/step, with no entry to add.
 """
 
 from collections.abc import Callable
@@ -11,13 +12,18 @@ from typing import Any
 import numpy as np
 import pytest
 
-from mfdiag.pipeline.controller import MFAC, MFDSMC, MFACParams, MFDSMCParams
-from mfdiag.pipeline.estimator import MFDFOSME, MFDFOSMEParams, Ref28, Ref28Params
+from mfdiag.pipeline.controller import ControlSample
+from mfdiag.pipeline.dfosme import MFDFOSME, MFDFOSMEParams
+from mfdiag.pipeline.dsmc import MFDSMC, MFDSMCParams
 from mfdiag.pipeline.fractional import GLDifference
+from mfdiag.pipeline.kalman import KFParams
 from mfdiag.pipeline.lfd import LFD, MIN_SAMPLES, LFDParams
+from mfdiag.pipeline.mfac import MFAC, MFACParams
 from mfdiag.pipeline.monitor import Monitor, MonitorParams
 from mfdiag.pipeline.observer import MFDSMO, MFDSMOParams
 from mfdiag.pipeline.ppd import PPD, PPDParams
+from mfdiag.pipeline.ref28 import Ref28, Ref28Params
+from mfdiag.pipeline.registry import Method, Sample, methods
 from mfdiag.pipeline.topology import Topology
 
 N_STEPS = 100
@@ -100,6 +106,73 @@ STAGES: dict[str, Stage] = {
         lambda st, s, k: st.step(k, s["u"][k], s["y"][k]),
     ),
 }
+
+
+# settings that let a method give its output within N_STEPS (the defaults wait longer)
+QUICK: dict[str, Any] = {
+    "lfd": LFDParams(skip=0, warmup=MIN_SAMPLES),
+    "kf": KFParams(skip=1, window=20),
+    "mf_dfosme": MFDFOSMEParams(warmup=3),
+    "ref28": Ref28Params(warmup=3),
+}
+
+
+class _Registered:
+    """A registered method as a stage: its init for reset, its step and read per sample."""
+
+    def __init__(self, method: Method, topology: Topology) -> None:
+        self.method, self.topology = method, topology
+        self.params = tuple(
+            QUICK.get(t, cls()) for t, cls in zip(method.tables, method.params, strict=True)
+        )
+        self.reset()
+
+    def reset(self) -> None:
+        self.state = self.method.init(self.params, self.topology)
+
+    def step(self, sample: Any) -> Any:
+        self.state, out = self.method.step(self.params, self.state, sample)
+        return self.method.read(out)
+
+
+def _sample(s: dict[str, np.ndarray], k: int) -> Any:
+    return Sample(
+        k, s["u"][k], s["y"][k], _du(s, k), _du(s, k - 1) if k else np.zeros(N), s["theta"][k]
+    )
+
+
+def _control(s: dict[str, np.ndarray], k: int) -> ControlSample:
+    return ControlSample(s["y"][k], float(s["ref"][k]), float(s["ref"][k + 1]))
+
+
+for _m in methods():
+    STAGES[f"{_m.role}:{_m.name}"] = (
+        lambda t, m=_m: _Registered(m, t),
+        (lambda st, s, k: st.step(_control(s, k)))
+        if _m.role == "controller"
+        else (lambda st, s, k: st.step(_sample(s, k))),
+    )
+
+
+def test_every_registered_table_is_a_parameter_file_table():
+    from dataclasses import fields as dc_fields
+
+    from mfdiag.params import Params
+
+    monitor = {f.name: f.type for f in dc_fields(MonitorParams)}
+    top = {f.name for f in dc_fields(Params)}
+    for m in methods():
+        for table, cls in zip(m.tables, m.params, strict=True):
+            if m.role == "controller":
+                assert table in top, (m.name, table)
+            else:
+                assert table in monitor and cls.__name__ in str(monitor[table]), (m.name, table)
+
+
+def test_every_registered_method_is_in_the_battery():
+    names = {f"{m.role}:{m.name}" for m in methods()}
+    assert names <= set(STAGES)
+    assert {"detector:kf", "estimator:kf", "detector:lfd", "controller:mfac"} <= names
 
 
 def _per_agent(out: Any) -> np.ndarray:

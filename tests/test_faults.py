@@ -131,8 +131,8 @@ def test_kalman_fault_free_nis_near_one() -> None:
             nis.append(res.score[0] ** 2)
     assert len(nis) == steps - 101
     assert 0.85 < np.mean(nis) < 1.15
-    assert 0.5 * r < bank.r[0] < 2 * r and 0.5 * q < bank.q[0] < 2 * q
-    assert np.mean(np.array(nis) > bank.threshold**2) < 0.005  # α = 0.001
+    assert 0.5 * r < bank.state.r[0] < 2 * r and 0.5 * q < bank.state.q[0] < 2 * q
+    assert np.mean(np.array(nis) > bank.state.gate**2) < 0.005  # α = 0.001
 
 
 def test_kalman_fault_state_tracks_a_bias() -> None:
@@ -149,7 +149,7 @@ def test_kalman_fault_state_tracks_a_bias() -> None:
     ]
     f = np.array([e.fault_estimate[0] for e in est])
     assert abs(f[1990]) < 0.05 and f[2005] > 0.05
-    assert est[2000].score[0] > bank.threshold, "the step is detected at once"
+    assert est[2000].score[0] > bank.state.gate, "the step is detected at once"
 
 
 def test_kalman_calibration_on_separate_runs() -> None:
@@ -163,11 +163,11 @@ def test_kalman_calibration_on_separate_runs() -> None:
     mp = MonitorParams(detector="kf", estimator="kf")
     mon = Monitor(mp, sc.topology)
     run_monitor(mon, r.u, r.y)
-    assert mon.kalman is not None
+    bank = mon.state("detector")
     n = mp.kf.skip + mp.kf.window  # the window covers steps skip … skip + window - 1
     cal = calibrate_kf([(r.u[:n], r.y[:n])], mp.kf, mp.ppd)
-    np.testing.assert_allclose(cal.q, mon.kalman.q, rtol=1e-9)
-    np.testing.assert_allclose(cal.r, mon.kalman.r, rtol=1e-9)
+    np.testing.assert_allclose(cal.q, bank.q, rtol=1e-9)
+    np.testing.assert_allclose(cal.r, bank.r, rtol=1e-9)
     runs = [run(None, noise=0.01, seed=s)[1] for s in (1000, 1001, 1002, 1003)]
     cal = calibrate_kf([(x.u, x.y) for x in runs], mp.kf, mp.ppd)
     assert cal.calibrated and cal.gate > 0

@@ -18,16 +18,16 @@ from mcap.writer import Writer
 from mfdiag._config import ConfigError
 from mfdiag.datasets.scenario import Scenario, closed_loop
 from mfdiag.exits import EXIT_BAD_INPUT, EXIT_DAMAGED_LOG
-from mfdiag.pipeline.monitor import Monitor, MonitorParams
-from mfdiag.replay import engine
-from mfdiag.replay.engine import ReplayOptions, replay
-from mfdiag.replay.logs import (
+from mfdiag.logs import (
     LogError,
     LogStep,
     LogWriter,
     Mapping,
     open_log,
 )
+from mfdiag.pipeline.monitor import Monitor, MonitorParams
+from mfdiag.replay import engine
+from mfdiag.replay.engine import ReplayOptions, replay
 
 CHUNK = 2048  # small chunks: a cut log keeps many complete ones
 
@@ -35,7 +35,7 @@ CHUNK = 2048  # small chunks: a cut log keeps many complete ones
 @pytest.fixture(scope="module")
 def logdir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("log")
-    w = LogWriter(out, Scenario.paper(), "mf-dsmc", chunk_size=CHUNK, batch_steps=64)
+    w = LogWriter(out, Scenario.paper().log_meta("mf-dsmc"), chunk_size=CHUNK, batch_steps=64)
     for s in closed_loop(Scenario.paper()):
         w.write(s)
     w.close()
@@ -391,7 +391,7 @@ def test_follow_a_growing_log(full: dict, tmp_path: Path) -> None:
     live = tmp_path / "live"
 
     def write() -> None:
-        w = LogWriter(live, sc, "mf-dsmc", live=True)
+        w = LogWriter(live, sc.log_meta("mf-dsmc"), live=True)
         for s in closed_loop(sc):
             w.write(s)
             if s.k % 50 == 0:

@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 from mfdiag.cli import app
 from mfdiag.datasets.faults import Fault
 from mfdiag.datasets.scenario import Scenario, simulate
-from mfdiag.pipeline.controller import MFDSMC, MFDSMCParams
+from mfdiag.pipeline.dsmc import MFDSMC, MFDSMCParams
 from mfdiag.pipeline.topology import Topology
 from mfdiag.replay.metrics import rmse
 from mfdiag.reproduce import reproduce

@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 from mfdiag.datasets.plant import PlantParams, paper_fault, plant_step
-from mfdiag.pipeline.controller import MFDSMCParams
-from mfdiag.pipeline.estimator import MFDFOSMEParams, Ref28Params
+from mfdiag.pipeline.dfosme import MFDFOSMEParams
+from mfdiag.pipeline.dsmc import MFDSMCParams
 from mfdiag.pipeline.observer import MFDSMO, MFDSMOParams
 from mfdiag.pipeline.ppd import PPDParams, PPDState, ppd_init, ppd_step
+from mfdiag.pipeline.ref28 import Ref28Params
 from mfdiag.pipeline.threshold import FDTParams, fdt_sequence
 from mfdiag.pipeline.topology import Topology
 

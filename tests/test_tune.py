@@ -14,9 +14,9 @@ from mfdiag.cli import app
 from mfdiag.datasets.scenario import Scenario
 from mfdiag.knobs import KNOBS
 from mfdiag.params import Params, load_params, write_params
-from mfdiag.pipeline.controller import MFDSMCParams
-from mfdiag.pipeline.estimator import Ref28Params
+from mfdiag.pipeline.dsmc import MFDSMCParams
 from mfdiag.pipeline.monitor import MonitorParams
+from mfdiag.pipeline.ref28 import Ref28Params
 from mfdiag.tune import objective, tune
 
 SHORT = dataclasses.replace(Scenario.paper(), n_steps=250)
@@ -67,7 +67,7 @@ def test_every_command_takes_params(tmp_path: Path) -> None:
         runner.invoke(app, ["simulate", "--out", str(tmp_path / "s"), "--params", str(f)]).exit_code
         == 0
     )
-    from mfdiag.replay.logs import open_log
+    from mfdiag.logs import open_log
 
     src = open_log(tmp_path / "s" / "log.mcap")
     assert src.metadata["scenario"]["mf_dsmc"]["lam1"] == 1.5
@@ -112,3 +112,56 @@ def test_ddpg_runs_where_installed() -> None:
         assert knob.low <= v <= knob.high
     with pytest.raises(ValueError, match="use cmaes"):
         tune("kf", SHORT, budget=2, method="ddpg")
+
+
+def test_ddpg_swap_reaches_the_observer_at_once() -> None:
+    """The DDPG environment swaps new λ4/λ5 onto its running monitor at every step
+    (``mon.params = …``, rl.py). After the first step (which uses no λ) the residuals
+    must be those of a monitor built with the new λ from the start: a constant derived
+    from the old λ and kept would show here (the stale-c bug: 0.787 against 0.667)."""
+    import numpy as np
+
+    from mfdiag.datasets.scenario import simulate
+    from mfdiag.knobs import monitor_roles, with_values
+    from mfdiag.pipeline.monitor import Monitor
+
+    data = simulate(SHORT)
+    base = Params()
+    new = with_values(base, KNOBS["mf-dsmo"][:2], [0.75, 0.45])
+    swapped = Monitor(monitor_roles(base.monitor, "mf-dsmo"), SHORT.topology)
+    fresh = Monitor(monitor_roles(new.monitor, "mf-dsmo"), SHORT.topology)
+    a = [swapped.step(0, data.u[0], data.y[0]).residual]
+    b = [fresh.step(0, data.u[0], data.y[0]).residual]
+    for k in range(1, 120):
+        swapped.params = monitor_roles(new.monitor, "mf-dsmo")  # what the environment does
+        a.append(swapped.step(k, data.u[k], data.y[k]).residual)
+        b.append(fresh.step(k, data.u[k], data.y[k]).residual)
+    np.testing.assert_array_equal(np.array(a), np.array(b))
+    kept = Monitor(monitor_roles(base.monitor, "mf-dsmo"), SHORT.topology)
+    old = [kept.step(k, data.u[k], data.y[k]).residual for k in range(120)]
+    assert not np.array_equal(np.array(old), np.array(b))  # the λ do change the residuals
+
+
+def test_ddpg_environment_swaps_observer_params() -> None:
+    """The environment itself (rl extra): a constant action is one λ point; its episode's
+    residuals are a fresh monitor's with that point's λ."""
+    pytest.importorskip("gymnasium")
+    import numpy as np
+
+    from mfdiag.datasets.scenario import simulate
+    from mfdiag.knobs import monitor_roles, with_values
+    from mfdiag.pipeline.monitor import Monitor
+    from mfdiag.rl import _action_knobs, _make_env
+
+    data = simulate(SHORT)
+    env = _make_env("mf-dsmo", SHORT, Params(), data)
+    env.reset(seed=0)
+    action = np.array([-0.6, 0.1, -1.0], dtype=np.float32)  # λ4 0.4, λ5 1.1, λ6 0
+    knobs = _action_knobs("mf-dsmo")
+    x = (np.clip(action.astype(np.float64), -1, 1) + 1) / 2
+    point = with_values(Params(), knobs, [k.value(v) for k, v in zip(knobs, x, strict=True)])
+    fresh = Monitor(monitor_roles(point.monitor, "mf-dsmo"), SHORT.topology)
+    for k in range(60):
+        obs, *_ = env.step(action)
+        r = fresh.step(k, data.u[k], data.y[k]).residual
+        np.testing.assert_array_equal(obs[: len(r)], r.astype(np.float32))

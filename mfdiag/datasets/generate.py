@@ -17,7 +17,6 @@ import functools
 import hashlib
 import itertools
 import json
-import os
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
@@ -27,11 +26,12 @@ from typing import Any
 import numpy as np
 
 from mfdiag import __version__
-from mfdiag._config import ConfigError, load_toml
+from mfdiag._config import ConfigError, check_keys, load_toml
+from mfdiag._io import atomic, write_text
 from mfdiag.datasets.faults import FAULT_KINDS, Fault, FaultEntry
 from mfdiag.datasets.plant import PlantParams
 from mfdiag.datasets.scenario import CONTROLLERS, BatchLoop, Scenario
-from mfdiag.pipeline.controller import MFDSMCParams
+from mfdiag.pipeline.dsmc import MFDSMCParams
 from mfdiag.pipeline.topology import Topology
 
 __all__ = ["AXES", "GridSpec", "Task", "generate", "info", "load_spec", "validate"]
@@ -89,15 +89,9 @@ class GridSpec:
 def load_spec(path: Path, memory_mb: float = 2048.0) -> GridSpec:
     """Read and check a grid spec; every problem is refused here, before any work."""
     data = load_toml(path, "grid spec")
-    bad = sorted(set(data) - TOP_KEYS)
-    if bad:
-        raise ConfigError(f"{path}: unknown key {bad[0]!r}; known: {sorted(TOP_KEYS)}")
+    check_keys(data, sorted(TOP_KEYS), str(path))
     axes_in = data.get("axes", {})
-    if not isinstance(axes_in, dict):
-        raise ConfigError(f"{path}: [axes] must be a table")
-    bad = sorted(set(axes_in) - set(AXES))
-    if bad:
-        raise ConfigError(f"{path}: unknown axis {bad[0]!r}; known: {sorted(AXES)}")
+    check_keys(axes_in, sorted(AXES), f"{path}: [axes]", what="axis")
     axes = {}
     for name, default in AXES.items():
         vals = axes_in.get(name, default)
@@ -306,37 +300,33 @@ def run_task(spec_dict: dict[str, Any], task: Task, out: Path, mcap: bool) -> di
             }
         )
         name = rel / f"part-{task.id}.parquet"
-        tmp = out / f"{name}.tmp"
         # dictionary-encode the ids only: trying it on the float columns costs time for nothing
-        pq.write_table(table, tmp, compression="zstd", use_dictionary=["scenario_id"],
-                       write_page_checksum=True)  # fmt: skip
-        os.replace(tmp, out / name)
+        with atomic(out / name) as tmp:
+            pq.write_table(table, tmp, compression="zstd", use_dictionary=["scenario_id"],
+                           write_page_checksum=True)  # fmt: skip
         files.append({"path": str(name), "rows": table.num_rows, "sha256": _sha256(out / name)})
         for i in idx:
             rows[i]["file"] = str(name)
     if mcap:
         _write_mcap(out, scs, task, arr, ref, loop.diverged_at)
     marker = {"task": task.id, "files": files, "scenarios": rows}
-    tmp = out / "tasks" / f"{task.id}.json.tmp"
-    tmp.parent.mkdir(parents=True, exist_ok=True)
-    tmp.write_text(json.dumps(marker, sort_keys=True) + "\n", encoding="utf-8")
-    os.replace(tmp, out / "tasks" / f"{task.id}.json")
+    (out / "tasks").mkdir(parents=True, exist_ok=True)
+    write_text(out / "tasks" / f"{task.id}.json", json.dumps(marker, sort_keys=True) + "\n")
     return marker
 
 
 def _write_mcap(out: Path, scs: list[Scenario], task: Task, arr: dict[str, Any], ref: list[float],
                 diverged: Any) -> None:  # fmt: skip
-    from mfdiag.datasets.scenario import SimStep
-    from mfdiag.replay.logs import LogWriter
+    from mfdiag.logs import LogWriter, Row
 
     for i, sc in enumerate(scs):
         if diverged[i] >= 0:
             continue
-        w = LogWriter(out / "mcap" / sc.name, sc, task.params[i]["controller"], parquet=False)
+        meta = sc.log_meta(task.params[i]["controller"])
+        w = LogWriter(out / "mcap" / sc.name, meta, parquet=False)
         for k in range(sc.n_steps):
             a = {c: v[i, k] for c, v in arr.items()}
-            # θ̂ is not part of a log; the step carries zeros for it
-            w.write(SimStep(k, a["u"], a["y"], a["o"], ref[k], a["fault"], a["faulty"], a["u"] * 0))
+            w.write(Row(k, a["u"], a["y"], a["o"], ref[k], a["fault"], a["faulty"]))
         w.close()
 
 
@@ -434,17 +424,14 @@ def _finish(spec: GridSpec, out: Path) -> dict[str, Any]:
             for s in scenarios
         ]
     )
-    tmp = out / "scenarios.parquet.tmp"
-    pq.write_table(table, tmp, write_page_checksum=True)
-    os.replace(tmp, out / "scenarios.parquet")
+    with atomic(out / "scenarios.parquet") as tmp:
+        pq.write_table(table, tmp, write_page_checksum=True)
     _write_json(out / "manifest.json", manifest)
     return manifest
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    write_text(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
 
 
 def info(out: Path) -> dict[str, Any]:

@@ -9,15 +9,19 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from mfdiag._config import ConfigError, from_dict, load_toml, to_dict
+from mfdiag._config import ConfigError, check_keys, from_dict, load_toml, to_dict
 from mfdiag.datasets.faults import ENTRIES, Fault
 from mfdiag.datasets.plant import PlantParams, paper_reference, plant_step
-from mfdiag.pipeline.controller import MFAC, MFDSMC, MFACParams, MFDSMCParams
+from mfdiag.logs import LogMeta
+from mfdiag.pipeline.controller import Controller
+from mfdiag.pipeline.dsmc import MFDSMCParams
+from mfdiag.pipeline.mfac import MFACParams
+from mfdiag.pipeline.registry import get, names
 from mfdiag.pipeline.topology import Topology
 
 __all__ = [
@@ -32,8 +36,9 @@ __all__ = [
 ]
 
 Array = NDArray[np.float64]
-ControllerName = Literal["mf-dsmc", "mfac"]
-CONTROLLERS: tuple[ControllerName, ...] = ("mf-dsmc", "mfac")
+#: a registered controller's name (``mfdiag methods``)
+ControllerName = str
+CONTROLLERS: tuple[ControllerName, ...] = names("controller")
 #: a plant output beyond this (or not finite) means the closed loop has diverged
 DIVERGED = 1e6
 #: the longest run: its reference (64) is precomputed, 8 bytes a step
@@ -96,6 +101,11 @@ class Scenario:
     def period_ns(self) -> int:
         return round(self.period * 1e9)
 
+    def log_meta(self, controller: str) -> LogMeta:
+        """What a log of this scenario's run under ``controller`` says of it."""
+        n = self.topology.n_agents
+        return LogMeta(self.to_dict(), controller, self.seed, self.period_ns, n)
+
     def to_dict(self) -> dict[str, Any]:
         """The scenario as a plain dict, the inverse of :meth:`from_dict`."""
         return {
@@ -119,9 +129,7 @@ class Scenario:
         fault; without a ``[fault]`` table the paper's fault (67) applies (docs/files.md)."""
         known = {"name", "n_steps", "o0", "noise_std", "seed", "period"}
         known |= {"topology", "plant", "fault", "mf_dsmc", "mfac"}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ConfigError(f"{where}: unknown key {unknown[0]!r}; known: {sorted(known)}")
+        check_keys(data, sorted(known), where)
         topo = Topology.from_dict(data.get("topology", {"preset": "paper"}), f"{where}.topology")
         n = topo.n_agents
         plant = dict(data.get("plant", {}))
@@ -254,8 +262,7 @@ class BatchLoop:
     """
 
     def __init__(self, scenarios: Sequence[Scenario], controller: ControllerName = "mf-dsmc"):
-        if controller not in CONTROLLERS:
-            raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
+        self.method = get("controller", controller)  # ValueError naming the known ones
         if not scenarios:
             raise ValueError("a batch needs at least one scenario")
         first = scenarios[0]
@@ -276,9 +283,8 @@ class BatchLoop:
     def __iter__(self) -> Iterator[SimStep]:
         scs, first = self.scenarios, self.scenarios[0]
         topo = first.topology
-        ctl: MFDSMC | MFAC = (
-            MFDSMC(first.mf_dsmc, topo) if self.controller == "mf-dsmc" else MFAC(first.mfac, topo)
-        )
+        # the controller's parameters: the scenario's table of the same name
+        ctl = Controller(self.method, getattr(first, self.method.tables[0]), topo)
         self.ctl = ctl  # a tuner may change ctl.params between steps (mfdiag.rl)
         n, k_n = topo.n_agents, first.n_steps
         ref = first.reference()

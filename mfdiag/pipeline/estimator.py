@@ -1,4 +1,5 @@
-"""Fault estimators: MF-DFOSME (47)–(61) and the baseline of reference [28], (69).
+"""The fault-free output model shared by MF-DFOSME (``mfdiag.pipeline.dfosme``) and the
+baseline of reference [28] (``mfdiag.pipeline.ref28``).
 
 Both estimate a sensor fault F (measured y = O + F) from input/output data only, and
 share one fault-free output model (47'), (52') (D8–D9):
@@ -19,16 +20,25 @@ data model (D9): F̂ forgets an offset with time constant 1/η steps. They diffe
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from mfdiag.pipeline._check import check_positive, check_range
-from mfdiag.pipeline.fractional import GLDifference
-from mfdiag.pipeline.topology import Topology, step_operator
+from mfdiag.pipeline.registry import Sample
+from mfdiag.pipeline.topology import Operator, Topology, step_operator
 
-__all__ = ["MFDFOSME", "EstimateResult", "MFDFOSMEParams", "Ref28", "Ref28Params"]
+__all__ = [
+    "DEFAULT_ANCHOR",
+    "DEFAULT_WARMUP",
+    "EstimateResult",
+    "EstimatorState",
+    "check_common",
+    "estimator_init",
+    "estimator_step",
+]
 
 Array = NDArray[np.float64]
 
@@ -38,48 +48,14 @@ DEFAULT_ANCHOR = 0.01
 DEFAULT_WARMUP = 10
 
 
-@dataclass(frozen=True, kw_only=True, slots=True)
-class MFDFOSMEParams:
-    """MF-DFOSME parameters (Section 6.2: λ7 = 0.98, λ8 = 0.34, λ9 = 0.001, α = 0.14, L = 100).
-
-    ``anchor`` is η of (47'), in [0, 1); for the first ``warmup`` steps the estimate is
-    held at zero and x̂ follows the measurement (D13).
-    """
-
-    lam7: float = 0.98
-    lam8: float = 0.34
-    lam9: float = 0.001
-    alpha: float = 0.14
-    memory: int = 100
-    anchor: float = DEFAULT_ANCHOR
-    warmup: int = DEFAULT_WARMUP
-
-    def __post_init__(self) -> None:
-        check_positive("lam7", self.lam7)
-        check_positive("lam8", self.lam8)
-        check_positive("lam9", self.lam9, allow_zero=True)
-        check_range("alpha", self.alpha, 0.0, 1.0, open_low=True)
-        if not (isinstance(self.memory, int) and self.memory >= 1):
-            raise ValueError(f"memory must be an integer >= 1, got {self.memory!r}")
-        _check_common(self.anchor, self.warmup)
+class AnchoredParams(Protocol):
+    @property
+    def anchor(self) -> float: ...
+    @property
+    def warmup(self) -> int: ...
 
 
-@dataclass(frozen=True, kw_only=True, slots=True)
-class Ref28Params:
-    """Parameters of (69): ℓ = 0.25, φ = 1 (Section 6.2); anchor and warm-up as MF-DFOSME's."""
-
-    ell: float = 0.25
-    phi: float = 1.0
-    anchor: float = DEFAULT_ANCHOR
-    warmup: int = DEFAULT_WARMUP
-
-    def __post_init__(self) -> None:
-        check_positive("ell", self.ell)
-        check_positive("phi", self.phi)
-        _check_common(self.anchor, self.warmup)
-
-
-def _check_common(anchor: float, warmup: int) -> None:
+def check_common(anchor: float, warmup: int) -> None:
     if not (np.isfinite(anchor) and 0.0 <= anchor < 1.0):
         raise ValueError(f"anchor must lie in [0, 1), got {anchor!r}")
     if not (isinstance(warmup, int) and warmup >= 1):
@@ -96,89 +72,49 @@ class EstimateResult:
     """False during warm-up (D13)."""
 
 
-class _FaultEstimator:
-    """Fault-free output model (47'), (52') shared by both estimators."""
-
-    params: MFDFOSMEParams | Ref28Params
-
-    def __init__(self, params: MFDFOSMEParams | Ref28Params, topology: Topology) -> None:
-        self.params = params
-        self.topology = topology
-        self._m = step_operator(topology.observer_matrix())
-        self.reset()
-
-    def reset(self) -> None:
-        n = self.topology.n_agents
-        self._x_hat = np.zeros(n)  # x̂(k) predicted at k-1
-        self._f_hat = np.zeros(n)  # F̂(k-1)
-        self._k = 0
-
-    def _update(self, q: Array, theta: Array) -> Array:
-        raise NotImplementedError
-
-    def step(self, y: Array, theta: Array, du: Array) -> EstimateResult:
-        """Take y(k), θ̂(k), Δu(k); the result holds F̂(k)."""
-        warm = self._k < self.params.warmup
-        self._k += 1
-        # during warm-up the data model is still being identified (D13): x̂ follows y
-        x_hat = y if warm else self._x_hat
-        # (52'): Q(k) = y(k) - x̂(k) - F̂(k-1)
-        q = y - x_hat - self._f_hat
-        f_hat = self._update(q, theta)
-        # (47') for k+1: CFDL propagation, slowly anchored to y(k)
-        self._x_hat = x_hat + theta * du + self.params.anchor * (y - x_hat)
-        self._f_hat = f_hat
-        return EstimateResult(f_hat, q, not warm)
+@dataclass(frozen=True, slots=True)
+class EstimatorState:
+    m: Operator
+    """M = L + I (D6), in its per-step form."""
+    x_hat: Array
+    """x̂(k) predicted at k-1."""
+    f_hat: Array
+    """F̂(k-1)."""
+    k: int
+    own: Any
+    """The estimator's own state (MF-DFOSME's fractional difference; none for [28])."""
 
 
-class MFDFOSME(_FaultEstimator):
-    """Model-free distributed fractional-order sliding mode estimator (47)–(61), D8–D10.
-
-    Examples
-    --------
-    >>> import numpy as np
-    >>> est = MFDFOSME(MFDFOSMEParams(warmup=1), Topology.paper())
-    >>> est.step(np.zeros(3), np.full(3, 1.5), np.zeros(3)).fault_estimate.tolist()
-    [0.0, 0.0, 0.0]
-    >>> est.step(np.full(3, 0.1), np.full(3, 1.5), np.zeros(3)).fault_estimate.round(4).tolist()
-    [0.1357, 0.1357, 0.1357]
-    """
-
-    params: MFDFOSMEParams
-
-    def reset(self) -> None:
-        super().reset()
-        p = self.params
-        self._gl = GLDifference(p.alpha, p.memory, self.topology.n_agents)
-        self._d_prev = np.zeros(self.topology.n_agents)
-
-    def _update(self, q: Array, theta: Array) -> Array:
-        p = self.params
-        d = self._gl.step(q)
-        # (55): σ_F(k) = M [λ7 Q(k) + λ8 Δ^α Q(k-1)]
-        sigma = self._m @ (p.lam7 * q + p.lam8 * self._d_prev)
-        # (61'): the fault estimate moves by the error plus the fractional memory term
-        f_hat = self._f_hat + q + (p.lam8 / p.lam7) * (d - self._d_prev) + p.lam9 * np.sign(sigma)
-        self._d_prev = d
-        return f_hat
+def estimator_init(topology: Topology, own: Any = None) -> EstimatorState:
+    n = topology.n_agents
+    m = step_operator(topology.observer_matrix())
+    return EstimatorState(m, np.zeros(n), np.zeros(n), 0, own)
 
 
-class Ref28(_FaultEstimator):
-    """Baseline estimator of reference [28], (69), in incremental form (D10).
+#: update(params, state, Q(k), θ̂(k)) -> (F̂(k), the estimator's own new state)
+Update = Callable[[Any, EstimatorState, Array, Array], tuple[Array, Any]]
 
-    Examples
-    --------
-    >>> import numpy as np
-    >>> est = Ref28(Ref28Params(warmup=1), Topology.paper())
-    >>> est.step(np.zeros(3), np.full(3, 1.5), np.zeros(3)).fault_estimate.tolist()
-    [0.0, 0.0, 0.0]
-    >>> est.step(np.full(3, 0.1), np.full(3, 1.5), np.zeros(3)).fault_estimate.round(4).tolist()
-    [0.0225, 0.0225, 0.0225]
-    """
 
-    params: Ref28Params
+def estimator_step(
+    p: AnchoredParams, s: EstimatorState, y: Array, theta: Array, du: Array, update: Update
+) -> tuple[EstimatorState, EstimateResult]:
+    """Take y(k), θ̂(k), Δu(k); the result holds F̂(k) from ``update``."""
+    warm = s.k < p.warmup
+    # during warm-up the data model is still being identified (D13): x̂ follows y
+    x_hat = y if warm else s.x_hat
+    # (52'): Q(k) = y(k) - x̂(k) - F̂(k-1)
+    q = y - x_hat - s.f_hat
+    f_hat, own = update(p, s, q, theta)
+    # (47') for k+1: CFDL propagation, slowly anchored to y(k)
+    x_next = x_hat + theta * du + p.anchor * (y - x_hat)
+    return EstimatorState(s.m, x_next, f_hat, s.k + 1, own), EstimateResult(f_hat, q, not warm)
 
-    def _update(self, q: Array, theta: Array) -> Array:
-        p = self.params
-        # (69'), causal θ̂(k) in place of the printed θ̂(k+1)
-        return self._f_hat + p.ell * theta * theta / (p.phi + theta) * (self._m @ q)
+
+def method_step(update: Update) -> Callable[..., tuple[EstimatorState, Array]]:
+    """The registry's step for an estimator built on this model; its result is F̂(k)."""
+
+    def step(params: tuple[Any], state: EstimatorState, x: Sample) -> tuple[EstimatorState, Array]:
+        state, out = estimator_step(params[0], state, x.y, x.theta, x.du, update)
+        return state, out.fault_estimate
+
+    return step

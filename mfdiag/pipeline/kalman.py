@@ -38,19 +38,30 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from mfdiag.pipeline._check import check_fraction, check_positive
 from mfdiag.pipeline.ppd import PPDParams, ppd_init, ppd_step
+from mfdiag.pipeline.registry import Detection, Knob, Method, Sample
 from mfdiag.pipeline.tail import threshold_for
 
 if TYPE_CHECKING:  # filterpy and scipy.stats load only when a filter is built
     from filterpy.kalman import KalmanFilter
 
-__all__ = ["KFParams", "KFResult", "KalmanBank", "calibrate_kf", "make_filter"]
+__all__ = [
+    "METHODS",
+    "KFParams",
+    "KFResult",
+    "KFState",
+    "KalmanBank",
+    "calibrate_kf",
+    "kf_init",
+    "kf_step",
+    "make_filter",
+]
 
 Array = NDArray[np.float64]
 #: steps after the filters start that the calibrated gate leaves out (their start-up)
@@ -136,6 +147,82 @@ class KFResult:
     """f̂(k); 0 while not ready."""
     ready: bool
     """False during the calibration window."""
+    threshold: float
+    """The bound on |ν|/√S (:attr:`KFParams.threshold`)."""
+
+
+@dataclass(eq=False, slots=True)
+class KFState:
+    """The bank's state; ``kf_step`` updates it in place (filterpy's filters are mutable)."""
+
+    n_agents: int
+    source: KFParams
+    """The params ``gate`` was computed from (recomputed when others are passed)."""
+    gate: float
+    """The bound on |ν|/√S (:attr:`KFParams.threshold`) of ``source``."""
+    k: int = 0
+    y_prev: Array | None = None
+    e_prev: Array = dataclasses.field(default_factory=lambda: np.zeros(0))
+    sums: Array = dataclasses.field(default_factory=lambda: np.zeros(0))
+    """count, Σe, Σe², Σe(k)e(k-1) over the calibration window."""
+    filters: list[KalmanFilter] = dataclasses.field(default_factory=list)
+    q: Array = dataclasses.field(default_factory=lambda: np.zeros(0))
+    r: Array = dataclasses.field(default_factory=lambda: np.zeros(0))
+
+
+def kf_init(params: KFParams, n_agents: int) -> KFState:
+    if params.calibrated and len(params.q) != n_agents:
+        raise ValueError(
+            f"the Kalman calibration is for {len(params.q)} agents, the system has "
+            f"{n_agents}: calibrate on logs of this system"
+        )
+    n = n_agents
+    z = np.zeros(n)
+    return KFState(n, params, params.threshold, 0, None, z, np.zeros((4, n)), [], z, z)
+
+
+def kf_step(
+    p: KFParams, s: KFState, y: Array, theta: Array, du_prev: Array
+) -> tuple[KFState, KFResult]:
+    """One step from y(k), θ̂(k), Δu(k-1)."""
+    k, n = s.k, s.n_agents
+    s.k += 1
+    if p is not s.source:  # params swapped on a running bank: the gate follows them
+        s.source, s.gate = p, p.threshold
+    zeros = np.zeros(n)
+    if s.filters:
+        score, f_hat = np.empty(n), np.empty(n)
+        for i, kf in enumerate(s.filters):
+            kf.predict(u=du_prev[i], B=np.array([[theta[i]], [0.0]]))
+            kf.update(y[i])
+            score[i] = kf.y[0, 0] / math.sqrt(kf.S[0, 0])
+            f_hat[i] = kf.x[1, 0]
+        return s, KFResult(score, f_hat, True, s.gate)
+    if p.calibrated:
+        if k == p.skip:
+            _start(p, s, y, np.array(p.q), np.array(p.r))
+        return s, KFResult(zeros, zeros, False, s.gate)
+    if s.y_prev is not None and p.skip <= k < p.skip + p.window:
+        e = (y - s.y_prev) - theta * du_prev
+        first = k == p.skip
+        s.sums += [np.ones(n), e, e * e, zeros if first else e * s.e_prev]
+        s.e_prev = e
+    if k == p.skip + p.window:
+        _start(p, s, y, *_noise(s.sums, p.floor))
+    s.y_prev = y
+    return s, KFResult(zeros, zeros, False, s.gate)
+
+
+def _start(p: KFParams, s: KFState, y: Array, q0: Array, r0: Array) -> None:
+    """Set Q and R from calibrated q0, r0 and start the filters at z = [y, 0]."""
+    s.r, s.q = p.r_scale * r0, p.q_scale * q0
+    f_mat = np.array([[1.0, 0.0], [0.0, p.persistence]])
+    h_mat = np.array([[1.0, 1.0]])
+    for i in range(s.n_agents):
+        q, r = s.q[i], s.r[i]
+        # x starts at the measurement, f at zero: both with the measurement's variance
+        x0, p0 = np.array([y[i], 0.0]), np.diag([r, r])
+        s.filters.append(make_filter(f_mat, h_mat, np.diag([q, p.fault_q * q]), r, x0, p0))
 
 
 class KalmanBank:
@@ -147,68 +234,21 @@ class KalmanBank:
     >>> bank = KalmanBank(KFParams(skip=1, window=3), n_agents=1)
     >>> [bank.step(np.array([v]), np.ones(1), np.zeros(1)).ready for v in (0, .1, 0, .1, 0, .1)]
     [False, False, False, False, False, True]
-    >>> bank.r.round(6).tolist(), bank.q.round(6).tolist()
+    >>> bank.state.r.round(6).tolist(), bank.state.q.round(6).tolist()
     ([0.011111], [1e-06])
     """
 
     def __init__(self, params: KFParams, n_agents: int) -> None:
-        if params.calibrated and len(params.q) != n_agents:
-            raise ValueError(
-                f"the Kalman calibration is for {len(params.q)} agents, the system has "
-                f"{n_agents}: calibrate on logs of this system"
-            )
         self.params = params
         self.n_agents = n_agents
-        self.threshold = params.threshold
         self.reset()
 
     def reset(self) -> None:
-        n = self.n_agents
-        self._k = 0
-        self._y_prev: Array | None = None
-        self._e_prev = np.zeros(n)
-        self._sums = np.zeros((4, n))  # count, Σe, Σe², Σe(k)e(k-1)
-        self.filters: list[KalmanFilter] = []
-        self.r = np.zeros(n)
-        self.q = np.zeros(n)
+        self.state = kf_init(self.params, self.n_agents)
 
     def step(self, y: Array, theta: Array, du_prev: Array) -> KFResult:
-        p, k, n = self.params, self._k, self.n_agents
-        self._k += 1
-        zeros = np.zeros(n)
-        if self.filters:
-            score, f_hat = np.empty(n), np.empty(n)
-            for i, kf in enumerate(self.filters):
-                kf.predict(u=du_prev[i], B=np.array([[theta[i]], [0.0]]))
-                kf.update(y[i])
-                score[i] = kf.y[0, 0] / math.sqrt(kf.S[0, 0])
-                f_hat[i] = kf.x[1, 0]
-            return KFResult(score, f_hat, True)
-        if p.calibrated:
-            if k == p.skip:
-                self._start(y, np.array(p.q), np.array(p.r))
-            return KFResult(zeros, zeros, False)
-        if self._y_prev is not None and p.skip <= k < p.skip + p.window:
-            e = (y - self._y_prev) - theta * du_prev
-            first = k == p.skip
-            self._sums += [np.ones(n), e, e * e, zeros if first else e * self._e_prev]
-            self._e_prev = e
-        if k == p.skip + p.window:
-            self._start(y, *_noise(self._sums, p.floor))
-        self._y_prev = y
-        return KFResult(zeros, zeros, False)
-
-    def _start(self, y: Array, q0: Array, r0: Array) -> None:
-        """Set Q and R from calibrated q0, r0 and start the filters at z = [y, 0]."""
-        p = self.params
-        self.r, self.q = p.r_scale * r0, p.q_scale * q0
-        f_mat = np.array([[1.0, 0.0], [0.0, p.persistence]])
-        h_mat = np.array([[1.0, 1.0]])
-        for i in range(self.n_agents):
-            q, r = self.q[i], self.r[i]
-            # x starts at the measurement, f at zero: both with the measurement's variance
-            x0, p0 = np.array([y[i], 0.0]), np.diag([r, r])
-            self.filters.append(make_filter(f_mat, h_mat, np.diag([q, p.fault_q * q]), r, x0, p0))
+        self.state, out = kf_step(self.params, self.state, y, theta, du_prev)
+        return out
 
 
 def _noise(sums: Array, floor: float) -> tuple[Array, Array]:
@@ -254,9 +294,9 @@ def calibrate_kf(runs: Sequence[tuple[Array, Array]], params: KFParams, ppd: PPD
     cal = dataclasses.replace(p, q=tuple(q.tolist()), r=tuple(r.tolist()), gate=1.0)
     scores = []
     for y, theta, du_prev in inputs:
-        bank = KalmanBank(cal, n)
+        st = kf_init(cal, n)
         for k in range(len(y)):
-            out = bank.step(y[k], theta[k], du_prev[k])
+            st, out = kf_step(cal, st, y[k], theta[k], du_prev[k])
             if k > p.skip + SETTLE:
                 scores.append(np.abs(out.score))
     gate = threshold_for(np.concatenate(scores), p.alpha)
@@ -285,3 +325,48 @@ def make_filter(f: Array, h: Array, q: Array, r: float, x0: Array, p0: Array) ->
     kf.x = x0.reshape(-1, 1).copy()
     kf.P = p0.copy()
     return kf
+
+
+# ----- the registry: one filter bank, two methods (χ² test and fault state) ---------------
+def _init(params: tuple[KFParams], topology: Any) -> KFState:
+    return kf_init(params[0], topology.n_agents)
+
+
+def _step(params: tuple[KFParams], state: KFState, x: Sample) -> tuple[KFState, KFResult]:
+    return kf_step(params[0], state, x.y, x.theta, x.du_prev)
+
+
+def _detection(r: KFResult) -> Detection:
+    # the χ² test (or the calibrated gate) on the normalized innovation
+    return Detection(r.score, r.threshold, (np.abs(r.score) > r.threshold) & r.ready, r.ready)
+
+
+def _fault(r: KFResult) -> Array:
+    return r.fault_estimate
+
+
+_COMMON: dict[str, Any] = dict(
+    tables=("kf",), params=(KFParams,), init=_init, step=_step, uses_graph=False, per_step=False
+)
+METHODS = (
+    Method(
+        name="kf",
+        role="detector",
+        summary="Kalman-filter baseline: χ² test on the normalized innovation (filterpy)",
+        equations="CFDL state model (1) with θ̂ of (3); gate √χ²₁(1-α) or calibrated",
+        read=_detection,
+        **_COMMON,
+    ),
+    Method(
+        name="kf",
+        role="estimator",
+        summary="Kalman-filter baseline: the filtered sensor-fault state f̂(k)",
+        equations="CFDL state model (1) with θ̂ of (3), fault state z = [x, f]",
+        read=_fault,
+        knobs=(
+            Knob(("monitor", "kf", "q_scale"), 1e-2, 1e2, log=True),
+            Knob(("monitor", "kf", "r_scale"), 1e-2, 1e2, log=True),
+        ),
+        **_COMMON,
+    ),
+)

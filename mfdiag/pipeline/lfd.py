@@ -51,58 +51,38 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from mfdiag.pipeline._check import check_fraction, check_positive
+from mfdiag.pipeline.narx import LMAX, STRUCTURES, TERMS, XMAX, fit, lag_matrix, phi, simulate
+from mfdiag.pipeline.registry import Detection, Method, Sample
 from mfdiag.pipeline.tail import threshold_for
 
-__all__ = ["LFD", "STRUCTURES", "TERMS", "LFDParams", "LFDResult", "calibrate"]
+__all__ = [
+    "LFD",
+    "METHODS",
+    "STRUCTURES",
+    "TERMS",
+    "LFDParams",
+    "LFDResult",
+    "LFDState",
+    "calibrate",
+    "lfd_init",
+    "lfd_step",
+]
 
 Array = NDArray[np.float64]
 
-#: the longest input memory of any structure
-LMAX = 8
-#: the longest output memory of any structure (na of (L1))
-XMAX = 3
-#: the regressors φ of (L1); a bar marks a term continued linearly outside the calibration
-#: range (:func:`_nonlinear`)
-TERMS: tuple[str, ...] = (
-    "1", *(f"x{j}" for j in range(1, XMAX + 1)), *(f"u{j}" for j in range(1, LMAX + 1)),
-    "ū1²", "ū2²", "ū1·x̄1", "x̄1²", "ū1·x̄1²",
-)  # fmt: skip
-_T = {t: i for i, t in enumerate(TERMS)}
-_FIR = ("1", "u1", "u2", "u3", "u4", "u5", "u6", "u7", "u8")
-_NL = ("ū1·x̄1", "x̄1²", "ū1²", "ū1·x̄1²")
-#: candidate structures of (L1), by name (fir<nb>, [n]arx<na><nb>, q: squared inputs):
-#: the terms each uses
-STRUCTURES: dict[str, tuple[str, ...]] = {
-    "fir2": _FIR[:3],
-    "fir3": _FIR[:4],
-    "fir5": _FIR[:6],
-    "fir3q": (*_FIR[:4], "ū1²", "ū2²"),
-    "fir8q": (*_FIR, "ū1²", "ū2²"),
-    "arx11": ("1", "x1", "u1"),
-    "arx12": ("1", "x1", "u1", "u2"),
-    "arx22": ("1", "x1", "x2", "u1", "u2"),
-    "arx33": ("1", "x1", "x2", "x3", "u1", "u2", "u3"),
-    "narx11": ("1", "x1", "u1", *_NL),
-    "narx12": ("1", "x1", "u1", "u2", *_NL),
-    "narx22": ("1", "x1", "x2", "u1", "u2", *_NL),
-}
 #: the quantile of each channel that normalises it in (L5)
 CHANNEL_QUANTILE = 0.95
-#: ridge penalty on standardised regressors, relative to the number of samples
-RIDGE = 1e-6
 #: contiguous time blocks of each calibration run used as cross-validation folds
 FOLDS = 5
 #: the fewest samples a calibration run needs after ``skip``: two per input lag in each fold
 MIN_SAMPLES = FOLDS * 2 * LMAX
-#: how far, in widths of its calibration range, x extrapolates in (L1) (:func:`_held`)
-EXTRAPOLATE = 1.0
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -214,96 +194,6 @@ class LFDResult:
     """F̂(k) (L7)."""
     ready: bool
     """False until calibrated (online: during the warm-up) and the input lags are filled."""
-
-
-# ----- the data model (L1)-(L2) -------------------------------------------------------
-def _held(v: Array, lo: Array | float, hi: Array | float) -> Array:
-    """The fed-back regressor x held inside its calibration range [lo, hi] widened by
-    ``EXTRAPOLATE`` of its width on each side, so a simulation of (L1) whose slope in x at
-    the edge of the data exceeds 1 cannot diverge; the inputs are not held (no feedback)."""
-    margin = EXTRAPOLATE * (np.asarray(hi) - np.asarray(lo))
-    return np.clip(v, lo - margin, hi + margin)
-
-
-def _square(v: Array, lo: Array | float, hi: Array | float) -> Array:
-    """v² inside [lo, hi], continued along its tangent outside: c² + 2c(v - c), c = v clipped."""
-    c = np.clip(v, lo, hi)
-    return c * c + 2 * c * (v - c)
-
-
-def _nonlinear(u1: Array, u2: Array, x: Array, lo: Array, hi: Array, ylo: Array, yhi: Array,
-               ) -> tuple[Array, ...]:  # fmt: skip
-    """The nonlinear terms of φ: inside the calibration range as written, outside it
-    continued along their tangent at its edge, f(ū, x̄) + ∇f(ū, x̄)·(u - ū, x - x̄) with ū,
-    x̄ the values clipped to the range. So (L1) extrapolates linearly with the slope it has
-    at the edge of its data (continuous with its first derivative there)."""
-    a, c = np.clip(u1, lo, hi), np.clip(x, ylo, yhi)
-    da, dc = u1 - a, x - c
-    return (
-        _square(u1, lo, hi),  # ū1²
-        _square(u2, lo, hi),  # ū2²
-        a * c + c * da + a * dc,  # ū1·x̄1
-        _square(x, ylo, yhi),  # x̄1²
-        a * c * c + c * c * da + 2 * a * c * dc,  # ū1·x̄1²
-    )
-
-
-def _phi(x_lags: Array, u_lags: Array, lo: Array, hi: Array, ylo: Array, yhi: Array) -> Array:
-    """φ of (L1) for every agent (or row): x_lags (XMAX, M) and u_lags (LMAX, M), row j-1
-    holding lag j -> (len(TERMS), M)."""
-    x_lags = _held(x_lags, ylo, yhi)
-    nl = _nonlinear(u_lags[0], u_lags[1], x_lags[0], lo, hi, ylo, yhi)
-    return np.vstack([np.ones_like(x_lags[0]), x_lags, u_lags, *nl])
-
-
-def _lags(u: Array) -> Array:
-    """(LMAX, K): row j-1 holds u(k-j) at column k (0 before the run starts)."""
-    k_n = len(u)
-    return np.stack([np.concatenate([np.zeros(j), u[: k_n - j]]) for j in range(1, LMAX + 1)])
-
-
-def _fit(xs: Sequence[Array], ts: Sequence[Array], mask: NDArray[np.bool_]) -> Array:
-    """Ridge least squares of (L1) on the terms in ``mask`` (regressor rows (K, T)),
-    standardised (the constant is not penalised); the full-length coefficient vector."""
-    x, t = np.vstack(xs)[:, mask], np.concatenate(ts)
-    mu, sd = x[:, 1:].mean(axis=0), x[:, 1:].std(axis=0)
-    sd = np.where(sd > 0, sd, 1.0)
-    xs_ = np.column_stack([np.ones(len(x)), (x[:, 1:] - mu) / sd])
-    pen = RIDGE * len(t) * np.eye(x.shape[1])
-    pen[0, 0] = 0.0
-    w = np.linalg.solve(xs_.T @ xs_ + pen, xs_.T @ t)
-    b = w[1:] / sd
-    out = np.zeros(len(mask))
-    out[mask] = np.concatenate([[w[0] - float(mu @ b)], b])
-    return out
-
-
-def _simulate(w: Array, y: Array, lags: Array, rng: tuple[float, float, float, float]) -> Array:
-    """d = y - ŷ of (L1) run as a simulation (x = ŷ) from row LMAX on, x starting at y:
-    the terms in x of :func:`_phi` written out for one agent, for speed."""
-    lo, hi, ylo, yhi = rng
-    # the terms that do not involve x, for every row at once
-    sq1, sq2 = _square(lags[0], lo, hi), _square(lags[1], lo, hi)
-    base = w[0] + w[_T["u1"] : _T["u1"] + LMAX] @ lags + w[_T["ū1²"]] * sq1 + w[_T["ū2²"]] * sq2
-    w1, w2, w3, wux, wxx, wuxx = (
-        float(w[_T[t]]) for t in ("x1", "x2", "x3", "ū1·x̄1", "x̄1²", "ū1·x̄1²")
-    )
-    a_ = np.clip(lags[0], lo, hi)
-    ua, du, b = a_.tolist(), (lags[0] - a_).tolist(), base.tolist()
-    margin = EXTRAPOLATE * (yhi - ylo)
-    xlo, xhi = ylo - margin, yhi + margin
-    # x(k-1), x(k-2), x(k-3), held
-    x1, x2, x3 = (min(max(float(y[LMAX - j]), xlo), xhi) for j in (1, 2, 3))
-    out = []
-    for k in range(LMAX, len(y)):
-        a, c = ua[k], min(max(x1, ylo), yhi)
-        dc = x1 - c
-        x = (b[k] + w1 * x1 + w2 * x2 + w3 * x3 + wux * (a * c + c * du[k] + a * dc)
-             + wxx * (c * c + 2 * c * dc)
-             + wuxx * (a * c * c + c * c * du[k] + 2 * a * c * dc))  # fmt: skip
-        out.append(x)
-        x1, x2, x3 = min(max(x, xlo), xhi), x1, x2
-    return y[LMAX:] - np.array(out)
 
 
 @dataclass(frozen=True, slots=True)
@@ -427,9 +317,9 @@ def _calibrate(runs: Sequence[tuple[Array, Array]], params: LFDParams | None) ->
         yi = [y[:, i] for _, y in segs]
         rng = (min(float(v.min()) for v in ui), max(float(v.max()) for v in ui),
                min(float(v.min()) for v in yi), max(float(v.max()) for v in yi))  # fmt: skip
-        lags = [_lags(v) for v in ui]
+        lags = [lag_matrix(v) for v in ui]
         lo, hi, ylo, yhi = (np.array([v]) for v in rng)
-        rows = [_phi(_lags(v)[:XMAX, LMAX:], lg[:, LMAX:], lo, hi, ylo, yhi).T
+        rows = [phi(lag_matrix(v)[:XMAX, LMAX:], lg[:, LMAX:], lo, hi, ylo, yhi).T
                 for v, lg in zip(yi, lags, strict=True)]  # fmt: skip
         targets = [v[LMAX:] for v in yi]
         best: tuple[float, str, list[Array], list[Array]] | None = None
@@ -439,10 +329,10 @@ def _calibrate(runs: Sequence[tuple[Array, Array]], params: LFDParams | None) ->
             sim, ws = [], []
             for j in range(FOLDS):
                 rest = [s for s, f in enumerate(fold) if f != j]
-                ws.append(_fit([rows[s] for s in rest], [targets[s] for s in rest], mask))
+                ws.append(fit([rows[s] for s in rest], [targets[s] for s in rest], mask))
                 for s in (s for s, f in enumerate(fold) if f == j):
                     one_step[s] = targets[s] - rows[s] @ ws[j]
-                    sim.append(_simulate(ws[j], yi[s], lags[s], rng))
+                    sim.append(simulate(ws[j], yi[s], lags[s], rng))
             err = float(np.mean(np.concatenate(sim) ** 2))
             if not math.isfinite(err):
                 continue
@@ -456,7 +346,7 @@ def _calibrate(runs: Sequence[tuple[Array, Array]], params: LFDParams | None) ->
         for j in range(FOLDS):
             fold_coef[j].append(tuple(ws[j].tolist()))
         mask = np.isin(np.array(TERMS), STRUCTURES[name])
-        w = _fit(rows, targets, mask)
+        w = fit(rows, targets, mask)
         for key, val in (("structure", name), ("coef", tuple(w.tolist())),
                          ("u_low", rng[0]), ("u_high", rng[1]),
                          ("y_low", rng[2]), ("y_high", rng[3]),
@@ -504,6 +394,95 @@ def _fields(cal: dict[str, list[Any]]) -> dict[str, Any]:
 
 
 # ----- the streaming stage ----------------------------------------------------------------
+@dataclass(eq=False, slots=True)
+class LFDState:
+    """The stage's state; ``lfd_step`` updates it in place (its lag buffers)."""
+
+    n_agents: int
+    source: LFDParams
+    """The params this state was built for (a run cannot change them)."""
+    k: int = 0
+    u_lags: Array = field(default_factory=lambda: np.zeros(0))
+    """Row j: u(k-1-j)."""
+    x_lags: Array = field(default_factory=lambda: np.zeros(0))
+    """Row j: x(k-1-j) of (L2)."""
+    warm: list[tuple[Array, Array]] = field(default_factory=list)
+    """Online calibration samples."""
+    ev: _Evidence = field(default_factory=lambda: _Evidence.start(0))
+    calibration: LFDParams | None = None
+    """The calibration in force: the file's, or the one learnt online."""
+    model: tuple[Array, ...] = ()
+    """``calibration`` as arrays: w, the four ranges, s, s_sim, q (3, N), h."""
+    ready_from: int = 0
+
+
+def lfd_init(params: LFDParams, n_agents: int) -> LFDState:
+    if params.calibrated and len(params.structure) != n_agents:
+        raise ValueError(
+            f"the LFD calibration is for {len(params.structure)} agents, the system has "
+            f"{n_agents}: calibrate on logs of this system"
+        )
+    n = n_agents
+    s = LFDState(n, params, 0, np.zeros((LMAX, n)), np.zeros((XMAX, n)), [], _Evidence.start(n))
+    if params.calibrated:
+        _set(s, params, params.skip + LMAX)  # ready where calibration data start
+    return s
+
+
+def _set(s: LFDState, c: LFDParams, ready_from: int) -> None:
+    s.calibration, s.ready_from = c, ready_from
+    s.model = (
+        np.array(c.coef).T,  # (len(TERMS), N)
+        *(np.array(v) for v in (c.u_low, c.u_high, c.y_low, c.y_high)),
+        np.array(c.scale),
+        np.array(c.sim_scale),
+        np.array(c.channel_scale).T,  # (3, N)
+        np.array(c.threshold),
+    )
+
+
+def lfd_step(p: LFDParams, s: LFDState, u: Array, y: Array) -> tuple[LFDState, LFDResult]:
+    """Feed u(k), y(k); the result holds the decision and F̂(k)."""
+    if p is not s.source and p != s.source:
+        raise ValueError("LFD's parameters cannot change during a run; reset it")
+    k = s.k
+    s.k += 1
+    u = np.asarray(u, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if s.calibration is None:
+        if k >= p.skip:
+            s.warm.append((u, y))
+        if len(s.warm) == p.warmup:
+            us, ys = (np.array(v) for v in zip(*s.warm, strict=True))
+            s.warm = []
+            _set(s, calibrate([(us, ys)], replace(p, skip=0)), s.k)  # ready from k + 1
+        return s, _not_ready(s, u, y)
+    w, ulo, uhi, ylo, yhi, sc, s_sim, q, thr = s.model
+    # (L1)-(L2): d(k) = y(k) - ŷ(k) from x(k-1) and the inputs before k
+    y_hat = (w * phi(s.x_lags, s.u_lags, ulo, uhi, ylo, yhi)).sum(axis=0)
+    d = y - y_hat
+    if k < s.ready_from:
+        return s, _not_ready(s, u, y)
+    s.ev, _, score = _evidence_step(s.ev, d, sc, s_sim, q, thr, p)
+    on = s.ev.on
+    # (L7); x(k) = y(k) - F̂(k): the simulated output while the alarm is on
+    f_hat = np.where(on, d, 0.0)
+    _push(s, u, y - f_hat)
+    return s, LFDResult(score, d, on, f_hat, True)  # on is a new array every step
+
+
+def _not_ready(s: LFDState, u: Array, y: Array) -> LFDResult:
+    _push(s, u, y)
+    z = np.zeros(s.n_agents)
+    return LFDResult(z, z, np.zeros(s.n_agents, dtype=bool), z, False)
+
+
+def _push(s: LFDState, u: Array, x: Array) -> None:
+    for lags, v in ((s.u_lags, u), (s.x_lags, x)):
+        lags[1:] = lags[:-1]
+        lags[0] = v
+
+
 class LFD:
     """Streaming LFD for all agents. ``step`` takes u(k) and y(k).
 
@@ -528,72 +507,41 @@ class LFD:
     """
 
     def __init__(self, params: LFDParams, n_agents: int) -> None:
-        if params.calibrated and len(params.structure) != n_agents:
-            raise ValueError(
-                f"the LFD calibration is for {len(params.structure)} agents, the system has "
-                f"{n_agents}: calibrate on logs of this system"
-            )
         self.params = params
         self.n_agents = n_agents
         self.reset()
 
     def reset(self) -> None:
-        n = self.n_agents
-        self._k = 0
-        self._u_lags = np.zeros((LMAX, n))  # row j: u(k-1-j)
-        self._x_lags = np.zeros((XMAX, n))  # row j: x(k-1-j) of (L2)
-        self._warm: list[tuple[Array, Array]] = []  # online calibration samples
-        self._ev = _Evidence.start(n)
-        self._set(self.params if self.params.calibrated else None)
+        self.state = lfd_init(self.params, self.n_agents)
 
-    def _set(self, c: LFDParams | None) -> None:
-        """Per-agent arrays of calibration ``c``."""
-        self.calibration = c
-        if c is None:
-            return
-        self._w = np.array(c.coef).T  # (len(TERMS), N)
-        self._rng = tuple(np.array(v) for v in (c.u_low, c.u_high, c.y_low, c.y_high))
-        self._s, self._s_sim = np.array(c.scale), np.array(c.sim_scale)
-        self._q = np.array(c.channel_scale).T  # (3, N)
-        self._thr = np.array(c.threshold)
-        # a calibration file: ready where calibration data start (skip + LMAX, as in
-        # calibrate); online: from the next sample
-        self._ready_from = self.params.skip + LMAX if self._k == 0 else self._k
+    @property
+    def calibration(self) -> LFDParams | None:
+        return self.state.calibration
 
     def step(self, u: Array, y: Array) -> LFDResult:
-        """Feed u(k), y(k); the result holds the decision and F̂(k)."""
-        p, k = self.params, self._k
-        self._k += 1
-        u = np.asarray(u, dtype=np.float64)
-        y = np.asarray(y, dtype=np.float64)
-        if self.calibration is None:
-            if k >= p.skip:
-                self._warm.append((u, y))
-            if len(self._warm) == p.warmup:
-                us, ys = (np.array(v) for v in zip(*self._warm, strict=True))
-                self._warm = []
-                self._set(calibrate([(us, ys)], replace(p, skip=0)))
-            return self._not_ready(u, y)
-        # (L1)-(L2): d(k) = y(k) - ŷ(k) from x(k-1) and the inputs before k
-        y_hat = (self._w * _phi(self._x_lags, self._u_lags, *self._rng)).sum(axis=0)
-        d = y - y_hat
-        if k < self._ready_from:
-            return self._not_ready(u, y)
-        self._ev, _, score = _evidence_step(
-            self._ev, d, self._s, self._s_sim, self._q, self._thr, p
-        )
-        on = self._ev.on
-        # (L7); x(k) = y(k) - F̂(k): the simulated output while the alarm is on
-        f_hat = np.where(on, d, 0.0)
-        self._push(u, y - f_hat)
-        return LFDResult(score, d, on, f_hat, True)  # on is a new array every step
+        self.state, out = lfd_step(self.params, self.state, u, y)
+        return out
 
-    def _not_ready(self, u: Array, y: Array) -> LFDResult:
-        self._push(u, y)
-        z = np.zeros(self.n_agents)
-        return LFDResult(z, z, np.zeros(self.n_agents, dtype=bool), z, False)
 
-    def _push(self, u: Array, x: Array) -> None:
-        for lags, v in ((self._u_lags, u), (self._x_lags, x)):
-            lags[1:] = lags[:-1]
-            lags[0] = v
+def _detection(r: LFDResult) -> Detection:
+    return Detection(r.score, 1.0, r.alarm, r.ready)
+
+
+def _common() -> dict[str, Any]:
+    def init(params: tuple[LFDParams], topology: Any) -> LFDState:
+        return lfd_init(params[0], topology.n_agents)
+
+    def step(params: tuple[LFDParams], state: LFDState, x: Sample) -> tuple[LFDState, LFDResult]:
+        return lfd_step(params[0], state, x.u, x.y)
+
+    return dict(tables=("lfd",), params=(LFDParams,), init=init, step=step, uses_graph=False,
+                per_step=False, equations="(L1)-(L7), docs/methods.md")  # fmt: skip
+
+
+_ENGINE = _common()
+METHODS = (
+    Method(name="lfd", role="detector", read=_detection, **_ENGINE,
+           summary="mfdiag's level-following detector, calibrated on normal operation"),
+    Method(name="lfd", role="estimator", read=lambda r: r.fault_estimate, **_ENGINE,
+           summary="mfdiag's level-following estimate: the deviation while the alarm is on"),
+)  # fmt: skip

@@ -1,10 +1,10 @@
-"""The composed diagnosis monitor: PPD (3), a detector and an estimator.
+"""The composed diagnosis monitor: PPD (3), a detector and an estimator of the registry.
 
-Detectors: MF-DSMO (29)–(42) with the threshold (7)/(68) and decision (43), the Kalman
-baseline's χ² test (``mfdiag.pipeline.kalman``), or mfdiag's own LFD
-(``mfdiag.pipeline.lfd``, (L1)–(L6)). Estimators: MF-DFOSME (47)–(61), the [28] baseline
-(69), the Kalman filter's fault state, or LFD's (L7). The paper's stages and the Kalman
-filter share one PPD estimate θ̂(k); LFD uses a data model learnt from normal operation.
+Any registered detector and estimator (:mod:`mfdiag.pipeline.registry`, ``mfdiag
+methods``): MF-DSMO (29)–(43) with the threshold (7)/(68), the Kalman baseline's χ² test,
+or mfdiag's own LFD (L1)–(L6); MF-DFOSME (47)–(61), the [28] baseline (69), the Kalman
+filter's fault state, or LFD's (L7). The CFDL-based stages share the monitor's one PPD
+estimate θ̂(k); LFD uses a data model learnt from normal operation.
 
 The monitor sees one sample of every agent at a time, (k, u(k), y(k)), and nothing else:
 no reference, no ground truth. Per step it returns each agent's residual, threshold, alarm
@@ -14,22 +14,22 @@ flag and fault estimate.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from mfdiag.pipeline.estimator import MFDFOSME, MFDFOSMEParams, Ref28, Ref28Params
-from mfdiag.pipeline.kalman import KalmanBank, KFParams
-from mfdiag.pipeline.lfd import LFD, LFDParams
-from mfdiag.pipeline.observer import MFDSMO, MFDSMOParams
+from mfdiag.pipeline.dfosme import MFDFOSMEParams
+from mfdiag.pipeline.kalman import KFParams
+from mfdiag.pipeline.lfd import LFDParams
+from mfdiag.pipeline.observer import MFDSMOParams
 from mfdiag.pipeline.ppd import PPDParams, PPDState, ppd_init, ppd_step
-from mfdiag.pipeline.threshold import FDT, FDTParams
+from mfdiag.pipeline.ref28 import Ref28Params
+from mfdiag.pipeline.registry import Detection, Method, Sample, get, names
+from mfdiag.pipeline.threshold import FDTParams
 from mfdiag.pipeline.topology import Topology
 
 __all__ = [
-    "DETECTORS",
-    "ESTIMATORS",
     "Monitor",
     "MonitorParams",
     "MonitorResult",
@@ -38,10 +38,10 @@ __all__ = [
 ]
 
 Array = NDArray[np.float64]
-DetectorName = Literal["mf-dsmo", "kf", "lfd"]
-DETECTORS: tuple[DetectorName, ...] = ("mf-dsmo", "kf", "lfd")
-EstimatorName = Literal["mf-dfosme", "ref28", "kf", "lfd"]
-ESTIMATORS: tuple[EstimatorName, ...] = ("mf-dfosme", "ref28", "kf", "lfd")
+#: a registered detector's name (``mfdiag methods``)
+DetectorName = str
+#: a registered estimator's name
+EstimatorName = str
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -60,10 +60,13 @@ class MonitorParams:
     lfd: LFDParams = field(default_factory=LFDParams)
 
     def __post_init__(self) -> None:
-        if self.detector not in DETECTORS:
-            raise ValueError(f"detector must be one of {DETECTORS}, got {self.detector!r}")
-        if self.estimator not in ESTIMATORS:
-            raise ValueError(f"estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
+        for role, name in (("detector", self.detector), ("estimator", self.estimator)):
+            if name not in names(role):  # type: ignore[arg-type]
+                raise ValueError(f"{role} must be one of {names(role)}, got {name!r}")  # type: ignore[arg-type]
+
+    def tables(self, method: Method) -> tuple[Any, ...]:
+        """The parameter tables ``method`` reads, from these params."""
+        return tuple(getattr(self, t) for t in method.tables)
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,18 +104,6 @@ class Monitor:
     def __init__(self, params: MonitorParams, topology: Topology) -> None:
         self.params = params
         self.topology = topology
-        n = topology.n_agents
-        self.observer = MFDSMO(params.observer, topology)
-        self.threshold = FDT(params.threshold)
-        self.estimator: MFDFOSME | Ref28 | None = None
-        if params.estimator == "mf-dfosme":
-            self.estimator = MFDFOSME(params.mf_dfosme, topology)
-        elif params.estimator == "ref28":
-            self.estimator = Ref28(params.ref28, topology)
-        uses_kf = "kf" in (params.detector, params.estimator)
-        self.kalman = KalmanBank(params.kf, n) if uses_kf else None
-        uses_lfd = "lfd" in (params.detector, params.estimator)
-        self.lfd = LFD(params.lfd, n) if uses_lfd else None
         self.reset()
 
     @property
@@ -120,55 +111,50 @@ class Monitor:
         return self.topology.n_agents
 
     def reset(self) -> None:
-        n = self.n_agents
-        self._ppd: PPDState = ppd_init(self.params.ppd, n)
+        """Back to the initial state, for the detector and estimator of ``params`` now."""
+        p, n = self.params, self.n_agents
+        self._ppd: PPDState = ppd_init(p.ppd, n)
         self._u_prev = np.zeros(n)  # u(k-1); u(-1) = 0
         self._du_prev = np.zeros(n)  # Δu(k-1)
         self._k = 0
-        self.observer.reset()
-        self.threshold.reset()
-        if self.estimator is not None:
-            self.estimator.reset()
-        if self.kalman is not None:
-            self.kalman.reset()
-        if self.lfd is not None:
-            self.lfd.reset()
+        self._det, self._est = get("detector", p.detector), get("estimator", p.estimator)
+        # one state per engine: a detector and an estimator of one engine share it
+        self._states: dict[tuple[Any, ...], Any] = {}
+        for m in (self._det, self._est):
+            if m.engine not in self._states:
+                self._states[m.engine] = m.init(p.tables(m), self.topology)
+
+    def state(self, role: str) -> Any:
+        """The current state of the detector's or estimator's engine (for inspection)."""
+        return self._states[(self._det if role == "detector" else self._est).engine]
 
     def step(self, k: int, u: ArrayLike, y: ArrayLike) -> MonitorResult:
-        """Feed (k, u(k), y(k)) of every agent; k must be the next step, from 0."""
+        """Feed (k, u(k), y(k)) of every agent; k must be the next step, from 0.
+
+        Every stage gets the parameters of ``self.params`` at this step (a tuner may
+        replace them between steps); changing the detector or estimator needs ``reset``.
+        """
         if k != self._k:
             raise ValueError(f"expected step k={self._k}, got k={k}")
+        p = self.params
+        if (p.detector, p.estimator) != (self._det.name, self._est.name):
+            raise ValueError("the detector or estimator changed: reset the monitor first")
         u_k = np.asarray(u, dtype=np.float64)
         y_k = np.asarray(y, dtype=np.float64)
-        self._ppd, ppd = ppd_step(self.params.ppd, self._ppd, y_k, self._du_prev)
+        self._ppd, ppd = ppd_step(p.ppd, self._ppd, y_k, self._du_prev)
         du = u_k - self._u_prev
-        kf = None if self.kalman is None else self.kalman.step(y_k, ppd.theta, self._du_prev)
-        lfd = None if self.lfd is None else self.lfd.step(u_k, y_k)
-        det = self.params.detector
-        if det == "mf-dsmo":
-            r = self.observer.step(y_k, ppd.theta, du).residual
-            delta = self.threshold.step()
-            ready = k > 0
-            alarm = (np.abs(r) > delta) & ready
-        elif det == "kf":
-            assert kf is not None and self.kalman is not None
-            r, delta, ready = kf.score, self.kalman.threshold, kf.ready
-            alarm = (np.abs(r) > delta) & ready
-        else:
-            assert lfd is not None
-            r, delta, ready, alarm = lfd.score, 1.0, lfd.ready, lfd.alarm
-        if self.estimator is not None:
-            f_hat = self.estimator.step(y_k, ppd.theta, du).fault_estimate
-        elif self.params.estimator == "kf":
-            assert kf is not None
-            f_hat = kf.fault_estimate
-        else:
-            assert lfd is not None
-            f_hat = lfd.fault_estimate
+        sample = Sample(k, u_k, y_k, du, self._du_prev, ppd.theta)
+        results: dict[tuple[Any, ...], Any] = {}
+        for m in (self._det, self._est):
+            if m.engine not in results:
+                state, results[m.engine] = m.step(p.tables(m), self._states[m.engine], sample)
+                self._states[m.engine] = state
+        det: Detection = self._det.read(results[self._det.engine])
+        f_hat = self._est.read(results[self._est.engine])
         self._u_prev = u_k
         self._du_prev = du
         self._k = k + 1
-        return MonitorResult(k, r, delta, alarm, f_hat, ready)
+        return MonitorResult(k, det.residual, det.threshold, det.alarm, f_hat, det.ready)
 
 
 @dataclass(frozen=True, slots=True)

@@ -25,9 +25,19 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mfdiag.pipeline._check import check_positive, check_range
-from mfdiag.pipeline.topology import Topology, step_operator
+from mfdiag.pipeline.registry import Detection, Knob, Method, Sample
+from mfdiag.pipeline.threshold import FDTParams, FDTState, fdt_init, fdt_step
+from mfdiag.pipeline.topology import Operator, Topology, step_operator
 
-__all__ = ["MFDSMO", "MFDSMOParams", "ObserverResult"]
+__all__ = [
+    "METHODS",
+    "MFDSMO",
+    "MFDSMOParams",
+    "ObserverResult",
+    "ObserverState",
+    "observer_init",
+    "observer_step",
+]
 
 Array = NDArray[np.float64]
 
@@ -59,6 +69,8 @@ class MFDSMOParams:
 
 @dataclass(frozen=True, slots=True)
 class ObserverState:
+    m: Operator
+    """M = L + I (D6), in its per-step form."""
     o_hat: Array
     """Ô(k) predicted at k-1 (NaN before the first sample)."""
     q_prev: Array
@@ -73,6 +85,29 @@ class ObserverResult:
     """σ_p(k) (34)."""
     prediction: Array
     """Ô(k+1) (41')."""
+
+
+def observer_init(params: MFDSMOParams, topology: Topology) -> ObserverState:
+    n = topology.n_agents
+    return ObserverState(step_operator(topology.observer_matrix()), np.full(n, np.nan), np.zeros(n))
+
+
+def observer_step(
+    p: MFDSMOParams, s: ObserverState, y: Array, theta: Array, du: Array
+) -> tuple[ObserverState, ObserverResult]:
+    """One step from y(k), θ̂(k), Δu(k); the result holds r(k)."""
+    # c from the params of this step (never cached: a tuner may swap them between steps)
+    c = (p.lam4 - p.lam5) / p.lam5
+    o_hat = s.o_hat if not math.isnan(s.o_hat.flat[0]) else y
+    # (42): r(k) = y(k) - Ô(k)
+    q = y - o_hat
+    # (34) with (32)-(33): σ_p(k) = M [λ4 q(k-1) + λ5 Δq(k)]
+    sigma = s.m @ (p.lam5 * q + (p.lam4 - p.lam5) * s.q_prev)
+    # (38)/(41) as derived (D3, D7): one-step CFDL prediction plus sliding correction
+    nxt = y + theta * du + c * q + p.lam6 * np.sign(sigma)
+    if p.reach != 1.0:  # vanishes at the default q_r = 1 (the paper prints q_r = 0, D3)
+        nxt -= (1.0 - p.reach) * (q + c * s.q_prev)
+    return ObserverState(s.m, nxt, q), ObserverResult(q, sigma, nxt)
 
 
 class MFDSMO:
@@ -93,25 +128,49 @@ class MFDSMO:
     def __init__(self, params: MFDSMOParams, topology: Topology) -> None:
         self.params = params
         self.topology = topology
-        self._m = step_operator(topology.observer_matrix())
         self.reset()
 
     def reset(self) -> None:
-        n = self.topology.n_agents
-        self.state = ObserverState(np.full(n, np.nan), np.zeros(n))
+        self.state = observer_init(self.params, self.topology)
 
     def step(self, y: Array, theta: Array, du: Array) -> ObserverResult:
-        p, s = self.params, self.state
-        # from the current params, every step: tuning may swap them on a running observer
-        c = (p.lam4 - p.lam5) / p.lam5
-        o_hat = s.o_hat if not math.isnan(s.o_hat.flat[0]) else y
-        # (42): r(k) = y(k) - Ô(k)
-        q = y - o_hat
-        # (34) with (32)-(33): σ_p(k) = M [λ4 q(k-1) + λ5 Δq(k)]
-        sigma = self._m @ (p.lam5 * q + (p.lam4 - p.lam5) * s.q_prev)
-        # (38)/(41) as derived (D3, D7): one-step CFDL prediction plus sliding correction
-        nxt = y + theta * du + c * q + p.lam6 * np.sign(sigma)
-        if p.reach != 1.0:  # vanishes at the default q_r = 1 (the paper prints q_r = 0, D3)
-            nxt -= (1.0 - p.reach) * (q + c * s.q_prev)
-        self.state = ObserverState(nxt, q)
-        return ObserverResult(q, sigma, nxt)
+        self.state, out = observer_step(self.params, self.state, y, theta, du)
+        return out
+
+
+# ----- the detector: residual (42) against the threshold (7)/(68), decision (43) ----------
+Params = tuple[MFDSMOParams, FDTParams]
+State = tuple[ObserverState, FDTState]
+
+
+def _init(params: Params, topology: Topology) -> State:
+    return observer_init(params[0], topology), fdt_init(params[1])
+
+
+def _step(params: Params, state: State, x: Sample) -> tuple[State, Detection]:
+    obs, fdt = state
+    obs, out = observer_step(params[0], obs, x.y, x.theta, x.du)
+    fdt, delta = fdt_step(params[1], fdt)
+    ready = x.k > 0  # nothing was predicted for the first sample
+    # (43): an alarm where |r(k)| > δ(k)
+    alarm = (np.abs(out.residual) > delta) & ready
+    return (obs, fdt), Detection(out.residual, delta, alarm, ready)
+
+
+METHODS = (
+    Method(
+        name="mf-dsmo",
+        role="detector",
+        tables=("observer", "threshold"),
+        params=(MFDSMOParams, FDTParams),
+        init=_init,
+        step=_step,
+        summary="the paper's model-free distributed sliding mode observer and adaptive threshold",
+        equations="(29)-(42) residual, (7)/(68) threshold, (43) decision; D3, D7",
+        knobs=(
+            Knob(("monitor", "observer", "lam4"), 1e-3, 2.0),
+            Knob(("monitor", "observer", "lam5"), 1e-3, 2.0),
+            Knob(("monitor", "observer", "lam6"), 0.0, 0.05),
+        ),
+    ),
+)

@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from mfdiag.pipeline._check import check_fraction, check_positive
 
-__all__ = ["FDT", "FDTParams", "fdt_sequence"]
+__all__ = ["FDT", "FDTParams", "FDTState", "fdt_init", "fdt_sequence", "fdt_step"]
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -41,6 +41,25 @@ class FDTParams:
         return self.floor + self.amplitude * math.exp(-self.rate * k)
 
 
+@dataclass(frozen=True, slots=True)
+class FDTState:
+    k: int
+    delta: float
+    """δ(k), returned by the next step."""
+
+
+def fdt_init(params: FDTParams) -> FDTState:
+    return FDTState(0, params.delta0)
+
+
+def fdt_step(params: FDTParams, state: FDTState) -> tuple[FDTState, float]:
+    """δ(k), and the state holding δ(k+1)."""
+    out = state.delta
+    # (7): δ(k+1) = (1 - γ) δ(k) + γ δ∞(k)
+    nxt = (1.0 - params.gamma) * out + params.gamma * params.final_value(state.k)
+    return FDTState(state.k + 1, nxt), out
+
+
 class FDT:
     """Streaming threshold: ``step()`` returns δ(k) for k = 0, 1, 2, …
 
@@ -56,15 +75,10 @@ class FDT:
         self.reset()
 
     def reset(self) -> None:
-        self.k = 0
-        self.delta = self.params.delta0
+        self.state = fdt_init(self.params)
 
     def step(self) -> float:
-        out = self.delta
-        p = self.params
-        # (7): δ(k+1) = (1 - γ) δ(k) + γ δ∞(k)
-        self.delta = (1.0 - p.gamma) * out + p.gamma * p.final_value(self.k)
-        self.k += 1
+        self.state, out = fdt_step(self.params, self.state)
         return out
 
 

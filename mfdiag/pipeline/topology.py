@@ -20,7 +20,7 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 from scipy.sparse.csgraph import breadth_first_order
 
-from mfdiag._config import ConfigError
+from mfdiag._config import ConfigError, check_keys
 
 __all__ = ["DENSE_MAX", "Operator", "Topology", "step_operator"]
 
@@ -167,9 +167,7 @@ class Topology:
         if len(chosen) != 1:
             raise ConfigError(f"{where}: give exactly one of preset, adjacency, laplacian or edges")
         form = chosen[0]
-        extra = sorted(set(data) - forms[form])
-        if extra:
-            raise ConfigError(f"{where}: key {extra[0]!r} does not go with {form!r}")
+        check_keys(data, sorted(forms[form]), f"{where} ({form} form)")
         try:
             if form == "preset":
                 return cls.named(

@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -23,7 +22,9 @@ import numpy as np
 
 from mfdiag import __version__
 from mfdiag._config import to_dict
+from mfdiag._io import write_text
 from mfdiag.exits import EXIT_BAD_INPUT
+from mfdiag.logs import LogError, LogStep, Source
 from mfdiag.pipeline.monitor import (
     DetectorName,
     EstimatorName,
@@ -31,8 +32,8 @@ from mfdiag.pipeline.monitor import (
     MonitorParams,
     MonitorResult,
 )
-from mfdiag.replay.logs import BackgroundWriter, Block, DiagnosisWriter, LogError, LogStep, Source
 from mfdiag.replay.metrics import StreamScore
+from mfdiag.replay.outputs import BackgroundWriter, Block, DiagnosisWriter
 
 __all__ = ["ReplayOptions", "ReplayResult", "replay"]
 
@@ -269,9 +270,7 @@ def replay(
         "tracking_rmse": _round(score.tracking_rmse()),
     }
     path = out / "metrics.json"
-    tmp = out / "metrics.json.tmp"
-    tmp.write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    write_text(path, json.dumps(metrics, indent=2, allow_nan=False) + "\n")
     return ReplayResult(metrics, done, error, interrupted, (*files, path))
 
 

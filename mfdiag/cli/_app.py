@@ -1,0 +1,205 @@
+"""The ``mfdiag`` command line. Thin typer commands; heavy imports inside each command.
+
+Exit codes: 0 success; 1 (``regress`` only) a metric regressed; 2 usage error (typer); 3 an
+input that cannot be read or used at all (missing file, not a log, bad scenario, mapping,
+spec, parameter file or baseline); 4 a log damaged part-way (cut, bad CRC, steps out of
+order or repeated, NaN, missing samples; the outputs hold every step before the damage) or
+a dataset that fails ``validate``; 130 interrupted by Ctrl-C (the outputs are valid).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
+import typer
+
+from mfdiag.exits import EXIT_BAD_INPUT, EXIT_USAGE
+
+# the registry's names are not listed here (loading it costs --help 0.4 s): the choices
+# are checked against it, and `mfdiag methods` lists them
+DETECTOR_HELP = "A detector of 'mfdiag methods': lfd (mfdiag's own), mf-dsmo (the paper's), …"
+ESTIMATOR_HELP = "An estimator of 'mfdiag methods': lfd, mf-dfosme (the paper's), …"
+
+if TYPE_CHECKING:
+    from mfdiag.datasets.scenario import Scenario
+    from mfdiag.logs import Mapping
+    from mfdiag.params import Params
+    from mfdiag.replay.engine import ReplayResult
+
+# the app's help is this docstring: the exit codes; commands live in run, study and data
+app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
+
+
+ParamsOption = Annotated[
+    Path | None, typer.Option("--params", help="A parameter file, e.g. from mfdiag tune.")
+]
+# the mapping options of every command that reads logs mfdiag did not write (docs/files.md)
+MappingFileOption = Annotated[
+    Path | None, typer.Option("--mapping", help="Mapping TOML for logs mfdiag did not write.")
+]
+UOption = Annotated[
+    list[str] | None, typer.Option("--u", help="MCAP TOPIC:FIELD of u (repeat per agent).")
+]
+YOption = Annotated[
+    list[str] | None, typer.Option("--y", help="MCAP TOPIC:FIELD of y (repeat per agent).")
+]
+AgentsOption = Annotated[
+    int | None, typer.Option("--agents", help="Number of agents, where the log does not say.")
+]
+TopologyOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--topology",
+        help="Topology: TOML, or CSV (an adjacency matrix, or an edge list under a header).",
+    ),
+]
+PinnedOption = Annotated[
+    list[int] | None,
+    typer.Option("--pinned", help="With a CSV --topology: an agent that hears the reference "
+                 "(repeat it; default 0)."),
+]  # fmt: skip
+TimeColOption = Annotated[str | None, typer.Option("--time-col", help="Parquet/CSV time column.")]
+TimeUnitOption = Annotated[
+    str | None, typer.Option("--time-unit", help="Unit of the time column: ns, us, ms, s.")
+]
+AgentColOption = Annotated[
+    str | None, typer.Option("--agent-col", help="Parquet/CSV agent column.")
+]
+UColOption = Annotated[str | None, typer.Option("--u-col", help="Parquet/CSV input column.")]
+YColOption = Annotated[str | None, typer.Option("--y-col", help="Parquet/CSV output column.")]
+FaultColOption = Annotated[
+    str | None, typer.Option("--fault-col", help="Parquet/CSV true fault column (truth).")
+]
+FaultyColOption = Annotated[
+    str | None,
+    typer.Option("--faulty-col", help="Parquet/CSV column: is the agent faulty (truth)."),
+]
+
+
+def _params(command: str, path: Path | None) -> Params:
+    from mfdiag._config import ConfigError
+    from mfdiag.params import Params, load_params
+
+    try:
+        return load_params(path) if path is not None else Params()
+    except ConfigError as exc:
+        raise _fail(command, str(exc)) from None
+
+
+def _fail(command: str, message: str, code: int = EXIT_BAD_INPUT) -> typer.Exit:
+    typer.echo(f"mfdiag {command}: {message}", err=True)
+    return typer.Exit(code)
+
+
+def _version(value: bool) -> None:
+    if value:
+        from mfdiag import __version__
+
+        typer.echo(f"mfdiag {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool,
+        typer.Option("--version", callback=_version, is_eager=True, help="Print the version."),
+    ] = False,
+) -> None:
+    """mfdiag: model-free distributed control and fault diagnosis of multi-agent systems."""
+
+
+def _scenario(spec: str, steps: int | None, seed: int | None, period: float | None) -> Scenario:
+    import dataclasses
+
+    from mfdiag._config import ConfigError
+    from mfdiag.datasets.scenario import Scenario, load_scenario
+
+    try:
+        sc = Scenario.paper() if spec == "paper" else load_scenario(Path(spec))
+        changes: dict[str, Any] = {
+            k: v
+            for k, v in (("n_steps", steps), ("seed", seed), ("period", period))
+            if v is not None
+        }
+        return dataclasses.replace(sc, **changes) if changes else sc
+    except (ConfigError, ValueError) as exc:
+        raise _fail("simulate", str(exc)) from None
+
+
+def _mapping(
+    command: str,
+    mapping: Path | None,
+    u: list[str] | None,
+    y: list[str] | None,
+    reference: str | None,
+    agents: int | None,
+    graph: tuple[Path | None, list[int] | None],
+    columns: dict[str, str | None],
+) -> Mapping:
+    """The mapping of ``--mapping`` and the mapping options; errors exit 3 naming
+    ``command``. ``columns``: the tidy-log column options by Mapping field."""
+    import dataclasses
+    from typing import get_args
+
+    from mfdiag._config import ConfigError, load_toml
+    from mfdiag.logs import Mapping, TimeUnit
+    from mfdiag.pipeline.topology import Topology
+
+    unit = columns.get("time_unit")
+    if unit is not None and unit not in get_args(TimeUnit):  # an option value: exit 2
+        raise _fail(command, f"--time-unit must be one of {get_args(TimeUnit)}, got {unit!r}",
+                    EXIT_USAGE)  # fmt: skip
+    try:
+        m = Mapping.load(mapping) if mapping else Mapping()
+        changes: dict[str, Any] = {k: v for k, v in columns.items() if v is not None}
+        if u or y:
+            changes.update(u=tuple(u or ()), y=tuple(y or ()))
+        if reference:
+            changes["reference"] = reference
+        if agents is not None:
+            changes["n_agents"] = agents
+        topology, pinned = graph
+        if topology is not None and topology.suffix.lower() == ".csv":
+            changes["topology"] = Topology.from_csv(str(topology), tuple(pinned or (0,)))
+        elif topology is not None:
+            if pinned:
+                raise _fail(command, "--pinned goes with a CSV --topology; a TOML topology "
+                            "says its own pinning", EXIT_USAGE)  # fmt: skip
+            data = load_toml(topology, "topology")
+            changes["topology"] = Topology.from_dict(data.get("topology", data), str(topology))
+        return dataclasses.replace(m, **changes) if changes else m
+    except ConfigError as exc:
+        raise _fail(command, str(exc)) from None
+
+
+def _columns(
+    time_col: str | None,
+    time_unit: str | None,
+    agent_col: str | None,
+    u_col: str | None,
+    y_col: str | None,
+    fault_col: str | None = None,
+    faulty_col: str | None = None,
+) -> dict[str, str | None]:
+    """The tidy-log column options as Mapping fields."""
+    return {"time_column": time_col, "time_unit": time_unit, "agent_column": agent_col,
+            "u_column": u_col, "y_column": y_col, "fault_column": fault_col,
+            "faulty_column": faulty_col}  # fmt: skip
+
+
+def _summary(result: ReplayResult) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    m = result.metrics
+    table = Table(title=f"mfdiag replay: {m['steps']} steps, {m['n_agents']} agents")
+    table.add_column("method")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for method, figures in m["methods"].items():
+        for name, value in figures.items():
+            table.add_row(method, name, "-" if value is None else str(value))
+    table.add_row("log", "tracking_rmse", str(m["tracking_rmse"]))
+    Console(stderr=True).print(table)

@@ -1,0 +1,140 @@
+"""The ``datasets`` command group."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
+
+import typer
+
+from mfdiag.cli._app import (
+    _fail,
+    app,
+)
+from mfdiag.exits import EXIT_DAMAGED_LOG, EXIT_INTERRUPTED
+
+if TYPE_CHECKING:
+    pass
+
+
+datasets_app = typer.Typer(no_args_is_help=True, help="Labelled datasets over a grid of runs.")
+app.add_typer(datasets_app, name="datasets")
+
+
+@datasets_app.command("generate")
+def datasets_generate(
+    spec: Annotated[Path, typer.Argument(help="A grid spec TOML (docs/datasets.md).")],
+    out: Annotated[Path, typer.Option(help="Dataset directory (rerun the same to resume).")],
+    workers: Annotated[
+        int, typer.Option(help="Worker processes (default: all cores; 1: serial).")
+    ] = 0,
+    scheduler: Annotated[
+        str | None, typer.Option(help="Dask scheduler address (needs mfdiag[dask]).")
+    ] = None,
+    mcap: Annotated[bool, typer.Option(help="Also write one MCAP log per scenario.")] = False,
+    memory_mb: Annotated[float, typer.Option(help="Memory one task may use.")] = 2048.0,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+) -> None:
+    """Simulate every scenario of a grid into one partitioned Parquet dataset."""
+    import os
+
+    from mfdiag._config import ConfigError
+    from mfdiag.datasets.generate import generate, load_spec, tasks
+
+    try:
+        grid = load_spec(spec, memory_mb)
+    except ConfigError as exc:
+        raise _fail("datasets generate", str(exc)) from None
+    client = None
+    if scheduler is not None:
+        try:
+            from distributed import Client
+        except ImportError:
+            raise _fail(
+                "datasets generate", "--scheduler needs the dask extra: pip install 'mfdiag[dask]'"
+            ) from None
+        try:
+            client = Client(scheduler, timeout=10)
+        except OSError as exc:
+            raise _fail(
+                "datasets generate", f"cannot reach the Dask scheduler {scheduler}: {exc}"
+            ) from None
+    n_workers = workers or os.cpu_count() or 1
+    total = sum(len(t.params) for t in tasks(grid))
+    show = not quiet and sys.stderr.isatty()
+    try:
+        if show:
+            from rich.console import Console
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeRemainingColumn,
+            )
+
+            columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                       TextColumn("{task.speed} scenarios/s"), TimeRemainingColumn())  # fmt: skip
+            with Progress(*columns, console=Console(stderr=True)) as bar:
+                job = bar.add_task("scenarios", total=total)
+                manifest = generate(grid, out, workers=n_workers, client=client, mcap=mcap,
+                                    on_task=lambda k: bar.advance(job, k))  # fmt: skip
+        else:
+            manifest = generate(grid, out, workers=n_workers, client=client, mcap=mcap)
+    except ConfigError as exc:
+        raise _fail("datasets generate", str(exc)) from None
+    except KeyboardInterrupt:
+        raise _fail(
+            "datasets generate",
+            f"interrupted; rerun the same command to resume {out}",
+            EXIT_INTERRUPTED,
+        ) from None
+    except OSError as exc:
+        raise _fail("datasets generate", f"cannot write to {out}: {exc.strerror or exc}") from None
+    finally:
+        if client is not None:
+            client.close()
+    typer.echo(
+        f"{manifest['scenarios']} scenarios ({manifest['diverged']} diverged), "
+        f"{manifest['rows']:,} rows in {len(manifest['files'])} files under {out}",
+        err=True,
+    )
+
+
+@datasets_app.command("info")
+def datasets_info(
+    path: Annotated[Path, typer.Argument(help="A dataset directory.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+) -> None:
+    """Summarise a dataset from its manifest."""
+    from mfdiag._config import ConfigError
+    from mfdiag.datasets.generate import info
+
+    try:
+        summary = info(path)
+    except ConfigError as exc:
+        raise _fail("datasets info", str(exc)) from None
+    if as_json:
+        sys.stdout.write(json.dumps(summary, indent=2) + "\n")
+    else:
+        for key, value in summary.items():
+            typer.echo(f"{key:>15}: {value}")
+
+
+@datasets_app.command("validate")
+def datasets_validate(path: Annotated[Path, typer.Argument(help="A dataset directory.")]) -> None:
+    """Check every file of a dataset against its manifest (exit 4 on any problem)."""
+    from mfdiag._config import ConfigError
+    from mfdiag.datasets.generate import validate
+
+    try:
+        problems = validate(path)
+    except ConfigError as exc:
+        raise _fail("datasets validate", str(exc)) from None
+    for p in problems:
+        typer.echo(p, err=True)
+    if problems:
+        raise typer.Exit(EXIT_DAMAGED_LOG)
+    typer.echo(f"{path}: every file matches the manifest", err=True)

@@ -1,0 +1,276 @@
+"""Commands on one log: ``simulate``, ``replay``, ``calibrate``."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
+
+import typer
+
+from mfdiag.cli._app import (
+    DETECTOR_HELP,
+    ESTIMATOR_HELP,
+    AgentColOption,
+    AgentsOption,
+    FaultColOption,
+    FaultyColOption,
+    MappingFileOption,
+    ParamsOption,
+    PinnedOption,
+    TimeColOption,
+    TimeUnitOption,
+    TopologyOption,
+    UColOption,
+    UOption,
+    YColOption,
+    YOption,
+    _columns,
+    _fail,
+    _mapping,
+    _params,
+    _scenario,
+    _summary,
+    app,
+)
+from mfdiag.exits import EXIT_INTERRUPTED, EXIT_USAGE
+
+if TYPE_CHECKING:
+    pass
+
+
+@app.command()
+def simulate(
+    out: Annotated[Path, typer.Option(help="Directory for log.mcap and log.parquet.")],
+    scenario: Annotated[
+        str, typer.Option(help="'paper' or a scenario TOML file (docs/files.md).")
+    ] = "paper",
+    controller: Annotated[
+        str, typer.Option(help="A controller of 'mfdiag methods' (mf-dsmc, the paper's; mfac).")
+    ] = "mf-dsmc",
+    steps: Annotated[
+        int | None, typer.Option(help="Number of steps K (default: the scenario's).")
+    ] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed of the sensor noise.")] = None,
+    period: Annotated[float | None, typer.Option(help="Sampling period in seconds.")] = None,
+    realtime: Annotated[
+        bool, typer.Option(help="Write one step per period, flushing the MCAP log as it goes.")
+    ] = False,
+    chunk_size: Annotated[
+        int, typer.Option(help="MCAP chunk size in bytes (a cut log loses at most one chunk).")
+    ] = 256 * 1024,
+    params: ParamsOption = None,
+) -> None:
+    """Run the closed loop and write its log as MCAP and Parquet, ground truth included."""
+    import time
+
+    from mfdiag.datasets.scenario import CONTROLLERS, closed_loop
+    from mfdiag.logs import LogWriter
+
+    if controller not in CONTROLLERS:
+        raise _fail(
+            "simulate", f"unknown controller {controller!r}; use one of {', '.join(CONTROLLERS)}", 2
+        )
+    sc = _params("simulate", params).apply(_scenario(scenario, steps, seed, period))
+    try:
+        writer = LogWriter(out, sc.log_meta(controller), live=realtime, chunk_size=chunk_size)
+    except OSError as exc:
+        raise _fail(
+            "simulate", f"cannot write to {out}: {exc.strerror or exc}; choose another --out"
+        ) from None
+    t0 = time.monotonic()
+    try:
+        for s in closed_loop(sc, controller):
+            if realtime:
+                delay = t0 + s.k * sc.period - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+            writer.write(s)
+        writer.close()
+    except KeyboardInterrupt:
+        writer.abort()
+        raise _fail("simulate", "interrupted; no log written", EXIT_INTERRUPTED) from None
+    except OSError as exc:
+        writer.abort()
+        raise _fail("simulate", f"cannot write to {out}: {exc.strerror or exc}") from None
+    except ValueError as exc:  # the closed loop diverged
+        writer.abort()
+        raise _fail("simulate", f"{exc}; no log written") from None
+    typer.echo(
+        f"wrote {writer.mcap_path} and {writer.parquet_path} "
+        f"({sc.n_steps} steps, {sc.topology.n_agents} agents)",
+        err=True,
+    )
+
+
+@app.command()
+def replay(
+    log: Annotated[Path, typer.Argument(help="An MCAP, Parquet or CSV log.")],
+    out: Annotated[Path, typer.Option(help="Directory for the diagnosis files.")] = Path(
+        "replay-out"
+    ),
+    detector: Annotated[str, typer.Option(help=DETECTOR_HELP)] = "lfd",
+    estimator: Annotated[str, typer.Option(help=ESTIMATOR_HELP)] = "lfd",
+    start: Annotated[int, typer.Option(help="First step of the log to diagnose.")] = 0,
+    end: Annotated[int | None, typer.Option(help="Stop before this step.")] = None,
+    rate: Annotated[
+        float | None, typer.Option(help="Pace at R x log time (default: as fast as possible).")
+    ] = None,
+    follow: Annotated[bool, typer.Option(help="Diagnose an MCAP log still being written.")] = False,
+    idle_timeout: Annotated[
+        float | None,
+        typer.Option(help="With --follow: stop (exit 4) when the log has not grown for S s."),
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print metrics.json on stdout.")] = False,
+    quiet: Annotated[bool, typer.Option(help="No progress bar or summary.")] = False,
+    mapping: MappingFileOption = None,
+    u: UOption = None,
+    y: YOption = None,
+    reference: Annotated[
+        str | None, typer.Option(help="MCAP TOPIC:FIELD of the reference.")
+    ] = None,
+    agents: AgentsOption = None,
+    topology: TopologyOption = None,
+    pinned: PinnedOption = None,
+    time_col: TimeColOption = None,
+    time_unit: TimeUnitOption = None,
+    agent_col: AgentColOption = None,
+    u_col: UColOption = None,
+    y_col: YColOption = None,
+    fault_col: FaultColOption = None,
+    faulty_col: FaultyColOption = None,
+    params: ParamsOption = None,
+) -> None:
+    """Diagnose a log sample by sample: alarms, fault estimates and metrics."""
+    from mfdiag.logs import LogError, open_log
+    from mfdiag.replay.engine import ReplayOptions
+    from mfdiag.replay.engine import replay as run_replay
+
+    try:
+        opts = ReplayOptions(
+            detector=detector,  # checked by ReplayOptions against the registry
+            estimator=estimator,
+            start=start,
+            end=end,
+            rate=rate,
+            monitor=_params("replay", params).monitor,
+        )
+    except ValueError as exc:
+        raise _fail("replay", str(exc), EXIT_USAGE) from None
+    mp = _mapping("replay", mapping, u, y, reference, agents, (topology, pinned), _columns(
+        time_col, time_unit, agent_col, u_col, y_col, fault_col, faulty_col))  # fmt: skip
+    show = not quiet and sys.stderr.isatty()
+    try:
+        source = open_log(log, mp, follow=follow, idle=idle_timeout)
+    except LogError as exc:
+        raise _fail("replay", str(exc), exc.exit_code) from None
+    except KeyboardInterrupt:
+        raise _fail("replay", "interrupted before the first step", EXIT_INTERRUPTED) from None
+    try:
+        if show:
+            from rich.console import Console
+            from rich.progress import Progress
+
+            with Progress(console=Console(stderr=True), transient=True) as bar:
+                task = bar.add_task(f"replay {log.name}", total=source.progress()[1])
+
+                def tick(_: int) -> None:
+                    done, total = source.progress()
+                    bar.update(task, completed=done, total=total)
+
+                result = run_replay(source, out, opts, tick)
+        else:
+            result = run_replay(source, out, opts)
+    except OSError as exc:
+        raise _fail(
+            "replay", f"cannot write to {out}: {exc.strerror or exc}; choose another --out"
+        ) from None
+    if show:
+        _summary(result)
+    from mfdiag.pipeline.registry import get
+
+    uses_graph = (
+        get("detector", opts.detector).uses_graph or get("estimator", opts.estimator).uses_graph
+    )
+    if source.topology_source == "default" and uses_graph:
+        typer.echo(
+            "mfdiag replay: note: the log names no topology; the paper's methods used the "
+            "default (every agent hears every other, agent 0 pinned; metrics.json: "
+            '"topology": "default"); give the real one with --topology FILE',
+            err=True,
+        )
+    if as_json:
+        sys.stdout.write(json.dumps(result.metrics, indent=2) + "\n")
+    if result.error is not None:
+        raise _fail(
+            "replay",
+            f"{result.error} (outputs in {out} cover steps before it)",
+            result.error.exit_code,
+        )
+    if result.interrupted:
+        raise _fail(
+            "replay",
+            f"interrupted after {result.steps} steps; outputs in {out} are complete up to there",
+            EXIT_INTERRUPTED,
+        )
+
+
+@app.command()
+def calibrate(
+    logs: Annotated[
+        list[Path], typer.Argument(help="Logs of normal operation (MCAP, Parquet, CSV).")
+    ],
+    out: Annotated[Path, typer.Option(help="The parameter file to write.")] = Path("calib.toml"),
+    far: Annotated[
+        float, typer.Option(help="Requested per-sample false-alarm probability.")
+    ] = 0.001,
+    mapping: MappingFileOption = None,
+    u: UOption = None,
+    y: YOption = None,
+    agents: AgentsOption = None,
+    topology: TopologyOption = None,
+    pinned: PinnedOption = None,
+    time_col: TimeColOption = None,
+    time_unit: TimeUnitOption = None,
+    agent_col: AgentColOption = None,
+    u_col: UColOption = None,
+    y_col: YColOption = None,
+    fault_col: FaultColOption = None,
+    faulty_col: FaultyColOption = None,
+    params: ParamsOption = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+) -> None:
+    """Learn LFD's data model and threshold and the Kalman filter's Q, R and gate from
+    fault-free logs; write a parameter file."""
+    import dataclasses
+
+    from mfdiag.calibrate import CalibrationError, calibrate_logs
+    from mfdiag.params import write_params
+
+    base = _params("calibrate", params)
+    try:
+        lfd = dataclasses.replace(base.monitor.lfd, far=far)
+    except ValueError as exc:
+        raise _fail("calibrate", str(exc), EXIT_USAGE) from None
+    mp = _mapping("calibrate", mapping, u, y, None, agents, (topology, pinned), _columns(
+        time_col, time_unit, agent_col, u_col, y_col, fault_col, faulty_col))  # fmt: skip
+    try:
+        cal, summary = calibrate_logs(logs, mp, dataclasses.replace(base.monitor, lfd=lfd))
+    except CalibrationError as exc:
+        raise _fail("calibrate", str(exc), exc.exit_code) from None
+    except KeyboardInterrupt:
+        raise _fail("calibrate", "interrupted; nothing written", EXIT_INTERRUPTED) from None
+    merged = dataclasses.replace(base, monitor=cal)
+    try:
+        write_params(merged, out, "mfdiag calibrate " + " ".join(str(p) for p in logs))
+    except OSError as exc:
+        raise _fail("calibrate", f"cannot write {out}: {exc.strerror or exc}") from None
+    if as_json:
+        sys.stdout.write(json.dumps(summary, indent=2) + "\n")
+    else:
+        typer.echo(
+            f"calibrated {summary['n_agents']} agents on {sum(summary['steps'])} steps "
+            f"for a false-alarm rate of {far:g}; wrote {out}",
+            err=True,
+        )

@@ -1,0 +1,115 @@
+"""The mapping of logs mfdiag did not write: topics, fields, columns, topology (docs/files.md)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mfdiag._config import ConfigError, check_keys, load_toml
+from mfdiag.pipeline.topology import Topology
+
+Array = NDArray[np.float64]
+
+
+# ----- mapping of logs mfdiag did not write -----------------------------------------------
+TimeUnit = Literal["ns", "us", "ms", "s"]
+UNIT_NS = {"ns": 1, "us": 1_000, "ms": 1_000_000, "s": 1_000_000_000}
+
+
+@dataclass(frozen=True, kw_only=True)
+class Mapping:
+    """Where each agent's u and y are in a log (docs/files.md, "Mapping").
+
+    MCAP: ``u`` and ``y`` are ``"TOPIC:FIELD"`` strings, either one per agent (the field
+    holds a number) or a single one whose field holds an array of every agent's values.
+    FIELD is a dotted path with optional indexes, ``state.y`` or ``data[0]``.
+    Parquet and CSV: column names; rows are (time, agent, u, y), one per step and agent.
+    """
+
+    n_agents: int | None = None
+    u: tuple[str, ...] = ()
+    y: tuple[str, ...] = ()
+    reference: str | None = None
+    time_column: str = "t_ns"
+    time_unit: TimeUnit = "ns"
+    agent_column: str = "agent"
+    u_column: str = "u"
+    y_column: str = "y"
+    reference_column: str | None = None
+    fault_column: str | None = None
+    """Parquet/CSV ground truth (optional): the true fault per row, and whether the agent
+    is faulty; with ``faulty_column`` the metrics score the log as one of mfdiag's."""
+    faulty_column: str | None = None
+    topology: Topology | None = None
+
+    def __post_init__(self) -> None:
+        if self.time_unit not in UNIT_NS:
+            raise ConfigError(f"time_unit must be one of {sorted(UNIT_NS)}, got {self.time_unit!r}")
+        if len(self.u) != len(self.y):
+            raise ConfigError(f"mapping gives {len(self.u)} u fields but {len(self.y)} y fields")
+        if self.n_agents is not None and self.n_agents < 1:
+            raise ConfigError(f"agents must be >= 1, got {self.n_agents}")
+
+    @property
+    def has_mcap_fields(self) -> bool:
+        return bool(self.u)
+
+    @classmethod
+    def load(cls, path: Path) -> Mapping:
+        """Read a mapping TOML file; problems raise ConfigError naming the file."""
+        data = load_toml(path, "mapping")
+        known = {"agents", "mcap", "columns", "topology"}
+        check_keys(data, sorted(known), str(path))
+        mc, co = data.get("mcap", {}), data.get("columns", {})
+        for name, table, keys in (
+            ("mcap", mc, {"u", "y", "reference"}),
+            (
+                "columns",
+                co,
+                {"time", "time_unit", "agent", "u", "y", "reference", "fault", "faulty"},
+            ),
+        ):
+            check_keys(table, sorted(keys), f"{path}: [{name}]")
+        topo = None
+        if "topology" in data:
+            topo = Topology.from_dict(data["topology"], f"{path}: [topology]")
+        try:
+            return cls(
+                n_agents=data.get("agents"),
+                u=_fields(mc.get("u", ()), path, "u"),
+                y=_fields(mc.get("y", ()), path, "y"),
+                reference=mc.get("reference"),
+                time_column=co.get("time", "t_ns"),
+                time_unit=co.get("time_unit", "ns"),
+                agent_column=co.get("agent", "agent"),
+                u_column=co.get("u", "u"),
+                y_column=co.get("y", "y"),
+                reference_column=co.get("reference"),
+                fault_column=co.get("fault"),
+                faulty_column=co.get("faulty"),
+                topology=topo,
+            )
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: {exc}") from None
+
+
+def _fields(value: Any, path: Path, key: str) -> tuple[str, ...]:
+    """[mcap] u or y of a mapping file: one "TOPIC:FIELD" string (a fleet field) or a list
+    of them (one per agent); a string is one field, not a list of its characters."""
+    if isinstance(value, str):
+        return (value,)
+    if isinstance(value, list | tuple) and all(isinstance(v, str) for v in value):
+        return tuple(value)
+    raise ConfigError(f'{path}: [mcap] {key} must be "TOPIC:FIELD" or a list of them')
+
+
+def default_topology(n: int) -> Topology:
+    """The documented default for logs without a topology: every agent hears every other,
+    agent 0 hears the reference (for N = 3 this is the paper's (65))."""
+    b = np.zeros(n)
+    b[0] = 1.0
+    return Topology(np.ones((n, n)) - np.eye(n), b)

@@ -1,0 +1,363 @@
+"""The streaming reader of tidy Parquet and CSV logs (one row per agent and step)."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import re
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mfdiag.exits import EXIT_BAD_INPUT, EXIT_DAMAGED_LOG
+from mfdiag.logs.mapping import UNIT_NS, Mapping, default_topology
+from mfdiag.logs.records import LogError, LogStep, Source, decode_metadata
+from mfdiag.pipeline.topology import Topology
+
+Array = NDArray[np.float64]
+
+
+# ----- Parquet and CSV --------------------------------------------------------------------
+_NATIVE_TRUTH = {"true_fault": "fault", "faulty": "faulty", "true_output": "output"}
+
+
+def open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) -> Source:
+    import pyarrow as pa
+
+    try:
+        if kind == "parquet":
+            import pyarrow.parquet as pq
+
+            # a page whose CRC does not match is an error (exit 4), not wrong numbers; pages
+            # written without a CRC (other writers' default) cannot be checked
+            pf = pq.ParquetFile(path, page_checksum_verification=True)
+            schema = pf.schema_arrow
+            total = pf.metadata.num_rows
+            raw_meta = (schema.metadata or {}).get(b"mfdiag")
+            batches: Iterator[Any] = pf.iter_batches(batch_size=65536)
+        else:
+            import pyarrow.csv as pcsv
+
+            total = os.path.getsize(path)
+            # a row is whole only once its newline is written: read up to the last one,
+            # and say at the end that the log was cut inside a row (never a short number)
+            whole_to = _last_newline(path, total)
+            reader = pcsv.open_csv(_Prefix(path, whole_to))
+            schema = reader.schema
+            raw_meta = None
+            batches = iter(reader)
+    except (pa.ArrowException, OSError) as exc:
+        hint = "it has no footer (cut while written?); re-export it" if kind == "parquet" else ""
+        raise LogError(
+            f"{path}: cannot read as {kind}: {exc}; {hint}".rstrip("; "), EXIT_BAD_INPUT
+        ) from None
+    try:
+        meta = json.loads(raw_meta) if raw_meta else {}
+        if not isinstance(meta, dict):
+            raise ValueError("not a JSON object")
+    except ValueError as exc:
+        raise LogError(f"{path}: mfdiag metadata unreadable ({exc})", EXIT_DAMAGED_LOG) from None
+    metadata = decode_metadata(path, meta)
+    cols = {
+        "time": mapping.time_column,
+        "agent": mapping.agent_column,
+        "u": mapping.u_column,
+        "y": mapping.y_column,
+    }
+    if mapping.reference_column or "reference" in schema.names:
+        cols["reference"] = mapping.reference_column or "reference"
+    native = bool(metadata)
+    if native:
+        cols.update({"k": "k", **{v: c for c, v in _NATIVE_TRUTH.items()}})
+    elif mapping.faulty_column:  # the user's own truth
+        cols["faulty"] = mapping.faulty_column
+        if mapping.fault_column:
+            cols["fault"] = mapping.fault_column
+    elif mapping.fault_column:
+        raise LogError(
+            f"{path}: a fault column needs a faulty column too (--faulty-col): which agent is "
+            "faulty when is the truth every metric scores",
+            EXIT_BAD_INPUT,
+        )
+    truth = native or "faulty" in cols
+    missing = [c for c in cols.values() if c not in schema.names]
+    if missing:
+        raise LogError(
+            f"{path}: no column {missing[0]!r} (columns: {', '.join(schema.names)}); "
+            "name the columns with --time-col/--agent-col/--u-col/--y-col or a mapping",
+            EXIT_BAD_INPUT,
+        )
+    scale = UNIT_NS[mapping.time_unit]
+    done = [0]
+    first = _first_batch(path, batches, kind)
+    if first is None:
+        raise LogError(f"{path}: the log has no rows", EXIT_BAD_INPUT)
+    t0 = first.column(cols["time"]).to_numpy(zero_copy_only=False)
+    a0 = first.column(cols["agent"]).to_numpy(zero_copy_only=False)
+    labels = _natural_order(np.unique(a0[t0 == t0[0]]))
+    n = int(mapping.n_agents or (int(metadata["n_agents"]) if native else len(labels)))
+    if len(labels) != n:
+        raise LogError(
+            f"{path}: the first step has {len(labels)} agents, expected {n}", EXIT_DAMAGED_LOG
+        )
+    topo_from: Literal["log", "mapping", "default"]
+    if mapping.topology is not None:
+        topo, topo_from = mapping.topology, "mapping"
+    elif native:
+        topo, topo_from = Topology.from_dict(metadata["scenario"]["topology"]), "log"
+    else:
+        topo, topo_from = default_topology(n), "default"
+    if topo.n_agents != n:
+        raise LogError(f"{path}: topology has {topo.n_agents} agents, the log {n}", EXIT_BAD_INPUT)
+
+    def chained() -> Iterator[Any]:
+        yield first
+        yield from batches
+
+    cut_at = whole_to if kind == "csv" and whole_to < total else None
+    steps = _tidy_steps(path, kind, chained(), cols, labels, scale, native, done, cut_at)
+    return Source(path, kind, n, topo, metadata, steps, lambda: (done[0], total), truth,
+                  topo_from)  # fmt: skip
+
+
+def _first_batch(path: Path, batches: Iterator[Any], kind: str) -> Any:
+    import pyarrow as pa
+
+    try:
+        for b in batches:
+            if b.num_rows:
+                return b
+    except (pa.ArrowException, OSError) as exc:
+        raise LogError(f"{path}: cannot read as {kind}: {exc}", EXIT_DAMAGED_LOG) from None
+    return None
+
+
+def _tidy_steps(
+    path: Path,
+    kind: str,
+    batches: Iterator[Any],
+    cols: dict[str, str],
+    labels: NDArray[Any],
+    scale: int,
+    native: bool,
+    done: list[int],
+    cut_at: int | None = None,
+) -> Iterator[LogStep]:
+    """Group (time, agent) rows into steps, a record batch at a time (vectorised).
+
+    The rows of the batch's last log time are carried into the next batch: that step
+    may continue there. ``cut_at``: the CSV ends inside a row after that byte (the rows
+    before it are read); raise once every step before it is out.
+    """
+    import pyarrow as pa
+
+    carry: dict[str, NDArray[Any]] | None = None
+    row0, k, t_last = 0, 0, None  # file row of carry's first row; next step; last time
+    it = iter(batches)
+    while True:
+        try:
+            batch = next(it, None)
+        except (pa.ArrowException, OSError) as exc:
+            raise LogError(
+                f"{path}: unreadable after row {row0} ({exc}); everything before was replayed"
+            ) from None
+        if batch is None and carry is None:
+            return
+        if batch is not None:
+            part = {
+                c: batch.column(name).to_numpy(zero_copy_only=False) for c, name in cols.items()
+            }
+            if part["time"].dtype.kind == "f" or scale != 1:
+                part["time"] = np.round(part["time"].astype(np.float64) * scale)
+            part["time"] = part["time"].astype(np.int64)
+            data = part if carry is None else {c: np.concatenate([carry[c], part[c]]) for c in part}
+            done[0] += batch.num_rows if kind == "parquet" else int(batch.nbytes)
+            t = data["time"]
+            tail = np.flatnonzero(t != t[-1])
+            cut = int(tail[-1]) + 1 if len(tail) else 0
+        else:
+            assert carry is not None
+            data, cut = carry, len(carry["time"])
+        rows = {c: v[:cut] for c, v in data.items()}
+        steps, err = _tidy_check(path, rows, labels, row0, k, t_last, native)
+        yield from steps
+        k += len(steps)
+        if err is not None and batch is None and cut_at is not None:
+            err = None  # the last step is short because the file was cut inside it
+        if err is not None:
+            raise err
+        if steps:
+            t_last = steps[-1].t_ns
+        row0 += cut
+        carry = {c: v[cut:] for c, v in data.items()}
+        if batch is None:
+            if cut_at is not None:
+                raise LogError(
+                    f"{path}: cut inside its last row (no newline after byte {cut_at}); the "
+                    f"{k} whole steps before it were diagnosed; a whole CSV ends with a newline"
+                )
+            return
+
+
+def _last_newline(path: Path, size: int) -> int:
+    """The offset just after the last newline of the file (0 if it has none)."""
+    with open(path, "rb") as fh:
+        end = size
+        while end > 0:
+            start = max(0, end - 65536)
+            fh.seek(start)
+            hit = fh.read(end - start).rfind(b"\n")
+            if hit >= 0:
+                return start + hit + 1
+            end = start
+    return 0
+
+
+class _Prefix(io.RawIOBase):
+    """The first ``limit`` bytes of a file, as a readable stream."""
+
+    def __init__(self, path: Path, limit: int) -> None:
+        self._fh = open(path, "rb")  # closed with the stream
+        self._left = limit
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, buf: Any) -> int:
+        view = memoryview(buf)[: self._left]
+        n = self._fh.readinto(view)
+        self._left -= n
+        return n
+
+    def close(self) -> None:
+        self._fh.close()
+        super().close()
+
+
+def _numbers(values: NDArray[Any]) -> NDArray[np.float64]:
+    """``values`` as floats; a value that is not a number becomes NaN, so the check for
+    finite samples stops at its step with one line (a text column would raise)."""
+    try:
+        return values.astype(np.float64)
+    except (TypeError, ValueError):
+        out = np.full(values.shape, np.nan)
+        for idx, v in np.ndenumerate(values):
+            try:
+                out[idx] = float(v)
+            except (TypeError, ValueError):
+                pass
+        return out
+
+
+def _natural_order(labels: NDArray[Any]) -> NDArray[Any]:
+    """Agent labels in natural order: numbers by value, and text with its runs of digits
+    compared as numbers (robot2 before robot10), so agent i is the i-th robot of the fleet
+    and the topology's row i lands on it."""
+    if labels.dtype.kind in "iuf":
+        return labels  # np.unique already sorted them by value
+
+    def key(label: Any) -> tuple[tuple[int, int | str], ...]:
+        parts = re.split(r"(\d+)", str(label))
+        return tuple((0, int(p)) if p.isdigit() else (1, p) for p in parts if p)
+
+    return np.array(sorted(labels.tolist(), key=key), dtype=labels.dtype)
+
+
+def _rank(labels: NDArray[Any], agents: NDArray[Any]) -> NDArray[np.int64]:
+    """The index in ``labels`` of every row's agent (len(labels) for an unknown one)."""
+    lex = np.argsort(labels, kind="stable")
+    ordered = labels[lex]
+    pos = np.minimum(np.searchsorted(ordered, agents), len(labels) - 1)
+    known = ordered[pos] == agents
+    return np.where(known, lex[pos], len(labels))
+
+
+def _tidy_check(
+    path: Path,
+    rows: dict[str, NDArray[Any]],
+    labels: NDArray[Any],
+    row0: int,
+    k: int,
+    t_last: int | None,
+    native: bool,
+) -> tuple[list[LogStep], LogError | None]:
+    """The steps of ``rows`` up to the first bad one, and the error it raises (or None)."""
+    n = len(labels)
+    t = rows["time"]
+    if not len(t):
+        return [], None
+    starts = np.r_[0, np.flatnonzero(np.diff(t)) + 1]
+    sizes = np.diff(np.r_[starts, len(t)])
+    gt = t[starts]
+    problems: list[tuple[int, str]] = []
+
+    def first(mask: Any, msg: Callable[[int], str]) -> None:
+        hit = np.flatnonzero(mask)
+        if len(hit):
+            problems.append((int(hit[0]), msg(int(hit[0]))))
+
+    prev = np.r_[t_last if t_last is not None else gt[0] - 1, gt[:-1]]
+    first(
+        gt <= prev,
+        lambda g: (
+            f"log time {gt[g]} after {prev[g]}: steps must be in time order, each once; "
+            "sort the rows by time"
+        ),
+    )
+    first(sizes != n, lambda g: (
+        f"{sizes[g]} rows for {n} agents; every step needs each agent once, its rows "
+        "together (sort the rows by time, then agent; a float time column in seconds needs "
+        "--time-unit s)"))  # fmt: skip
+    n_ok = min([g for g, _ in problems], default=len(starts))
+    m = int(starts[n_ok]) if n_ok < len(starts) else len(t)
+    gid = np.repeat(np.arange(n_ok), n)
+    order = np.lexsort((_rank(labels, rows["agent"][:m]), gid))
+    shaped = {c: v[:m][order].reshape(n_ok, n) for c, v in rows.items()}
+    first(
+        ~(shaped["agent"] == labels).all(axis=1),
+        lambda g: (
+            f"agents {shaped['agent'][g].tolist()} are not the log's {labels.tolist()} each once"
+        ),
+    )
+    u, y = _numbers(shaped["u"]), _numbers(shaped["y"])  # NaN where a field is no number
+    first(
+        ~(np.isfinite(u).all(axis=1) & np.isfinite(y).all(axis=1)),
+        lambda g: (
+            "u or y is NaN, infinite or not a number; the monitor needs finite samples "
+            f"(u={u[g].tolist()}, y={y[g].tolist()})"[:160]
+        ),
+    )
+    if native:
+        first(
+            shaped["k"][:, 0] != np.arange(k, k + n_ok),
+            lambda g: f"row says k={shaped['k'][g, 0]}; steps are missing or out of order",
+        )
+    err = None
+    if problems:
+        g, msg = min(problems)
+        n_ok = min(n_ok, g)
+        err = LogError(f"{path}: step {k + g} at row {row0 + int(starts[g])}: {msg}")
+    ref = shaped.get("reference")
+    # the true fault: the user's own column may be absent (faulty alone), then NaN, so the
+    # estimation metrics are left out rather than scored against zeros
+    fault = _numbers(shaped["fault"]) if "fault" in shaped else None
+    if fault is None and "faulty" in shaped:
+        fault = np.full(shaped["faulty"].shape, np.nan)
+    steps = [
+        LogStep(
+            k + g,
+            int(shaped["time"][g, 0]),
+            u[g],
+            y[g],
+            float(ref[g, 0]) if ref is not None else float("nan"),
+            fault[g] if fault is not None else None,
+            shaped["faulty"][g].astype(bool) if "faulty" in shaped else None,
+            shaped["output"][g].astype(np.float64) if native else None,
+        )
+        for g in range(n_ok)
+    ]
+    return steps, err

@@ -1,0 +1,155 @@
+"""The data model (L1)-(L2) of LFD (``mfdiag.pipeline.lfd``, docs/methods.md).
+
+    ŷ(k) = wᵀ φ(x(k-1), …, x(k-na), u(k-1), …, u(k-nb))                        (L1)
+
+A polynomial NARX or Hammerstein FIR model (Ljung 1999, System Identification, §5.2):
+the regressors φ, their continuation outside the calibration range, the ridge fit and
+the model run as a simulation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "EXTRAPOLATE",
+    "LMAX",
+    "RIDGE",
+    "STRUCTURES",
+    "TERMS",
+    "TERM_INDEX",
+    "XMAX",
+    "fit",
+    "lag_matrix",
+    "phi",
+    "simulate",
+]
+
+Array = NDArray[np.float64]
+
+#: the longest input memory of any structure
+LMAX = 8
+#: the longest output memory of any structure (na of (L1))
+XMAX = 3
+#: the regressors φ of (L1); a bar marks a term continued linearly outside the calibration
+#: range (:func:`nonlinear`)
+TERMS: tuple[str, ...] = (
+    "1", *(f"x{j}" for j in range(1, XMAX + 1)), *(f"u{j}" for j in range(1, LMAX + 1)),
+    "ū1²", "ū2²", "ū1·x̄1", "x̄1²", "ū1·x̄1²",
+)  # fmt: skip
+TERM_INDEX = {t: i for i, t in enumerate(TERMS)}
+_FIR = ("1", "u1", "u2", "u3", "u4", "u5", "u6", "u7", "u8")
+_NL = ("ū1·x̄1", "x̄1²", "ū1²", "ū1·x̄1²")
+#: candidate structures of (L1), by name (fir<nb>, [n]arx<na><nb>, q: squared inputs):
+#: the terms each uses
+STRUCTURES: dict[str, tuple[str, ...]] = {
+    "fir2": _FIR[:3],
+    "fir3": _FIR[:4],
+    "fir5": _FIR[:6],
+    "fir3q": (*_FIR[:4], "ū1²", "ū2²"),
+    "fir8q": (*_FIR, "ū1²", "ū2²"),
+    "arx11": ("1", "x1", "u1"),
+    "arx12": ("1", "x1", "u1", "u2"),
+    "arx22": ("1", "x1", "x2", "u1", "u2"),
+    "arx33": ("1", "x1", "x2", "x3", "u1", "u2", "u3"),
+    "narx11": ("1", "x1", "u1", *_NL),
+    "narx12": ("1", "x1", "u1", "u2", *_NL),
+    "narx22": ("1", "x1", "x2", "u1", "u2", *_NL),
+}
+#: ridge penalty on standardised regressors, relative to the number of samples
+RIDGE = 1e-6
+#: how far, in widths of its calibration range, x extrapolates in (L1) (:func:`held`)
+EXTRAPOLATE = 1.0
+
+
+def held(v: Array, lo: Array | float, hi: Array | float) -> Array:
+    """The fed-back regressor x held inside its calibration range [lo, hi] widened by
+    ``EXTRAPOLATE`` of its width on each side, so a simulation of (L1) whose slope in x at
+    the edge of the data exceeds 1 cannot diverge; the inputs are not held (no feedback)."""
+    margin = EXTRAPOLATE * (np.asarray(hi) - np.asarray(lo))
+    return np.clip(v, lo - margin, hi + margin)
+
+
+def square(v: Array, lo: Array | float, hi: Array | float) -> Array:
+    """v² inside [lo, hi], continued along its tangent outside: c² + 2c(v - c), c = v clipped."""
+    c = np.clip(v, lo, hi)
+    return c * c + 2 * c * (v - c)
+
+
+def nonlinear(u1: Array, u2: Array, x: Array, lo: Array, hi: Array, ylo: Array, yhi: Array,
+               ) -> tuple[Array, ...]:  # fmt: skip
+    """The nonlinear terms of φ: inside the calibration range as written, outside it
+    continued along their tangent at its edge, f(ū, x̄) + ∇f(ū, x̄)·(u - ū, x - x̄) with ū,
+    x̄ the values clipped to the range. So (L1) extrapolates linearly with the slope it has
+    at the edge of its data (continuous with its first derivative there)."""
+    a, c = np.clip(u1, lo, hi), np.clip(x, ylo, yhi)
+    da, dc = u1 - a, x - c
+    return (
+        square(u1, lo, hi),  # ū1²
+        square(u2, lo, hi),  # ū2²
+        a * c + c * da + a * dc,  # ū1·x̄1
+        square(x, ylo, yhi),  # x̄1²
+        a * c * c + c * c * da + 2 * a * c * dc,  # ū1·x̄1²
+    )
+
+
+def phi(x_lags: Array, u_lags: Array, lo: Array, hi: Array, ylo: Array, yhi: Array) -> Array:
+    """φ of (L1) for every agent (or row): x_lags (XMAX, M) and u_lags (LMAX, M), row j-1
+    holding lag j -> (len(TERMS), M)."""
+    x_lags = held(x_lags, ylo, yhi)
+    nl = nonlinear(u_lags[0], u_lags[1], x_lags[0], lo, hi, ylo, yhi)
+    return np.vstack([np.ones_like(x_lags[0]), x_lags, u_lags, *nl])
+
+
+def lag_matrix(u: Array) -> Array:
+    """(LMAX, K): row j-1 holds u(k-j) at column k (0 before the run starts)."""
+    k_n = len(u)
+    return np.stack([np.concatenate([np.zeros(j), u[: k_n - j]]) for j in range(1, LMAX + 1)])
+
+
+def fit(xs: Sequence[Array], ts: Sequence[Array], mask: NDArray[np.bool_]) -> Array:
+    """Ridge least squares of (L1) on the terms in ``mask`` (regressor rows (K, T)),
+    standardised (the constant is not penalised); the full-length coefficient vector."""
+    x, t = np.vstack(xs)[:, mask], np.concatenate(ts)
+    mu, sd = x[:, 1:].mean(axis=0), x[:, 1:].std(axis=0)
+    sd = np.where(sd > 0, sd, 1.0)
+    xs_ = np.column_stack([np.ones(len(x)), (x[:, 1:] - mu) / sd])
+    pen = RIDGE * len(t) * np.eye(x.shape[1])
+    pen[0, 0] = 0.0
+    w = np.linalg.solve(xs_.T @ xs_ + pen, xs_.T @ t)
+    b = w[1:] / sd
+    out = np.zeros(len(mask))
+    out[mask] = np.concatenate([[w[0] - float(mu @ b)], b])
+    return out
+
+
+def simulate(w: Array, y: Array, lags: Array, rng: tuple[float, float, float, float]) -> Array:
+    """d = y - ŷ of (L1) run as a simulation (x = ŷ) from row LMAX on, x starting at y:
+    the terms in x of :func:`phi` written out for one agent, for speed."""
+    lo, hi, ylo, yhi = rng
+    # the terms that do not involve x, for every row at once
+    sq1, sq2 = square(lags[0], lo, hi), square(lags[1], lo, hi)
+    t = TERM_INDEX
+    base = w[0] + w[t["u1"] : t["u1"] + LMAX] @ lags + w[t["ū1²"]] * sq1 + w[t["ū2²"]] * sq2
+    w1, w2, w3, wux, wxx, wuxx = (
+        float(w[t[name]]) for name in ("x1", "x2", "x3", "ū1·x̄1", "x̄1²", "ū1·x̄1²")
+    )
+    a_ = np.clip(lags[0], lo, hi)
+    ua, du, b = a_.tolist(), (lags[0] - a_).tolist(), base.tolist()
+    margin = EXTRAPOLATE * (yhi - ylo)
+    xlo, xhi = ylo - margin, yhi + margin
+    # x(k-1), x(k-2), x(k-3), held
+    x1, x2, x3 = (min(max(float(y[LMAX - j]), xlo), xhi) for j in (1, 2, 3))
+    out = []
+    for k in range(LMAX, len(y)):
+        a, c = ua[k], min(max(x1, ylo), yhi)
+        dc = x1 - c
+        x = (b[k] + w1 * x1 + w2 * x2 + w3 * x3 + wux * (a * c + c * du[k] + a * dc)
+             + wxx * (c * c + 2 * c * dc)
+             + wuxx * (a * c * c + c * c * du[k] + 2 * a * c * dc))  # fmt: skip
+        out.append(x)
+        x1, x2, x3 = min(max(x, xlo), xhi), x1, x2
+    return y[LMAX:] - np.array(out)

@@ -1,0 +1,272 @@
+"""The diagnosis outputs of a replay: estimates, alarms and diagnosis.mcap, written in the
+foreground or from a background writer process."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mfdiag import __version__
+from mfdiag.logs.records import METADATA_NAME, PROFILE, dump_message, json_array
+
+Array = NDArray[np.float64]
+
+
+# ----- diagnosis outputs ------------------------------------------------------------------
+TOPIC_DIAGNOSIS = "/mfdiag/diagnosis"
+TOPIC_ALARMS = "/mfdiag/alarms"
+DIAGNOSIS_FILES = ("estimates.parquet", "alarms.parquet", "diagnosis.mcap")
+
+#: foxglove.Log (https://docs.foxglove.dev/docs/visualization/message-schemas/log)
+FOXGLOVE_LOG_SCHEMA = {
+    "title": "foxglove.Log",
+    "type": "object",
+    "properties": {
+        "timestamp": {
+            "type": "object",
+            "properties": {
+                "sec": {"type": "integer", "minimum": 0},
+                "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
+            },
+        },
+        "level": {
+            "type": "integer",
+            "oneOf": [
+                {"title": t, "const": i}
+                for i, t in enumerate(("UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL"))
+            ],
+        },
+        "message": {"type": "string"},
+        "name": {"type": "string"},
+        "file": {"type": "string"},
+        "line": {"type": "integer", "minimum": 0},
+    },
+}
+DIAGNOSIS_SCHEMA = {
+    "title": "mfdiag.Diagnosis",
+    "type": "object",
+    "properties": {
+        "k": {"type": "integer"},
+        "residual": json_array("r_i(k) (42)"),
+        "threshold": {"type": "number", "description": "δ(k) (7)"},
+        "alarm": json_array("|r_i(k)| > δ(k) (43)", "boolean"),
+        "fault_estimate": json_array("F̂_i(k)"),
+        "ready": {"type": "boolean"},
+    },
+}
+
+#: the arrays of a block of diagnosed steps, as :meth:`DiagnosisWriter.write` takes them
+Block = dict[str, NDArray[Any]]
+
+
+class DiagnosisWriter:
+    """``estimates.parquet``, ``alarms.parquet`` and ``diagnosis.mcap``, block by block.
+
+    A block holds consecutive steps: ``k``, ``t_ns``, ``threshold``, ``ready`` of shape
+    ``(B,)`` and ``residual``, ``alarm``, ``fault_estimate`` of shape ``(B, N)``. Files are
+    written under ``.tmp`` names and renamed by :meth:`close`.
+    """
+
+    def __init__(self, out: Path, n: int, method: str, meta: dict[str, str]) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+        from mcap.writer import CompressionType, Writer
+
+        out.mkdir(parents=True, exist_ok=True)
+        self.out, self.n, self.method = out, n, method
+        pmeta = {b"mfdiag": json.dumps(meta).encode()}
+        f64, i64, flag = pa.float64(), pa.int64(), pa.bool_()
+        self.est_schema = pa.schema(
+            [
+                pa.field(name, kind, nullable=False)
+                for name, kind in (
+                    ("k", i64), ("t_ns", i64), ("agent", pa.int32()), ("residual", f64),
+                    ("threshold", f64), ("alarm", flag), ("fault_estimate", f64),
+                    ("ready", flag),
+                )
+            ],
+            metadata=pmeta,
+        )  # fmt: skip
+        self.alarm_schema = pa.schema(
+            [
+                pa.field(name, kind, nullable=False)
+                for name, kind in (
+                    ("k", i64), ("t_ns", i64), ("agent", pa.int32()), ("event", pa.string()),
+                    ("residual", f64), ("threshold", f64), ("method", pa.string()),
+                )
+            ],
+            metadata=pmeta,
+        )  # fmt: skip
+        self.tmp = {name: out / f"{name}.tmp" for name in DIAGNOSIS_FILES}
+        # page CRCs, verified by every reader that asks (pyarrow: page_checksum_verification)
+        self.est_pq = pq.ParquetWriter(
+            self.tmp["estimates.parquet"], self.est_schema, write_page_checksum=True
+        )
+        self.alarm_pq = pq.ParquetWriter(
+            self.tmp["alarms.parquet"], self.alarm_schema, write_page_checksum=True
+        )
+        self.mcap_file: IO[bytes] = open(self.tmp["diagnosis.mcap"], "wb")
+        w = Writer(self.mcap_file, compression=CompressionType.ZSTD)
+        w.start(profile=PROFILE, library=f"mfdiag {__version__}")
+        w.add_metadata(METADATA_NAME, meta)
+        diag = w.register_schema(
+            "mfdiag.Diagnosis", "jsonschema", json.dumps(DIAGNOSIS_SCHEMA).encode()
+        )
+        log = w.register_schema(
+            "foxglove.Log", "jsonschema", json.dumps(FOXGLOVE_LOG_SCHEMA).encode()
+        )
+        self.diag_ch = w.register_channel(TOPIC_DIAGNOSIS, "json", diag)
+        self.alarm_ch = w.register_channel(TOPIC_ALARMS, "json", log)
+        self.mcap = w
+        self._alarm_prev = np.zeros(n, dtype=bool)
+
+    def write(self, b: Block) -> None:
+        """Write one block: a Parquet row group, its MCAP messages and its alarm events."""
+        import pyarrow as pa
+
+        n, m = self.n, len(b["k"])
+        if not m:
+            return
+        cols = {
+            "k": np.repeat(b["k"], n),
+            "t_ns": np.repeat(b["t_ns"], n),
+            "agent": np.tile(np.arange(n, dtype=np.int32), m),
+            "residual": b["residual"].ravel(),
+            "threshold": np.repeat(b["threshold"], n),
+            "alarm": b["alarm"].ravel(),
+            "fault_estimate": b["fault_estimate"].ravel(),
+            "ready": np.repeat(b["ready"], n),
+        }
+        self.est_pq.write_table(pa.table(cols, schema=self.est_schema))
+        # an event wherever an agent's alarm flag changes
+        alarm = b["alarm"]
+        rows, agents = np.nonzero(alarm != np.vstack([self._alarm_prev, alarm[:-1]]))
+        self._alarm_prev = alarm[-1].copy()
+        if len(rows):
+            ev = {
+                "k": b["k"][rows],
+                "t_ns": b["t_ns"][rows],
+                "agent": agents.astype(np.int32),
+                "event": np.where(alarm[rows, agents], "raised", "cleared"),
+                "residual": b["residual"][rows, agents],
+                "threshold": b["threshold"][rows],
+                "method": np.full(len(rows), self.method),
+            }
+            self.alarm_pq.write_table(pa.table(ev, schema=self.alarm_schema))
+        # MCAP: one diagnosis message per step, then that step's alarm events
+        ks, ts = b["k"].tolist(), b["t_ns"].tolist()
+        thr, rdy = b["threshold"].tolist(), b["ready"].tolist()
+        res, al, est = b["residual"].tolist(), alarm.tolist(), b["fault_estimate"].tolist()
+        events: dict[int, list[int]] = {}
+        for r, a in zip(rows.tolist(), agents.tolist(), strict=True):
+            events.setdefault(r, []).append(a)
+        dumps, add, diag = dump_message, self.mcap.add_message, self.diag_ch
+        for i in range(m):
+            msg = {"k": ks[i], "residual": res[i], "threshold": thr[i], "alarm": al[i],
+                   "fault_estimate": est[i], "ready": rdy[i]}  # fmt: skip
+            add(diag, ts[i], dumps(msg), ts[i], ks[i])  # sequence = k
+            for a in events.get(i, ()):
+                self._log(ks[i], ts[i], a, al[i][a], res[i][a], thr[i])
+
+    def _log(self, k: int, t_ns: int, agent: int, raised: bool, r: float, thr: float) -> None:
+        sec, nsec = divmod(t_ns, 1_000_000_000)
+        text = f"|r|={abs(r):.4g} > {thr:.4g}" if raised else f"|r|={abs(r):.4g} <= {thr:.4g}"
+        log = {
+            "timestamp": {"sec": sec, "nsec": nsec},
+            "level": 3 if raised else 2,  # WARNING, INFO
+            "message": f"agent {agent}: alarm {'raised' if raised else 'cleared'} at k={k}, {text}",
+            "name": f"mfdiag.{self.method}",
+            "file": "",
+            "line": 0,
+        }
+        self.mcap.add_message(self.alarm_ch, t_ns, dump_message(log), t_ns, k)
+
+    def close(self) -> tuple[Path, ...]:
+        """Finish every file and give it its final name."""
+        self.est_pq.close()
+        self.alarm_pq.close()
+        self.mcap.finish()
+        self.mcap_file.close()
+        for name in DIAGNOSIS_FILES:
+            os.replace(self.tmp[name], self.out / name)
+        return tuple(self.out / name for name in DIAGNOSIS_FILES)
+
+
+class BackgroundWriter:
+    """A :class:`DiagnosisWriter` in a forked process, so that encoding and writing the
+    outputs runs on a second core beside reading and diagnosing.
+
+    Blocks go through a bounded queue (back-pressure: at most ``depth`` blocks in flight,
+    so memory stays bounded). The child ignores SIGINT: on Ctrl-C the parent sends what it
+    has and the child finishes the files. Errors in the child come back from :meth:`close`.
+    """
+
+    def __init__(
+        self, out: Path, n: int, method: str, meta: dict[str, str], depth: int = 4
+    ) -> None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("fork")
+        self._queue: Any = ctx.Queue(maxsize=depth)
+        self._reply: Any = ctx.Queue()
+        self._proc = ctx.Process(
+            target=_writer_main, args=(out, n, method, meta, self._queue, self._reply), daemon=True
+        )
+        self._proc.start()
+
+    def write(self, b: Block) -> None:
+        import queue
+
+        while True:
+            try:
+                self._queue.put(b, timeout=0.5)
+                return
+            except queue.Full:
+                if not self._proc.is_alive():
+                    raise OSError("the output writer process died") from None
+
+    def close(self) -> tuple[Path, ...]:
+        self.write({})  # the sentinel: finish the files
+        ok, value = self._reply.get()
+        self._proc.join()
+        if not ok:
+            raise OSError(value)
+        return tuple(value)
+
+    @staticmethod
+    def available() -> bool:
+        import multiprocessing as mp
+        import sys
+
+        return sys.platform == "linux" and "fork" in mp.get_all_start_methods()
+
+
+def _writer_main(
+    out: Path, n: int, method: str, meta: dict[str, str], blocks: Any, reply: Any
+) -> None:
+    import ctypes
+    import signal
+
+    # the parent decides when to stop: Ctrl-C, TERM and HUP go to it, and it closes us
+    for name in ("SIGINT", "SIGTERM", "SIGHUP"):
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), signal.SIG_IGN)
+    try:  # and if the parent is killed outright, we die with it (Linux prctl PDEATHSIG)
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))
+    except (OSError, AttributeError):
+        pass
+    try:
+        w = DiagnosisWriter(out, n, method, meta)
+        while True:
+            b = blocks.get()
+            if not b:
+                break
+            w.write(b)
+        reply.put((True, w.close()))
+    except Exception as exc:  # reported to the parent, which prints one line
+        reply.put((False, f"{type(exc).__name__}: {exc}"))
