@@ -39,7 +39,7 @@ from mfdiag.knobs import (
 from mfdiag.params import Params
 from mfdiag.pipeline.monitor import Monitor, run_monitor
 
-__all__ = ["PENALTY", "TuneResult", "objective", "tune"]
+__all__ = ["PENALTY", "TuneResult", "objective", "total_objective", "tune"]
 
 PENALTY = 1e9
 
@@ -105,8 +105,17 @@ class TuneResult:
 _CONTEXT: dict[str, Any] = {}
 
 
-def _init(target: str, scenario: Scenario, base: Params, data: SimResult | None) -> None:
-    _CONTEXT.update(target=target, scenario=scenario, base=base, data=data)
+#: (scenario, run) pairs tuned on: the run is None for a controller (it makes its own)
+Runs = Sequence[tuple[Scenario, SimResult | None]]
+
+
+def _init(target: str, runs: Runs, base: Params) -> None:
+    _CONTEXT.update(target=target, runs=runs, base=base)
+
+
+def total_objective(target: str, runs: Runs, params: Params) -> float:
+    """The objective summed over the runs (each at most :data:`PENALTY`-graded)."""
+    return sum(objective(target, sc, params, data) for sc, data in runs)
 
 
 def _evaluate(x: Sequence[float]) -> float:
@@ -121,7 +130,7 @@ def _evaluate_point(x: Sequence[float]) -> float:
         params = with_values(c["base"], knobs, [k.value(v) for k, v in zip(knobs, x, strict=True)])
     except ValueError:  # a point the stage refuses (e.g. λ4 >= 2 λ5)
         return PENALTY
-    return objective(c["target"], c["scenario"], params, c["data"])
+    return total_objective(c["target"], c["runs"], params)
 
 
 def tune(
@@ -135,11 +144,14 @@ def tune(
     start: Sequence[float] | None = None,
     method: str = "cmaes",
     data: SimResult | None = None,
+    train: Runs | None = None,
 ) -> TuneResult:
     """Tune ``target`` on ``scenario`` with ``budget`` objective evaluations.
 
     ``start`` (parameter values) defaults to ``base``'s; ``data`` (monitor targets) to the
-    MF-DSMC run of ``scenario`` under ``base``.
+    MF-DSMC run of ``scenario`` under ``base``. ``train``: tune on these (scenario, run)
+    pairs instead, the objective summed over them (a run of None for a monitor target is
+    the MF-DSMC run of its scenario under ``base``); ``scenario`` is then not used.
     """
     target = ALIASES.get(target, target)
     if target not in KNOBS:
@@ -148,14 +160,21 @@ def tune(
         raise ValueError(f"budget must be >= 1 evaluation, got {budget}")
     base = base or Params()
     knobs = KNOBS[target]
-    if data is None and ROLE[target] != "controller":
-        data = simulate(base.apply(scenario), "mf-dsmc")
+    monitor_target = ROLE[target] != "controller"
+    if train is not None and method != "cmaes":
+        raise ValueError("tuning on a training set needs --method cmaes")
+    runs = list(train) if train is not None else [(scenario, data)]
+    runs = [
+        (sc, simulate(base.apply(sc), "mf-dsmc") if d is None and monitor_target else d)
+        for sc, d in runs
+    ]
+    data = runs[0][1]
     x0 = [k.coordinate(v) for k, v in zip(knobs, start or values_of(base, knobs), strict=True)]
-    _init(target, scenario, base, data)
+    _init(target, runs, base)
     t0 = time.perf_counter()
     start_obj = _evaluate(x0)
     if method == "cmaes":
-        history, best_x = _cmaes(x0, budget, seed, workers, (target, scenario, base, data))
+        history, best_x = _cmaes(x0, budget, seed, workers, (target, runs, base))
     elif method == "ddpg":
         from mfdiag.rl import ddpg_tune
 

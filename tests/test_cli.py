@@ -194,6 +194,7 @@ def test_methods_lists_the_registry() -> None:
         ("mf-dsmc", "controller"), ("mfac", "controller"), ("mf-dsmo", "detector"),
         ("kf", "detector"), ("lfd", "detector"), ("mf-dfosme", "estimator"),
         ("ref28", "estimator"), ("kf", "estimator"), ("lfd", "estimator"),
+        ("mfac-fair", "controller"), ("ref28-local", "estimator"),  # issue 13's fair variants
     }  # fmt: skip
     dsmo = next(m for m in listing if m["name"] == "mf-dsmo")
     lam4 = next(p for p in dsmo["params"] if p["name"] == "lam4")

@@ -33,10 +33,23 @@ def reproduce(
         bool, typer.Option(help="Tune every method with the same tuner and budget first.")
     ] = False,
     method: Annotated[str, typer.Option(help="With --tuned: cmaes or ddpg.")] = "cmaes",
-    budget: Annotated[int, typer.Option(help="With --tuned: evaluations per method.")] = 200,
+    budget: Annotated[
+        int | None,
+        typer.Option(help="With --tuned or --fair: evaluations per method (200; --fair: 100)."),
+    ] = None,
     seed: Annotated[int, typer.Option(help="With --tuned: the tuner's seed.")] = 0,
+    fair: Annotated[
+        bool,
+        typer.Option(
+            help="Table I three ways (paper parameters, equal tuning, equal information; "
+            "tuned out of sample over tuner seeds 0-2) and ablations: table1-fair.json."
+        ),
+    ] = False,
 ) -> None:
     """Run the paper's Section 6 setup and print Table I beside the paper's values."""
+    if fair:
+        _reproduce_fair(out, as_json, budget or 100)
+        return
     from mfdiag.datasets.scenario import Scenario
     from mfdiag.reproduce import (
         format_table,
@@ -51,14 +64,14 @@ def reproduce(
         from mfdiag.params import write_params
 
         try:
-            comparison, best, runs = reproduce_tuned(method, budget, seed)
+            comparison, best, runs = reproduce_tuned(method, budget or 200, seed)
         except ValueError as exc:
             raise _fail("reproduce", str(exc)) from None
         out.mkdir(parents=True, exist_ok=True)
         write_params(
             best,
             out / "tuned-params.toml",
-            f"mfdiag reproduce --tuned --method {method} --budget {budget}",
+            f"mfdiag reproduce --tuned --method {method} --budget {budget or 200}",
         )
         result = {**comparison, "tuning": runs}
         write_text(out / "table1-tuned.json", json.dumps(result, indent=2) + "\n")
@@ -267,3 +280,22 @@ def methods(
         tuned = ", ".join(p["name"] for p in m["params"] if "bounds" in p) or "-"
         table.add_row(m["name"], m["role"], tuned, m["equations"])
     Console().print(table)
+
+
+def _reproduce_fair(out: Path, as_json: bool, budget: int) -> None:
+    import os
+
+    from mfdiag._io import write_text
+    from mfdiag.fair import format_fair, reproduce_fair
+
+    try:
+        table = reproduce_fair(budget=budget, workers=os.cpu_count() or 1)
+    except ValueError as exc:
+        raise _fail("reproduce", str(exc)) from None
+    out.mkdir(parents=True, exist_ok=True)
+    write_text(out / "table1-fair.json", json.dumps(table, indent=2) + "\n")
+    if as_json:
+        sys.stdout.write(json.dumps(table, indent=2) + "\n")
+    else:
+        typer.echo(format_fair(table))
+        typer.echo(f"\nwrote {out / 'table1-fair.json'}")

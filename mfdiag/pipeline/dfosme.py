@@ -5,6 +5,15 @@ follows Q with a fractional memory D = Δ^α Q of length L (11):
 
     σ_F(k) = M [λ7 Q(k) + λ8 D(k-1)]                                   (55)
     F̂(k) = F̂(k-1) + Q(k) + (λ8/λ7)(D(k) - D(k-1)) + λ9 sign(σ_F(k))      (61')
+
+(61') is the printed (61) made incremental (D10); it does not solve the reaching law (57)
+for any rate (σ_F(k+1)/σ_F(k) runs from -0.49 to -1.04 on a perfect model). ``reach`` = q
+in (0, 1] gives the law that does, from σ_F(k+1) = (1 - q) σ_F(k) with a constant fault
+and a perfect data model (D3):
+
+    F̂(k) = F̂(k-1) + q Q(k) + (λ8/λ7)(D(k) - (1 - q) D(k-1)) + λ9 sign(σ_F(k))  (61-q)
+
+The default ``reach`` = 0 keeps (61'), so Table I stays the paper's method as D10 reads it.
 """
 
 from __future__ import annotations
@@ -39,7 +48,8 @@ class MFDFOSMEParams:
     """MF-DFOSME parameters (Section 6.2: λ7 = 0.98, λ8 = 0.34, λ9 = 0.001, α = 0.14, L = 100).
 
     ``anchor`` is η of (47'), in [0, 1); for the first ``warmup`` steps the estimate is
-    held at zero and x̂ follows the measurement (D13).
+    held at zero and x̂ follows the measurement (D13). ``reach``: 0 for (61'), q in (0, 1]
+    for the law (61-q) derived from the reaching law (57) (module docstring).
     """
 
     lam7: float = 0.98
@@ -49,10 +59,12 @@ class MFDFOSMEParams:
     memory: int = 100
     anchor: float = DEFAULT_ANCHOR
     warmup: int = DEFAULT_WARMUP
+    reach: float = 0.0
 
     def __post_init__(self) -> None:
+        check_range("reach", self.reach, 0.0, 1.0, open_low=False)
         check_positive("lam7", self.lam7)
-        check_positive("lam8", self.lam8)
+        check_positive("lam8", self.lam8, allow_zero=True)  # 0: no fractional term
         check_positive("lam9", self.lam9, allow_zero=True)
         check_range("alpha", self.alpha, 0.0, 1.0, open_low=True)
         if not (isinstance(self.memory, int) and self.memory >= 1):
@@ -73,8 +85,14 @@ def _update(p: MFDFOSMEParams, s: EstimatorState, q: Array, theta: Array) -> tup
     d = gl.step(q)
     # (55): σ_F(k) = M [λ7 Q(k) + λ8 Δ^α Q(k-1)]
     sigma = s.m @ (p.lam7 * q + p.lam8 * d_prev)
-    # (61'): the fault estimate moves by the error plus the fractional memory term
-    f_hat = s.f_hat + q + (p.lam8 / p.lam7) * (d - d_prev) + p.lam9 * np.sign(sigma)
+    if p.reach == 0.0:
+        # (61'): the fault estimate moves by the error plus the fractional memory term
+        f_hat = s.f_hat + q + (p.lam8 / p.lam7) * (d - d_prev) + p.lam9 * np.sign(sigma)
+    else:
+        # (61-q): solves σ_F(k+1) = (1 - q) σ_F(k) of (57), q = reach
+        c = p.reach
+        memory = (p.lam8 / p.lam7) * (d - (1.0 - c) * d_prev)
+        f_hat = s.f_hat + c * q + memory + p.lam9 * np.sign(sigma)
     return f_hat, (gl, d)
 
 

@@ -366,6 +366,8 @@ METHODS = (
         knobs=(
             Knob(("monitor", "kf", "q_scale"), 1e-2, 1e2, log=True),
             Knob(("monitor", "kf", "r_scale"), 1e-2, 1e2, log=True),
+            # q_f / q: how fast the fault state may move (equal tuning, issue 13)
+            Knob(("monitor", "kf", "fault_q"), 1e-2, 1e2, log=True),
         ),
         **_COMMON,
     ),

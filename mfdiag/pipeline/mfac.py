@@ -80,6 +80,8 @@ METHODS = (
         equations="(16)-(17) distributed error, (66) law, (3) PPD",
         knobs=(
             Knob(("mfac", "xi"), 1e-3, 2.0),
+            # μ, Hou's λ: MFAC's own weight on Δu (equal tuning, issue 13)
+            Knob(("mfac", "mu"), 1e-3, 10.0, log=True),
             Knob(("mfac", "ppd", "nu"), 0.01, 2.0),
             Knob(("mfac", "ppd", "rho"), 0.01, 5.0),
         ),

@@ -172,7 +172,17 @@ def _registry() -> tuple[Method, ...]:
 
 #: the listing order: the paper's methods, its baselines, then mfdiag's own; a new
 #: method not named here is listed after these, by name
-ORDER = ("mf-dsmc", "mfac", "mf-dsmo", "kf", "mf-dfosme", "ref28", "lfd")
+ORDER = (
+    "mf-dsmc",
+    "mfac",
+    "mfac-fair",
+    "mf-dsmo",
+    "kf",
+    "mf-dfosme",
+    "ref28",
+    "ref28-local",
+    "lfd",
+)
 
 
 def rank(name: str) -> tuple[int, str]:
