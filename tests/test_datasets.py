@@ -98,7 +98,9 @@ def test_bad_specs_are_refused_naming_the_key(tmp_path: Path, text: str, words: 
 def test_dataset_reads_back_with_types_and_matches_single_runs(serial: Path) -> None:
     d = pads.dataset(serial / "data", format="parquet", partitioning="hive")
     assert set(d.schema.names) >= {"scenario_id", "k", "agent", "u", "y", "true_fault",
-                                   "faulty", "fault_kind", "noise_std"}  # fmt: skip
+                                   "faulty", "fault_kind", "noise_std", "fault_kind_part",
+                                   "noise_std_part"}  # fmt: skip
+    assert str(d.schema.field("noise_std").type) == "double"
     df = pd.read_parquet(serial / "data")
     assert str(df["k"].dtype) == "int32" and str(df["faulty"].dtype) == "bool"
     assert df.groupby("scenario_id").size().eq(300 * 3).all()
@@ -219,3 +221,69 @@ def test_info_validate_and_mcap(serial: Path, tmp_path: Path) -> None:
     assert len(logs) == 4
     rep = runner.invoke(app, ["replay", str(logs[0]), "--out", str(tmp_path / "r"), "--json"])
     assert rep.exit_code == 0 and json.loads(rep.stdout)["steps"] == 300
+
+
+def test_partition_filters_agree_in_pyarrow_duckdb_and_polars(serial: Path) -> None:
+    """The partition axes are typed columns of the rows (noise_std a float); the hive
+    directories are text labels KEY_part=VALUE. DuckDB read noise_std=0.01 as the text
+    '0.01', so `noise_std = 0` matched both noise levels (4,800 rows instead of 2,400)."""
+    duckdb = pytest.importorskip("duckdb")
+    pl = pytest.importorskip("polars")
+    glob = str(serial / "data" / "**" / "*.parquet")
+    want = 12 * 900  # 12 of the 24 scenarios are noise-free, 900 rows each
+    d = pads.dataset(serial / "data", format="parquet", partitioning="hive")
+    assert d.to_table(filter=pads.field("noise_std") == 0.0).num_rows == want
+    sql = f"SELECT count(*), any_value(typeof(noise_std)) FROM read_parquet('{glob}', hive_partitioning = true) WHERE noise_std = 0"  # noqa: E501
+    assert duckdb.sql(sql).fetchall() == [(want, "DOUBLE")]
+    frame = pl.scan_parquet(glob, hive_partitioning=True)
+    assert frame.filter(pl.col("noise_std") == 0).select(pl.len()).collect().item() == want
+    kinds = frame.filter(pl.col("fault_kind") == "bias").select(pl.len()).collect().item()
+    assert kinds == 8 * 900
+
+
+def test_resume_reruns_only_missing_or_damaged_tasks(
+    serial: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A finished run is not rerun (a full rerun writes the same bytes, so only a count
+    can tell); a deleted part, or a damaged marker, reruns its task alone."""
+    import shutil
+
+    import mfdiag.datasets.generate as gen
+
+    spec = load_spec(spec_file(tmp_path))
+    out = tmp_path / "out"
+    shutil.copytree(serial, out)
+    calls: list[str] = []
+    real = gen.run_task
+
+    def counted(sd: dict, task: gen.Task, o: Path, mcap: bool) -> dict:
+        calls.append(task.id)
+        return real(sd, task, o, mcap)
+
+    monkeypatch.setattr(gen, "run_task", counted)
+    generate(spec, out)
+    assert calls == []
+    part = sorted((out / "data").rglob("*.parquet"))[0]
+    part.unlink()
+    marker = sorted((out / "tasks").glob("*.json"))[-1]
+    marker.write_text("{broken")
+    generate(spec, out)
+    owner = next(m.stem for m in (serial / "tasks").glob("*.json")
+                 if str(part.relative_to(out)) in m.read_text())  # fmt: skip
+    assert sorted(calls) == sorted({owner, marker.stem})
+    assert same_tree(serial, out) and validate(out) == []
+
+
+def test_damaged_spec_or_manifest_is_one_line(serial: Path, tmp_path: Path) -> None:
+    import shutil
+
+    out = tmp_path / "out"
+    shutil.copytree(serial, out)
+    (out / "spec.json").write_text("{bad")
+    runner = CliRunner()
+    res = runner.invoke(app, ["datasets", "generate", str(spec_file(tmp_path)), "--out", str(out)])
+    assert res.exit_code == 3 and "spec.json" in res.output and "Traceback" not in res.output
+    assert any("spec.json" in p for p in validate(out))
+    (out / "manifest.json").write_text('{"rows": "many"}')
+    res = runner.invoke(app, ["datasets", "info", str(out)])
+    assert res.exit_code == 3 and "manifest.json" in res.output

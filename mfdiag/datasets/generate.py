@@ -280,7 +280,12 @@ def run_task(spec_dict: dict[str, Any], task: Task, out: Path, mcap: bool) -> di
                      "rows": k_n * n if loop.diverged_at[i] < 0 else 0})  # fmt: skip
     ref_col = np.repeat(np.array(ref), n)
     for values, idx in sorted(parts.items(), key=lambda kv: json.dumps(kv[0])):
-        rel = Path("data", *(f"{k}={v}" for k, v in zip(spec.partition_by, values, strict=True)))
+        # the directory key is KEY_part, text; the typed value is a column of the rows, so
+        # pyarrow, DuckDB and polars all filter on the same float (a hive key read as text
+        # made DuckDB's noise_std = 0 match 0.01 too)
+        rel = Path(
+            "data", *(f"{k}_part={v}" for k, v in zip(spec.partition_by, values, strict=True))
+        )
         (out / rel).mkdir(parents=True, exist_ok=True)
         m = len(idx)
         table = pa.table(
@@ -297,6 +302,10 @@ def run_task(spec_dict: dict[str, Any], task: Task, out: Path, mcap: bool) -> di
                 "true_fault": arr["fault"][idx].ravel(),
                 "faulty": arr["faulty"][idx].ravel(),
                 "true_output": arr["o"][idx].ravel(),
+                **{
+                    key: np.full(m * k_n * n, value)
+                    for key, value in zip(spec.partition_by, values, strict=True)
+                },
             }
         )
         name = rel / f"part-{task.id}.parquet"
@@ -352,10 +361,11 @@ def generate(
 
     Raises ConfigError if ``out`` holds a run of a different spec.
     """
+    out = out.resolve()  # Dask workers run elsewhere: a relative path would be theirs
     out.mkdir(parents=True, exist_ok=True)
     spec_file = out / "spec.json"
     if spec_file.exists():
-        old = json.loads(spec_file.read_text(encoding="utf-8"))
+        old = _read_json(spec_file, "the run's spec")
         if old.get("spec_hash") != spec.digest:
             raise ConfigError(
                 f"{out}: holds a run of another spec (hash {str(old.get('spec_hash'))[:12]}, this "
@@ -365,7 +375,7 @@ def generate(
         _write_json(spec_file, {"spec_hash": spec.digest, "spec": spec.as_dict()})
     for tmp in out.rglob("*.tmp"):  # leftovers of an interrupted run
         tmp.unlink()
-    todo = [t for t in tasks(spec) if not (out / "tasks" / f"{t.id}.json").exists()]
+    todo = [t for t in tasks(spec) if not _done(out, t)]
     sd = spec.as_dict()
     for n_done in _execute(todo, sd, out, mcap, workers, client):
         if on_task is not None:
@@ -399,11 +409,44 @@ def _execute(todo: list[Task], sd: dict[str, Any], out: Path, mcap: bool, worker
                 raise
 
 
+def _read_json(path: Path, what: str) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ConfigError(
+            f"{path}: {what} is unreadable ({exc}); the directory is damaged: choose a new "
+            "--out, or delete it to start over"
+        ) from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: {what} is not a JSON object; choose a new --out")
+    return data
+
+
+def _done(out: Path, task: Task) -> bool:
+    """Whether ``task`` is done: its marker reads and every file it lists is there with its
+    checksum. A task whose marker or files are damaged or gone is run again (it writes the
+    same bytes); its marker is removed first."""
+    marker = out / "tasks" / f"{task.id}.json"
+    if not marker.exists():
+        return False
+    try:
+        data = json.loads(marker.read_text(encoding="utf-8"))
+        ok = data["task"] == task.id and all(
+            (out / f["path"]).is_file() and _sha256(out / f["path"]) == f["sha256"]
+            for f in data["files"]
+        )
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError):
+        ok = False
+    if not ok:
+        marker.unlink()
+    return ok
+
+
 def _finish(spec: GridSpec, out: Path) -> dict[str, Any]:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    markers = [json.loads((out / "tasks" / f"{t.id}.json").read_text()) for t in tasks(spec)]
+    markers = [_read_json(out / "tasks" / f"{t.id}.json", "a task marker") for t in tasks(spec)]
     scenarios = sorted((s for m in markers for s in m["scenarios"]), key=lambda s: s["id"])
     files = sorted((f for m in markers for f in m["files"]), key=lambda f: f["path"])
     manifest = {
@@ -480,16 +523,29 @@ def validate(out: Path) -> list[str]:
         problems.append(f"{out}: files hold {total} rows, manifest says {manifest['rows']}")
     if pq.ParquetFile(out / "scenarios.parquet").metadata.num_rows != manifest["scenarios"]:
         problems.append(f"{out / 'scenarios.parquet'}: scenario count differs from the manifest")
+    try:
+        spec_hash = _read_json(out / "spec.json", "the run's spec").get("spec_hash")
+    except ConfigError as exc:
+        problems.append(str(exc))
+    else:
+        if spec_hash != manifest["spec_hash"]:
+            problems.append(f"{out / 'spec.json'}: spec hash differs from the manifest")
     return problems
 
 
+#: what a manifest must hold, and of which type
+_MANIFEST = {"mfdiag_version": str, "spec_hash": str, "spec": dict, "scenarios": int,
+             "rows": int, "files": list, "per_scenario": list}  # fmt: skip
+
+
 def _manifest(out: Path) -> dict[str, Any]:
-    try:
-        manifest: dict[str, Any] = json.loads((out / "manifest.json").read_text("utf-8"))
-        return manifest
-    except FileNotFoundError:
-        raise ConfigError(
-            f"{out}: no manifest.json; the run is unfinished (rerun it to resume)"
-        ) from None
-    except ValueError as exc:
-        raise ConfigError(f"{out / 'manifest.json'}: unreadable ({exc})") from None
+    if not (out / "manifest.json").exists():
+        raise ConfigError(f"{out}: no manifest.json; the run is unfinished (rerun it to resume)")
+    manifest = _read_json(out / "manifest.json", "the manifest")
+    for key, kind in _MANIFEST.items():
+        if not isinstance(manifest.get(key), kind):
+            raise ConfigError(
+                f"{out / 'manifest.json'}: {key!r} is missing or not a {kind.__name__}; "
+                "the dataset is damaged (rerun datasets generate to rebuild it)"
+            )
+    return manifest
