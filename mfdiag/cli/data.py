@@ -57,9 +57,11 @@ def datasets_generate(
             ) from None
         try:
             client = Client(scheduler, timeout=10)
-        except OSError as exc:
+        except (OSError, ValueError, TypeError) as exc:  # unreachable, or not an address
             raise _fail(
-                "datasets generate", f"cannot reach the Dask scheduler {scheduler}: {exc}"
+                "datasets generate",
+                f"cannot reach the Dask scheduler {scheduler!r}: {exc} (give HOST:PORT, "
+                "e.g. tcp://127.0.0.1:8786)",
             ) from None
     n_workers = workers or os.cpu_count() or 1
     total = sum(len(t.params) for t in tasks(grid))
