@@ -94,10 +94,12 @@ def run_regress(
                 raise ValueError("no 'metrics' table or 'suite_hash'")
         except FileNotFoundError:
             raise RegressError(
-                f"{baseline_path}: no baseline; create one with --update-baseline"
+                f"{baseline_path}: no baseline (the default is the mfdiag checkout's; from "
+                "elsewhere give --baseline FILE, or create one with --update-baseline)"
             ) from None
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise RegressError(f"{baseline_path}: not a baseline file ({exc})") from None
+        _check_entries(old["metrics"], baseline_path)
         if old["suite_hash"] != digest and not update:
             raise RegressError(
                 f"{baseline_path}: the suite {name!r} changed since this baseline was written "
@@ -124,6 +126,34 @@ def run_regress(
     if any(f.status == "regression" for f in findings):
         return EXIT_REGRESSION, findings, header
     return EXIT_OK, findings, header
+
+
+def _number(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _check_entries(metrics: dict[str, Any], path: Path) -> None:
+    """Every baseline entry: a finite value or null, finite tolerances >= 0, a direction.
+    A NaN would never regress (every comparison with it is false)."""
+    for sc, methods in metrics.items():
+        if not isinstance(methods, dict):
+            raise RegressError(f"{path}: {sc}: not a table of methods")
+        for method, entries in methods.items():
+            if not isinstance(entries, dict):
+                raise RegressError(f"{path}: {sc} / {method}: not a table of metrics")
+            for metric, e in entries.items():
+                where = f"{path}: {sc} / {method} / {metric}"
+                if not isinstance(e, dict):
+                    raise RegressError(f"{where}: not a baseline entry")
+                if e.get("value") is not None and not _number(e.get("value")):
+                    raise RegressError(f"{where}: value {e.get('value')!r} is not a number")
+                if (
+                    not (_number(e.get("abs")) and _number(e.get("rel")))
+                    or min(e["abs"], e["rel"]) < 0
+                ):
+                    raise RegressError(f"{where}: tolerances abs and rel must be numbers >= 0")
+                if e.get("better") not in ("lower", "higher"):
+                    raise RegressError(f"{where}: better must be 'lower' or 'higher'")
 
 
 def suite_hash(name: str, score_from: int, scenarios: list[SuiteScenario]) -> str:

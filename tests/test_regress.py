@@ -82,6 +82,54 @@ def test_mismatches_block_with_exit_3(small: tuple[Path, Path], tmp_path: Path) 
             run_regress(suite, tmp_path / "bad.json", tmp_path / "r")
 
 
+def test_a_nan_in_the_baseline_is_refused(small: tuple[Path, Path], tmp_path: Path) -> None:
+    """A NaN value never regresses (every comparison with it is false): exit 3 naming it."""
+    suite, baseline = small
+    data = json.loads(baseline.read_text())
+    data["metrics"]["table1/paper"]["mfac"]["tracking_rmse"]["value"] = float("nan")
+    (tmp_path / "nan.json").write_text(json.dumps(data))
+    with pytest.raises(RegressError, match="mfac / tracking_rmse: value nan is not a number"):
+        run_regress(suite, tmp_path / "nan.json", tmp_path / "r")
+    data["metrics"]["table1/paper"]["mfac"]["tracking_rmse"] = {"value": 0.1, "better": "up",
+                                                                "abs": 0.0, "rel": 0.0}  # fmt: skip
+    (tmp_path / "dir.json").write_text(json.dumps(data))
+    with pytest.raises(RegressError, match="better must be"):
+        run_regress(suite, tmp_path / "dir.json", tmp_path / "r")
+
+
+def test_sigterm_during_update_leaves_the_baseline(small: tuple[Path, Path], tmp_path: Path):
+    """SIGTERM to `mfdiag regress --update-baseline` while it scores: exit 130, the old
+    baseline byte for byte, no report, and no process of it left running."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    suite, baseline = small
+    copy = tmp_path / "baseline.json"
+    copy.write_bytes(baseline.read_bytes())
+    out = tmp_path / "r"
+    exe = [sys.executable, "-c", "from mfdiag.cli import main; main()"]
+    proc = subprocess.Popen(
+        [*exe, "regress", str(suite), "--baseline", str(copy), "--out", str(out),
+         "--update-baseline"],
+        env={**os.environ, "TERM": "dumb"}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 60
+    while not (out / "replays").exists() and time.monotonic() < deadline:
+        time.sleep(0.02)  # wait until it is replaying
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted; no report and no baseline written" in err and "Traceback" not in err
+    assert copy.read_bytes() == baseline.read_bytes()
+    assert not (out / "report.json").exists()
+    left = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout
+    assert left.strip() == "", f"processes left: {left}"
+
+
 def test_cli_exit_codes(small: tuple[Path, Path], tmp_path: Path) -> None:
     suite, baseline = small
     runner = CliRunner()

@@ -689,3 +689,24 @@ def test_follow_gives_up_on_a_log_that_stops_growing(logdir: Path, tmp_path: Pat
     assert time.monotonic() - t0 < 20
     assert res.error is not None and res.error.exit_code == EXIT_DAMAGED_LOG
     assert "has not grown for 0.3 s" in str(res.error) and 0 < res.steps < 400
+
+
+def test_a_graph_too_large_to_build_is_refused_before_allocating(tmp_path: Path) -> None:
+    """Metadata declaring a random graph of 200,000 agents: replay used to allocate 37 GiB
+    before its first step; now exit 3 with one line, before any allocation."""
+    from typer.testing import CliRunner
+
+    from mfdiag.cli import app
+    from mfdiag.logs import LogMeta, Row
+
+    table = Scenario.paper().to_dict()
+    table["topology"] = {"preset": "random", "n": 200_000}
+    w = LogWriter(tmp_path / "huge", LogMeta(table, "mf-dsmc", 0, 100_000_000, 3))
+    z = np.zeros(3)
+    for k in range(5):
+        w.write(Row(k, z, z, z, 0.0, z, np.zeros(3, dtype=bool)))
+    w.close()
+    res = CliRunner().invoke(app, ["replay", str(tmp_path / "huge" / "log.mcap"), "--out",
+                                   str(tmp_path / "o")])  # fmt: skip
+    assert res.exit_code == 3 and "200000 agents" in res.output
+    assert len(res.output.strip().splitlines()) == 1

@@ -29,7 +29,6 @@ from mfdiag.logs.records import (
     Source,
     decode_metadata,
 )
-from mfdiag.pipeline.topology import Topology
 
 Array = NDArray[np.float64]
 
@@ -195,7 +194,7 @@ def _mcap_source(path: Path, records: _Records, mapping: Mapping) -> Source:
     native = bool(metadata) and not mapping.has_mcap_fields
     if native:
         n = int(metadata["n_agents"])
-        topo = Topology.from_dict(metadata["scenario"]["topology"])
+        topo = metadata["topology"]
         u_specs: tuple[str, ...] = (f"{TOPIC_IO}:u",)
         y_specs: tuple[str, ...] = (f"{TOPIC_IO}:y",)
         ref_spec: str | None = f"{TOPIC_IO}:reference"

@@ -13,6 +13,7 @@ import numpy as np
 import orjson
 from numpy.typing import NDArray
 
+from mfdiag._config import ConfigError
 from mfdiag.exits import EXIT_BAD_INPUT, EXIT_DAMAGED_LOG
 from mfdiag.pipeline.topology import Topology
 
@@ -130,8 +131,13 @@ def decode_metadata(path: Path, meta: dict[str, str]) -> dict[str, Any]:
         out: dict[str, Any] = dict(meta)
         out["scenario"] = json.loads(meta["scenario"])
         int(meta["n_agents"])
+        # the topology is built here, once, so a graph the metadata cannot give (one too
+        # large to build, a bad table) is refused before any step
+        out["topology"] = Topology.from_dict(out["scenario"]["topology"], "its topology")
         return out
-    except (KeyError, ValueError) as exc:
+    except ConfigError as exc:
+        raise LogError(f"{path}: the log's metadata: {exc}", EXIT_BAD_INPUT) from None
+    except (KeyError, ValueError, TypeError) as exc:
         raise LogError(f"{path}: mfdiag metadata unreadable ({exc})", EXIT_BAD_INPUT) from None
 
 

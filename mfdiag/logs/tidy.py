@@ -16,7 +16,6 @@ from numpy.typing import NDArray
 from mfdiag.exits import EXIT_BAD_INPUT, EXIT_DAMAGED_LOG
 from mfdiag.logs.mapping import UNIT_NS, Mapping, default_topology
 from mfdiag.logs.records import LogError, LogStep, Source, decode_metadata
-from mfdiag.pipeline.topology import Topology
 
 Array = NDArray[np.float64]
 
@@ -108,7 +107,7 @@ def open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) -> 
     if mapping.topology is not None:
         topo, topo_from = mapping.topology, "mapping"
     elif native:
-        topo, topo_from = Topology.from_dict(metadata["scenario"]["topology"]), "log"
+        topo, topo_from = metadata["topology"], "log"
     else:
         topo, topo_from = default_topology(n), "default"
     if topo.n_agents != n:

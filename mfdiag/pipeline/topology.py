@@ -26,6 +26,9 @@ __all__ = ["DENSE_MAX", "Operator", "Topology", "step_operator"]
 
 #: up to this many agents, per-step matrix products use a dense array
 DENSE_MAX = 32
+#: the most pairs a random graph draws (one uniform number and two indices each)
+RANDOM_PAIRS_MAX = 50_000_000
+RANDOM_MAX_AGENTS = 10_000
 Operator: TypeAlias = sp.csr_array | NDArray[np.float64]
 
 
@@ -289,6 +292,13 @@ class Topology:
             raise ValueError(f"a random graph needs n >= 2 agents, got {n}")
         if not 0 <= p <= 1:
             raise ValueError(f"p must be in [0, 1], got {p}")
+        pairs_n = n * (n - 1) // 2
+        if pairs_n > RANDOM_PAIRS_MAX:  # checked before allocating: 17 bytes per pair
+            raise ValueError(
+                f"a random graph of {n} agents draws all {pairs_n:.3g} pairs "
+                f"({17 * pairs_n / 2**30:.1f} GiB); at most {RANDOM_MAX_AGENTS} agents: give "
+                "a ring, line or star, or the edges, for a fleet this large"
+            )
         rng = np.random.default_rng(seed)
         order = rng.permutation(n)
         parent = order[(rng.random(n - 1) * np.arange(1, n)).astype(int)]
