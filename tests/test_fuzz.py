@@ -62,6 +62,8 @@ def clean(logs: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> di
     for kind, path in logs.items():
         code, text, m = _replay(path, tmp_path_factory.mktemp(f"clean-{kind}"))
         assert code == 0 and m is not None, text
+        assert m["integrity"] == ("none" if kind == "csv" else "checksums")
+        assert ("carries no checksum" in text) == (kind == "csv")  # said once, for CSV
         out[kind] = m
     return out
 

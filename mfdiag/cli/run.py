@@ -200,6 +200,18 @@ def replay(
             '"topology": "default"); give the real one with --topology FILE',
             err=True,
         )
+    if source.integrity != "checksums":
+        what = (
+            "a CSV carries no checksum"
+            if source.integrity == "none"
+            else ("its writer's CRCs are checked where it wrote them")
+        )
+        typer.echo(
+            f"mfdiag replay: note: {log.name} is not an mfdiag log: {what}, so damage that "
+            'still decodes is read as data (metrics.json: "integrity": '
+            f'"{source.integrity}")',
+            err=True,
+        )
     if as_json:
         sys.stdout.write(json.dumps(result.metrics, indent=2) + "\n")
     if result.error is not None:

@@ -156,6 +156,11 @@ class Source:
     progress: Callable[[], tuple[int, int]] = field(repr=False)
     """(done, total) in bytes (MCAP) or rows (Parquet, CSV), for progress bars."""
     has_truth: bool = False
+    integrity: Literal["checksums", "partial", "none"] = "checksums"
+    """What guards the log's bytes: ``checksums`` (an mfdiag log: MCAP chunk CRCs or
+    Parquet page CRCs, and the metadata digest), ``partial`` (another writer's MCAP or
+    Parquet: only the CRCs it chose to write), ``none`` (CSV: damage that still decodes is
+    read as data). Said in metrics.json and, when not ``checksums``, once on stderr."""
     topology_source: Literal["log", "mapping", "default"] = "log"
     """Where the topology came from: the log's metadata, the mapping or ``--topology``,
     or :func:`default_topology` (said in metrics.json: it changes the paper's methods)."""

@@ -119,8 +119,11 @@ def open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) -> 
 
     cut_at = whole_to if kind == "csv" and whole_to < total else None
     steps = _tidy_steps(path, kind, chained(), cols, labels, scale, native, done, cut_at)
+    integrity: Literal["checksums", "partial", "none"] = (
+        "none" if kind == "csv" else "checksums" if metadata else "partial"
+    )
     return Source(path, kind, n, topo, metadata, steps, lambda: (done[0], total), truth,
-                  topo_from)  # fmt: skip
+                  integrity, topo_from)  # fmt: skip
 
 
 def _first_batch(path: Path, batches: Iterator[Any], kind: str) -> Any:

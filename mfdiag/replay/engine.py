@@ -256,6 +256,7 @@ def replay(
         "stopped_by": str(error) if error else ("interrupted" if interrupted else None),
         "has_truth": source.has_truth,
         "topology": source.topology_source,
+        "integrity": source.integrity,
         "detector": opts.detector,
         "estimator": opts.estimator,
         "methods": _merge(
