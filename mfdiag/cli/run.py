@@ -80,6 +80,7 @@ def simulate(
             "simulate", f"cannot write to {out}: {exc.strerror or exc}; choose another --out"
         ) from None
     t0 = time.monotonic()
+    written = 0
     try:
         for s in closed_loop(sc, controller):
             if realtime:
@@ -87,10 +88,17 @@ def simulate(
                 if delay > 0:
                     time.sleep(delay)
             writer.write(s)
+            written += 1
         writer.close()
     except KeyboardInterrupt:
         writer.abort()
-        raise _fail("simulate", "interrupted; no log written", EXIT_INTERRUPTED) from None
+        what = (
+            f"{writer.mcap_path} holds the {written} steps written, unfinished (a replay "
+            "reads them, then exits 4: the log is cut); no log.parquet"
+            if realtime
+            else "no log written"
+        )
+        raise _fail("simulate", f"interrupted; {what}", EXIT_INTERRUPTED) from None
     except OSError as exc:
         writer.abort()
         raise _fail("simulate", f"cannot write to {out}: {exc.strerror or exc}") from None
