@@ -710,3 +710,54 @@ def test_a_graph_too_large_to_build_is_refused_before_allocating(tmp_path: Path)
                                    str(tmp_path / "o")])  # fmt: skip
     assert res.exit_code == 3 and "200000 agents" in res.output
     assert len(res.output.strip().splitlines()) == 1
+
+
+def test_string_labels_on_a_12_ring_diagnose_as_integer_labels(tmp_path: Path) -> None:
+    """robot0 … robot11 on a 12-ring (a bias on robot10): the same diagnoses, bit for bit,
+    as the integer labels 0 … 11; the outputs keep the labels (metrics.json)."""
+    from mfdiag.datasets.scenario import simulate
+
+    sc = Scenario.from_dict({
+        "name": "ring12", "topology": {"preset": "ring", "n": 12}, "o0": [0.0] * 12,
+        "noise_std": 0.01, "seed": 4, "mf_dsmc": {"reach": 0.7},
+        "fault": {"kind": "bias", "agents": [10], "onset": 151, "magnitude": 0.1},
+    })  # fmt: skip
+    topo = sc.topology
+    run = simulate(sc)
+    k, n = run.y.shape
+    frame = pd.DataFrame({"t": np.repeat(np.arange(k), n) * 0.1, "agent": np.tile(np.arange(n), k),
+                          "u": run.u.ravel(), "y": run.y.ravel()})  # fmt: skip
+    ints, text = tmp_path / "ints.csv", tmp_path / "text.csv"
+    frame.to_csv(ints, index=False)
+    frame.assign(agent="robot" + frame["agent"].astype(str)).sample(frac=1.0, random_state=1)\
+        .sort_values("t", kind="stable").to_csv(text, index=False)  # fmt: skip
+    outs = {}
+    for name, path in (("ints", ints), ("text", text)):
+        res = replay(open_log(path, Mapping(time_column="t", time_unit="s", topology=topo)),
+                     tmp_path / name, PAPER)  # fmt: skip
+        assert res.error is None
+        outs[name] = (_read(tmp_path / name), res.metrics)
+    for table in ("estimates", "alarms"):
+        pd.testing.assert_frame_equal(outs["ints"][0][table], outs["text"][0][table])
+    assert outs["text"][1]["agent_labels"] == [f"robot{i}" for i in range(12)]
+    assert outs["ints"][1]["agent_labels"] == [str(i) for i in range(12)]
+
+
+def test_mapping_agents_list_orders_the_agents(tmp_path: Path) -> None:
+    """agents = [...] in a mapping: agent i is the i-th label listed; labels that are not
+    the log's are exit 3, naming both."""
+    rows = [{"t": k, "agent": a, "u": 0.0, "y": {"east": 1.0, "west": 2.0}[a] + k}
+            for k in range(4) for a in ("west", "east")]  # fmt: skip
+    csv = tmp_path / "two.csv"
+    pd.DataFrame(rows).to_csv(csv, index=False)
+    (tmp_path / "m.toml").write_text(
+        'agents = ["west", "east"]\n[columns]\ntime = "t"\ntime_unit = "s"\n'
+    )
+    src = open_log(csv, Mapping.load(tmp_path / "m.toml"))
+    assert next(iter(src.steps)).y.tolist() == [2.0, 1.0] and src.labels == ("west", "east")
+    (tmp_path / "bad.toml").write_text(
+        'agents = ["west", "north"]\n[columns]\ntime = "t"\ntime_unit = "s"\n'
+    )
+    with pytest.raises(LogError, match="not the mapping's") as err:
+        open_log(csv, Mapping.load(tmp_path / "bad.toml"))
+    assert err.value.exit_code == EXIT_BAD_INPUT

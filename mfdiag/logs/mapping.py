@@ -45,8 +45,18 @@ class Mapping:
     is faulty; with ``faulty_column`` the metrics score the log as one of mfdiag's."""
     faulty_column: str | None = None
     topology: Topology | None = None
+    agent_labels: tuple[str, ...] = ()
+    """Parquet/CSV: the agents' labels in the order of agent 0, 1, … (the topology's rows);
+    empty: the labels of the first step in natural order (robot2 before robot10)."""
 
     def __post_init__(self) -> None:
+        if self.agent_labels:
+            if len(set(self.agent_labels)) != len(self.agent_labels):
+                raise ConfigError(f"agents lists a label twice: {list(self.agent_labels)}")
+            if self.n_agents not in (None, len(self.agent_labels)):
+                raise ConfigError(
+                    f"agents lists {len(self.agent_labels)} labels for {self.n_agents} agents"
+                )
         if self.time_unit not in UNIT_NS:
             raise ConfigError(f"time_unit must be one of {sorted(UNIT_NS)}, got {self.time_unit!r}")
         if len(self.u) != len(self.y):
@@ -77,9 +87,16 @@ class Mapping:
         topo = None
         if "topology" in data:
             topo = Topology.from_dict(data["topology"], f"{path}: [topology]")
+        agents = data.get("agents")
+        labels: tuple[str, ...] = ()
+        if isinstance(agents, list):  # the labels themselves, in agent order
+            labels, agents = tuple(str(a) for a in agents), len(agents)
+        elif agents is not None and (isinstance(agents, bool) or not isinstance(agents, int)):
+            raise ConfigError(f"{path}: agents must be a number or a list of labels")
         try:
             return cls(
-                n_agents=data.get("agents"),
+                n_agents=agents,
+                agent_labels=labels,
                 u=_fields(mc.get("u", ()), path, "u"),
                 y=_fields(mc.get("y", ()), path, "y"),
                 reference=mc.get("reference"),

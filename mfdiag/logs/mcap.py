@@ -260,6 +260,7 @@ def _mcap_source(path: Path, records: _Records, mapping: Mapping) -> Source:
         steps=steps,
         progress=lambda: (records.offset, max(path.stat().st_size, records.offset)),
         has_truth=native,
+        labels=tuple(spec.split(":")[0] for spec in u_specs) if len(u_specs) > 1 else (),
         integrity="checksums" if metadata else "partial",
         topology_source=topo_from,
     )

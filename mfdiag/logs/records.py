@@ -156,6 +156,9 @@ class Source:
     progress: Callable[[], tuple[int, int]] = field(repr=False)
     """(done, total) in bytes (MCAP) or rows (Parquet, CSV), for progress bars."""
     has_truth: bool = False
+    labels: tuple[str, ...] = ()
+    """The agents' labels in agent order (a tidy log's agent column, an MCAP log's u
+    topics); empty: the agents are 0 … N-1."""
     integrity: Literal["checksums", "partial", "none"] = "checksums"
     """What guards the log's bytes: ``checksums`` (an mfdiag log: MCAP chunk CRCs or
     Parquet page CRCs, and the metadata digest), ``partial`` (another writer's MCAP or

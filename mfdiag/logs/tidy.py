@@ -98,6 +98,16 @@ def open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) -> 
     t0 = first.column(cols["time"]).to_numpy(zero_copy_only=False)
     a0 = first.column(cols["agent"]).to_numpy(zero_copy_only=False)
     labels = _natural_order(np.unique(a0[t0 == t0[0]]))
+    if mapping.agent_labels:  # the mapping's order; the log must have exactly these
+        given = [str(v) for v in labels.tolist()]
+        if sorted(given) != sorted(mapping.agent_labels):
+            raise LogError(
+                f"{path}: the first step's agents {given[:6]} are not the mapping's "
+                f"{list(mapping.agent_labels)[:6]}; fix agents = [...] in the mapping",
+                EXIT_BAD_INPUT,
+            )
+        by_text = {str(v): v for v in labels.tolist()}
+        labels = np.array([by_text[a] for a in mapping.agent_labels], dtype=labels.dtype)
     n = int(mapping.n_agents or (int(metadata["n_agents"]) if native else len(labels)))
     if len(labels) != n:
         raise LogError(
@@ -122,8 +132,9 @@ def open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) -> 
     integrity: Literal["checksums", "partial", "none"] = (
         "none" if kind == "csv" else "checksums" if metadata else "partial"
     )
+    text = tuple(str(v) for v in labels.tolist())
     return Source(path, kind, n, topo, metadata, steps, lambda: (done[0], total), truth,
-                  integrity, topo_from)  # fmt: skip
+                  () if native else text, integrity, topo_from)  # fmt: skip
 
 
 def _first_batch(path: Path, batches: Iterator[Any], kind: str) -> Any:

@@ -252,6 +252,7 @@ def replay(
         "log": str(source.path),
         "steps": done,
         "n_agents": n,
+        "agent_labels": list(source.labels) or [str(i) for i in range(n)],
         "complete": error is None and not interrupted,
         "stopped_by": str(error) if error else ("interrupted" if interrupted else None),
         "has_truth": source.has_truth,
