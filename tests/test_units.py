@@ -1,0 +1,64 @@
+"""Focused unit tests that a mutation run showed missing: each pins one sign, root or
+index that before only the pinned golden outputs caught."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mfdiag.pipeline.dfosme import MFDFOSMEParams
+from mfdiag.pipeline.kalman import KFParams
+from mfdiag.pipeline.monitor import Monitor, MonitorParams
+from mfdiag.pipeline.ref28 import Ref28, Ref28Params
+from mfdiag.pipeline.topology import Topology
+from mfdiag.replay.metrics import StreamScore
+
+
+def test_missed_detection_rate_counts_only_ready_samples() -> None:
+    """Faulty samples where the detector is not ready are neither missed nor healthy."""
+    sc = StreamScore(1)
+    faulty = np.array([[1], [1], [1], [1], [0], [0]], bool)
+    alarm = np.array([[0], [0], [1], [0], [1], [0]], bool)
+    ready = np.array([False, False, True, True, True, True])
+    sc.update(0, alarm, ready, faulty)
+    d = sc.detection()
+    assert d["missed_detection_rate"] == 0.5  # of the 2 ready faulty samples, 1 missed
+    assert d["false_alarm_rate"] == 0.5  # of the 2 ready healthy samples, 1 alarmed
+
+
+def test_anchor_pulls_the_output_model_towards_the_measurement() -> None:
+    """(47'): x̂(k+1) = x̂(k) + θ̂Δu + η (y(k) - x̂(k)): with η > 0 a constant offset between
+    y and x̂ shrinks by (1 - η) per step, so F̂ forgets it at that rate (D9), not grows."""
+    p = Ref28Params(warmup=1, anchor=0.1)
+    est = Ref28(p, Topology.paper())
+    z = np.zeros(3)
+    est.step(z, np.full(3, 1.5), z)  # warm-up: x̂ follows y = 0
+    est.step(np.ones(3), np.full(3, 1.5), z)  # y jumps to 1: x̂(2) = 0 + 0.1 · (1 - 0)
+    x_hat = est.state.x_hat
+    np.testing.assert_allclose(x_hat, 0.1 * np.ones(3), rtol=1e-12)
+
+
+def test_chi2_gate_is_the_square_root_of_the_quantile() -> None:
+    """The bound is on |ν|/√S, so it is √χ²₁(1 - α): 3.29 for α = 0.001, not 10.83."""
+    from scipy.stats import chi2
+
+    gate = KFParams(alpha=0.001).threshold
+    assert gate == pytest.approx(math.sqrt(chi2.ppf(0.999, 1)), rel=1e-12)
+    assert gate == pytest.approx(3.2905, abs=1e-4)
+
+
+def test_the_estimator_gets_this_steps_input_increment() -> None:
+    """The monitor feeds MF-DFOSME Δu(k) = u(k) - u(k-1) (its model propagates x̂(k+1) with
+    it), and the Kalman filter Δu(k-1): a constant u after a step moves neither again."""
+    p = MonitorParams(mf_dfosme=MFDFOSMEParams(warmup=1, lam9=0.0, anchor=0.0))
+    mon = Monitor(p, Topology.paper())
+    theta0 = p.ppd.theta0
+    mon.step(0, np.zeros(3), np.zeros(3))
+    mon.step(1, np.ones(3), np.zeros(3))  # Δu(1) = 1 enters x̂(2) = θ̂(1) · 1
+    est = mon.state("estimator")
+    np.testing.assert_allclose(est.x_hat, theta0 * np.ones(3), rtol=1e-9)
+    mon.step(2, np.ones(3), np.full(3, theta0))  # y follows: Q(2) = 0, F̂ stays 0
+    res = mon.step(3, np.ones(3), np.full(3, theta0))
+    np.testing.assert_allclose(res.fault_estimate, 0.0, atol=1e-12)
