@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from mfdiag._io import write_text
+from mfdiag._proc import die_with_parent
 from mfdiag.datasets.scenario import BatchLoop, Scenario, SimResult, simulate
 from mfdiag.knobs import (
     ALIASES,
@@ -109,7 +110,9 @@ _CONTEXT: dict[str, Any] = {}
 Runs = Sequence[tuple[Scenario, SimResult | None]]
 
 
-def _init(target: str, runs: Runs, base: Params) -> None:
+def _init(target: str, runs: Runs, base: Params, worker: bool = False) -> None:
+    if worker:  # a pool worker dies with the tuner, even by kill -9
+        die_with_parent()
     _CONTEXT.update(target=target, runs=runs, base=base)
 
 
@@ -202,7 +205,9 @@ def _cmaes(
     history: list[float] = []
     best_x, best_f = list(x0), math.inf
     pool = (
-        ProcessPoolExecutor(workers, initializer=_init, initargs=context) if workers > 1 else None
+        ProcessPoolExecutor(workers, initializer=_init, initargs=(*context, True))
+        if workers > 1
+        else None
     )
     restart = 0
     try:

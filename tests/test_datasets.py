@@ -287,3 +287,31 @@ def test_damaged_spec_or_manifest_is_one_line(serial: Path, tmp_path: Path) -> N
     (out / "manifest.json").write_text('{"rows": "many"}')
     res = runner.invoke(app, ["datasets", "info", str(out)])
     assert res.exit_code == 3 and "manifest.json" in res.output
+
+
+def test_pool_workers_die_with_a_killed_run(tmp_path: Path) -> None:
+    """kill -9 of `datasets generate --workers 2`: its pool workers end with it (they went
+    on writing files before); the same command then finishes a valid dataset."""
+    if not sys.platform.startswith("linux"):
+        pytest.skip("PDEATHSIG is Linux's")
+    spec = spec_file(tmp_path, GRID.replace("n_steps = 300", "n_steps = 6000"))
+    cmd = [sys.executable, "-c", "from mfdiag.cli import main; main()", "datasets", "generate",
+           str(spec), "--out", str(tmp_path / "out"), "--workers", "2"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    children: list[int] = []
+    while time.monotonic() < deadline and proc.poll() is None and len(children) < 2:
+        task = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+        children = [int(c) for c in task.read_text().split()] if task.exists() else []
+        time.sleep(0.05)
+    assert len(children) >= 2, "the pool did not start"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and any(Path(f"/proc/{c}").exists() for c in children):
+        time.sleep(0.05)
+    alive = [c for c in children if Path(f"/proc/{c}").exists()
+             and "zombie" not in Path(f"/proc/{c}/status").read_text().lower()]  # fmt: skip
+    assert alive == []
+    assert subprocess.run(cmd, stderr=subprocess.DEVNULL).returncode == 0
+    assert validate(tmp_path / "out") == []

@@ -28,6 +28,7 @@ import numpy as np
 from mfdiag import __version__
 from mfdiag._config import ConfigError, check_keys, load_toml
 from mfdiag._io import atomic, write_text
+from mfdiag._proc import die_with_parent
 from mfdiag.datasets.faults import FAULT_KINDS, Fault, FaultEntry
 from mfdiag.datasets.plant import PlantParams
 from mfdiag.datasets.scenario import CONTROLLERS, BatchLoop, Scenario
@@ -396,7 +397,8 @@ def _execute(todo: list[Task], sd: dict[str, Any], out: Path, mcap: bool, worker
         for t in todo:
             yield len(run_task(sd, t, out, mcap)["scenarios"])
     else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        # a worker dies with the run, even by kill -9 (it would go on writing files)
+        with ProcessPoolExecutor(max_workers=workers, initializer=die_with_parent) as pool:
             pending = {pool.submit(run_task, sd, t, out, mcap) for t in todo}
             try:
                 while pending:

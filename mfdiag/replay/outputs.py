@@ -249,17 +249,15 @@ class BackgroundWriter:
 def _writer_main(
     out: Path, n: int, method: str, meta: dict[str, str], blocks: Any, reply: Any
 ) -> None:
-    import ctypes
     import signal
+
+    from mfdiag._proc import die_with_parent
 
     # the parent decides when to stop: Ctrl-C, TERM and HUP go to it, and it closes us
     for name in ("SIGINT", "SIGTERM", "SIGHUP"):
         if hasattr(signal, name):
             signal.signal(getattr(signal, name), signal.SIG_IGN)
-    try:  # and if the parent is killed outright, we die with it (Linux prctl PDEATHSIG)
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))
-    except (OSError, AttributeError):
-        pass
+    die_with_parent()  # and if the parent is killed outright, we die with it
     try:
         w = DiagnosisWriter(out, n, method, meta)
         while True:
