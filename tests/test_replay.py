@@ -761,3 +761,25 @@ def test_mapping_agents_list_orders_the_agents(tmp_path: Path) -> None:
     with pytest.raises(LogError, match="not the mapping's") as err:
         open_log(csv, Mapping.load(tmp_path / "bad.toml"))
     assert err.value.exit_code == EXIT_BAD_INPUT
+
+
+def test_diagnose_equals_replay_on_the_same_data(logdir: Path, tmp_path: Path) -> None:
+    """mfdiag.diagnose(frame) returns the rows of estimates.parquet of `mfdiag replay` on
+    the same data, bit for bit, for LFD and for the paper's pair."""
+    import mfdiag
+    from mfdiag.pipeline.topology import Topology
+
+    frame = pd.read_parquet(logdir / "log.parquet", columns=["t_ns", "agent", "u", "y"])
+    frame = frame.rename(columns={"t_ns": "time", "agent": "robot"})
+    topo = Topology.paper()
+    for det, est in (("lfd", "lfd"), ("mf-dsmo", "mf-dfosme")):
+        got = mfdiag.diagnose(frame, topology=topo, detector=det, estimator=est,
+                              columns={"time": "time", "agent": "robot"})  # fmt: skip
+        opts = ReplayOptions(detector=det, estimator=est)
+        res = replay(open_log(logdir / "log.parquet"), tmp_path / det, opts)
+        assert res.error is None
+        pd.testing.assert_frame_equal(got, pd.read_parquet(tmp_path / det / "estimates.parquet"))
+    with pytest.raises(ValueError, match="no column 'u'"):
+        mfdiag.diagnose(frame.drop(columns="u"), columns={"time": "time", "agent": "robot"})
+    with pytest.raises(ValueError, match="detector must be one of"):
+        mfdiag.diagnose(frame, detector="nope", columns={"time": "time", "agent": "robot"})

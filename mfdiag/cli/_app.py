@@ -71,6 +71,14 @@ YColOption = Annotated[str | None, typer.Option("--y-col", help="Parquet/CSV out
 FaultColOption = Annotated[
     str | None, typer.Option("--fault-col", help="Parquet/CSV true fault column (truth).")
 ]
+ToleranceOption = Annotated[
+    float | None,
+    typer.Option(
+        "--tolerance",
+        help="MCAP: seconds by which one step's messages may differ in log time "
+        "(per-agent clocks; default 0: the same log time).",
+    ),
+]
 FaultyColOption = Annotated[
     str | None,
     typer.Option("--faulty-col", help="Parquet/CSV column: is the agent faulty (truth)."),
@@ -136,7 +144,7 @@ def _mapping(
     reference: str | None,
     agents: int | None,
     graph: tuple[Path | None, list[int] | None],
-    columns: dict[str, str | None],
+    columns: dict[str, Any],
 ) -> Mapping:
     """The mapping of ``--mapping`` and the mapping options; errors exit 3 naming
     ``command``. ``columns``: the tidy-log column options by Mapping field."""
@@ -182,11 +190,13 @@ def _columns(
     y_col: str | None,
     fault_col: str | None = None,
     faulty_col: str | None = None,
-) -> dict[str, str | None]:
-    """The tidy-log column options as Mapping fields."""
+    tolerance: float | None = None,
+) -> dict[str, Any]:
+    """The log-reading options (tidy-log columns, the MCAP time tolerance) as Mapping
+    fields."""
     return {"time_column": time_col, "time_unit": time_unit, "agent_column": agent_col,
             "u_column": u_col, "y_column": y_col, "fault_column": fault_col,
-            "faulty_column": faulty_col}  # fmt: skip
+            "faulty_column": faulty_col, "tolerance": tolerance}  # fmt: skip
 
 
 def _summary(result: ReplayResult) -> None:

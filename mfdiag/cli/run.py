@@ -21,6 +21,7 @@ from mfdiag.cli._app import (
     PinnedOption,
     TimeColOption,
     TimeUnitOption,
+    ToleranceOption,
     TopologyOption,
     UColOption,
     UOption,
@@ -148,6 +149,7 @@ def replay(
     y_col: YColOption = None,
     fault_col: FaultColOption = None,
     faulty_col: FaultyColOption = None,
+    tolerance: ToleranceOption = None,
     params: ParamsOption = None,
 ) -> None:
     """Diagnose a log sample by sample: alarms, fault estimates and metrics."""
@@ -166,8 +168,8 @@ def replay(
         )
     except ValueError as exc:
         raise _fail("replay", str(exc), EXIT_USAGE) from None
-    mp = _mapping("replay", mapping, u, y, reference, agents, (topology, pinned), _columns(
-        time_col, time_unit, agent_col, u_col, y_col, fault_col, faulty_col))  # fmt: skip
+    cols = _columns(time_col, time_unit, agent_col, u_col, y_col, fault_col, faulty_col, tolerance)
+    mp = _mapping("replay", mapping, u, y, reference, agents, (topology, pinned), cols)
     show = not quiet and sys.stderr.isatty()
     try:
         source = open_log(log, mp, follow=follow, idle=idle_timeout)
@@ -258,6 +260,7 @@ def calibrate(
     y_col: YColOption = None,
     fault_col: FaultColOption = None,
     faulty_col: FaultyColOption = None,
+    tolerance: ToleranceOption = None,
     params: ParamsOption = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
@@ -273,8 +276,8 @@ def calibrate(
         lfd = dataclasses.replace(base.monitor.lfd, far=far)
     except ValueError as exc:
         raise _fail("calibrate", str(exc), EXIT_USAGE) from None
-    mp = _mapping("calibrate", mapping, u, y, None, agents, (topology, pinned), _columns(
-        time_col, time_unit, agent_col, u_col, y_col, fault_col, faulty_col))  # fmt: skip
+    cols = _columns(time_col, time_unit, agent_col, u_col, y_col, fault_col, faulty_col, tolerance)
+    mp = _mapping("calibrate", mapping, u, y, None, agents, (topology, pinned), cols)
     try:
         cal, summary = calibrate_logs(logs, mp, dataclasses.replace(base.monitor, lfd=lfd))
     except CalibrationError as exc:

@@ -45,11 +45,18 @@ class Mapping:
     is faulty; with ``faulty_column`` the metrics score the log as one of mfdiag's."""
     faulty_column: str | None = None
     topology: Topology | None = None
+    tolerance: float = 0.0
+    """MCAP: seconds by which the log times of one step's messages may differ (per-agent
+    clocks); 0: one step is one log time."""
     agent_labels: tuple[str, ...] = ()
     """Parquet/CSV: the agents' labels in the order of agent 0, 1, … (the topology's rows);
     empty: the labels of the first step in natural order (robot2 before robot10)."""
 
     def __post_init__(self) -> None:
+        if isinstance(self.tolerance, bool) or not (
+            isinstance(self.tolerance, int | float) and 0 <= self.tolerance < 3600
+        ):
+            raise ConfigError(f"tolerance must be seconds in [0, 3600), got {self.tolerance!r}")
         if self.agent_labels:
             if len(set(self.agent_labels)) != len(self.agent_labels):
                 raise ConfigError(f"agents lists a label twice: {list(self.agent_labels)}")
@@ -76,7 +83,7 @@ class Mapping:
         check_keys(data, sorted(known), str(path))
         mc, co = data.get("mcap", {}), data.get("columns", {})
         for name, table, keys in (
-            ("mcap", mc, {"u", "y", "reference"}),
+            ("mcap", mc, {"u", "y", "reference", "tolerance"}),
             (
                 "columns",
                 co,
@@ -100,6 +107,7 @@ class Mapping:
                 u=_fields(mc.get("u", ()), path, "u"),
                 y=_fields(mc.get("y", ()), path, "y"),
                 reference=mc.get("reference"),
+                tolerance=mc.get("tolerance", 0.0),
                 time_column=co.get("time", "t_ns"),
                 time_unit=co.get("time_unit", "ns"),
                 agent_column=co.get("agent", "agent"),

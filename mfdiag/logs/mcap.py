@@ -3,12 +3,9 @@
 from __future__ import annotations
 
 import itertools
-import json
-import math
 import struct
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from io import BytesIO
 from pathlib import Path
 from typing import IO, Any, Literal
@@ -18,6 +15,8 @@ import orjson
 from numpy.typing import NDArray
 
 from mfdiag.exits import EXIT_BAD_INPUT
+from mfdiag.logs.assemble import Assembler, Binding
+from mfdiag.logs.decode import Decoders, getter
 from mfdiag.logs.mapping import Mapping, default_topology
 from mfdiag.logs.records import (
     METADATA_NAME,
@@ -114,37 +113,6 @@ def _parse(path: Path, offset: int, what: str, fn: Callable[..., Any], *args: An
         ) from None
 
 
-@dataclass
-class _Binding:
-    kind: str  # "u", "y", "reference", "k", "fault", "faulty", "output"
-    get: Callable[[Any], Any]
-    agents: slice | int | None  # slice: an array field; int: one agent; None: a scalar
-    label: str
-
-
-def _getter(path: str) -> Callable[[Any], Any]:
-    """A function reading ``a.b[2].c`` from a decoded JSON message."""
-    keys: list[str | int] = []
-    for part in path.split("."):
-        name, _, rest = part.partition("[")
-        if name:
-            keys.append(name)
-        while rest:
-            idx, _, rest = rest.partition("]")
-            keys.append(int(idx))
-            rest = rest.lstrip("[")
-    if len(keys) == 1:
-        key = keys[0]
-        return lambda m: m[key]
-
-    def get(m: Any) -> Any:
-        for key in keys:
-            m = m[key]
-        return m
-
-    return get
-
-
 def _split_field(spec: str, where: str) -> tuple[str, str]:
     topic, sep, fld = spec.rpartition(":")
     if not sep or not topic or not fld:
@@ -227,18 +195,18 @@ def _mcap_source(path: Path, records: _Records, mapping: Mapping) -> Source:
         topo, topo_from = mapping.topology, "mapping"
     if topo.n_agents != n:
         raise LogError(f"{path}: topology has {topo.n_agents} agents, the log {n}", EXIT_BAD_INPUT)
-    bindings: dict[str, list[_Binding]] = {}
+    bindings: dict[str, list[Binding]] = {}
 
     def bind(spec: str, kind: str, agents: slice | int | None) -> None:
         topic, fld = _split_field(spec, str(path))
         try:
-            get = _getter(fld)
+            get = getter(fld)
         except ValueError:
             raise LogError(
                 f"{path}: {spec!r}: an index in [ ] must be a whole number, as in y[2]",
                 EXIT_BAD_INPUT,
             ) from None
-        bindings.setdefault(topic, []).append(_Binding(kind, get, agents, spec))
+        bindings.setdefault(topic, []).append(Binding(kind, get, agents, spec))
 
     for kind, specs in (("u", u_specs), ("y", y_specs)):
         for i, spec in enumerate(specs):
@@ -250,7 +218,8 @@ def _mcap_source(path: Path, records: _Records, mapping: Mapping) -> Source:
         for kind in ("fault", "faulty", "output"):
             bind(f"{TOPIC_TRUTH}:{kind}", kind, slice(0, n))
     expected = int(metadata["scenario"].get("n_steps", 0)) if native else 0
-    steps = _mcap_steps(path, records, pending, it, bindings, n, native, deferred, expected)
+    tol = round(mapping.tolerance * 1e9)
+    steps = _mcap_steps(path, records, pending, it, bindings, n, native, deferred, expected, tol)
     return Source(
         path=path,
         kind="mcap",
@@ -266,172 +235,6 @@ def _mcap_source(path: Path, records: _Records, mapping: Mapping) -> Source:
     )
 
 
-class _Assembler:
-    """Collects the messages of one log time into a step; checks order and completeness.
-
-    Values are kept as decoded JSON until the step is complete, then turned into arrays
-    once; the hot path of a replay, so it avoids per-value numpy calls.
-    """
-
-    def __init__(self, path: Path, n: int, bindings: dict[str, list[_Binding]], native: bool):
-        self.path, self.n, self.native = path, n, native
-        self.order = [b for bs in bindings.values() for b in bs]
-        index = {id(b): i for i, b in enumerate(self.order)}
-        self.bindings = {t: [(index[id(b)], b) for b in bs] for t, bs in bindings.items()}
-        self.channels: dict[int, list[tuple[int, _Binding]]] = {}
-        self.seen: set[int] = set()  # bindings on channels seen so far: a step needs them all
-        self.topics: set[str] = set()  # every channel's topic, for the hint on a typo
-        self.of_kind: dict[str, list[int]] = {}
-        for i, b in enumerate(self.order):
-            self.of_kind.setdefault(b.kind, []).append(i)
-        self.k = 0
-        self.t: int | None = None  # log time of the step being assembled
-        self.t_done: int | None = None  # log time of the last step emitted
-        self.slots: list[Any] = [None] * len(self.order)
-        self.filled = 0
-
-    def channel(self, cid: int, topic: str) -> None:
-        self.topics.add(topic)
-        bs = self.bindings.get(topic, [])
-        self.channels[cid] = bs
-        self.seen |= {i for i, _ in bs}
-
-    def where(self, t: int) -> str:
-        return f"{self.path}: step {self.k} (log time {t} ns)"
-
-    def _missing(self) -> str:
-        return ", ".join(sorted(self.order[i].label for i in self.seen if self.slots[i] is None))
-
-    def message(self, cid: int, t: int, data: bytes) -> LogStep | None:
-        bs = self.channels.get(cid)
-        if bs is None and self.native:  # mfdiag declares every channel first
-            raise LogError(
-                f"{self.path}: step {self.k}: a message on channel {cid}, which no channel "
-                "record declared: the log is damaged"
-            )
-        if not bs:
-            return None
-        if self.t != t:
-            if self.t_done is not None and t <= self.t_done:
-                what = "repeats" if t == self.t_done else "goes back before"
-                topic = bs[0][1].label.rpartition(":")[0]
-                raise LogError(
-                    f"{self.path}: step {self.k}: a message on {topic} at {t} ns {what} step "
-                    f"{self.k - 1} at {self.t_done} ns; steps must be in log-time order, each once"
-                )
-            if self.t is not None:
-                raise LogError(
-                    f"{self.where(self.t)}: missing samples {self._missing()} before the next "
-                    "step; every step needs every agent's u and y"
-                )
-            self.t = t
-        try:
-            msg = orjson.loads(data)
-        except orjson.JSONDecodeError:
-            try:  # Python's json writes NaN and Infinity, which the NaN check below reports
-                msg = json.loads(data)
-            except (ValueError, UnicodeDecodeError) as exc:
-                raise LogError(f"{self.where(t)}: message is not JSON ({exc})") from None
-        slots = self.slots
-        for i, b in bs:
-            if slots[i] is not None:
-                raise LogError(f"{self.where(t)}: {b.label} given twice for one step")
-            try:
-                slots[i] = b.get(msg)
-            except (KeyError, IndexError, TypeError):
-                raise LogError(
-                    f"{self.where(t)}: field {b.label} not in the message; fix the mapping",
-                    EXIT_BAD_INPUT,
-                ) from None
-            self.filled += 1
-        if self.filled == len(self.seen):
-            return self._emit(t)
-        return None
-
-    def _values(self, kind: str, t: int) -> list[Any] | None:
-        """The values of one kind for all agents, as a list of n, or None if not mapped."""
-        idx = self.of_kind.get(kind)
-        if not idx:
-            return None
-        slots = self.slots
-        v = (
-            slots[idx[0]]
-            if isinstance(self.order[idx[0]].agents, slice)
-            else [slots[i] for i in idx]
-        )
-        if type(v) is not list or len(v) != self.n:
-            label = self.order[idx[0]].label
-            topic = label.rpartition(":")[0]
-            if v is None and topic not in self.topics:  # a typo in the mapping, most often
-                known = ", ".join(sorted(self.topics)) or "none"
-                raise LogError(
-                    f"{self.where(t)}: no topic {topic!r} in the log up to here (its topics: "
-                    f"{known}); "
-                    "fix the mapping",
-                    EXIT_BAD_INPUT,
-                )
-            raise LogError(
-                f"{self.where(t)}: {label} is {str(v)[:40]!r}, expected "
-                f"{self.n} numbers; fix the mapping or the log"
-            )
-        return v
-
-    def _emit(self, t: int) -> LogStep:
-        u, y = self._values("u", t), self._values("y", t)
-        assert u is not None and y is not None
-        try:
-            finite = math.isfinite(sum(u) + sum(y))
-            u_arr, y_arr = np.array(u, dtype=np.float64), np.array(y, dtype=np.float64)
-        except (TypeError, ValueError):
-            bad = next(str(v) for v in [*u, *y] if not isinstance(v, int | float))
-            raise LogError(
-                f"{self.where(t)}: a u or y value is {bad[:40]!r}, expected a number; "
-                "fix the mapping or the log"
-            ) from None
-        if not finite:  # a sum of huge finite values may overflow: check one by one
-            for name, arr in (("u", u_arr), ("y", y_arr)):
-                if not np.isfinite(arr).all():
-                    a = int(np.flatnonzero(~np.isfinite(arr))[0])
-                    raise LogError(
-                        f"{self.where(t)}: {name} of agent {a} is {arr[a]}; "
-                        "the monitor needs finite samples"
-                    )
-        step = LogStep(self.k, t, u_arr, y_arr)
-        slots = self.slots
-        for kind in ("reference", "k"):
-            idx = self.of_kind.get(kind)
-            if idx and slots[idx[0]] is not None:
-                v = slots[idx[0]]
-                if isinstance(v, bool) or not isinstance(v, int | float):
-                    raise LogError(f"{self.where(t)}: {kind} is {str(v)[:40]!r}, expected a number")
-                if kind == "reference":
-                    step.reference = float(v)
-                elif v != self.k:
-                    raise LogError(
-                        f"{self.where(t)}: message says k={v}, expected {self.k}; "
-                        "steps are missing or out of order"
-                    )
-        if self.native:
-            truth = [self._values(kind, t) for kind in ("fault", "faulty", "output")]
-            try:
-                step.fault = np.array(truth[0], dtype=np.float64)
-                step.faulty = np.array(truth[1], dtype=bool)
-                step.output = np.array(truth[2], dtype=np.float64)
-            except (TypeError, ValueError):
-                raise LogError(f"{self.where(t)}: ground truth unreadable") from None
-        self.k += 1
-        self.t_done, self.t = t, None
-        self.slots = [None] * len(self.order)
-        self.filled = 0
-        return step
-
-    def finish(self) -> None:
-        if self.t is not None:
-            raise LogError(
-                f"{self.where(self.t)}: log ends inside a step; missing {self._missing()}"
-            )
-
-
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, len(compression)
 _RECORD_HEAD = struct.Struct("<BQ")
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel, sequence, log time, publish time
@@ -441,53 +244,56 @@ def _fleet_size(path: Path, pending: list[tuple[int, int, bytes]], spec: str) ->
     """The length of the array in the first message of ``spec``'s topic, if the records
     read so far (up to the first chunk) hold one; else 0."""
     from mcap.data_stream import ReadDataStream
-    from mcap.records import Channel, Message
+    from mcap.records import Channel, Message, Schema
 
     topic, fld = _split_field(spec, str(path))
-    ids: set[int] = set()
+    decoders = Decoders()
+    ids: dict[int, Any] = {}
 
-    def on_channel(cid: int, t: str) -> None:
-        if t == topic:
-            ids.add(cid)
+    def on_channel(ch: Any) -> None:
+        if ch.topic == topic:
+            ids[ch.id] = decoders.for_channel(ch) or orjson.loads
 
     try:
-        get = _getter(fld)
+        get = getter(fld)
         for _, opcode, body in pending:
+            if opcode == _OP_SCHEMA:
+                decoders.schema(Schema.read(ReadDataStream(BytesIO(body))))
+                continue
             if opcode == _OP_CHANNEL:
-                ch = Channel.read(ReadDataStream(BytesIO(body)))
-                on_channel(ch.id, ch.topic)
-            elif opcode == _OP_MESSAGE:
+                on_channel(Channel.read(ReadDataStream(BytesIO(body))))
+                continue
+            if opcode == _OP_MESSAGE:
                 m = Message.read(ReadDataStream(BytesIO(body)), len(body))
                 found = [(m.channel_id, m.log_time, m.data)]
             elif opcode == _OP_CHUNK:
-                found = _chunk_messages(body, on_channel)
+                found = _chunk_messages(body, on_channel, decoders.schema)
             else:
                 continue
-            if opcode != _OP_CHANNEL:
-                for cid, _, data in found:
-                    if cid in ids:
-                        value = get(orjson.loads(data))
-                        return len(value) if isinstance(value, list) else 0
+            for cid, _, data in found:
+                if cid in ids:
+                    value = get(ids[cid](data))
+                    return len(value) if isinstance(value, list | tuple) else 0
     except Exception:  # a peek only: the replay itself reports a damaged record
         return 0
     return 0
 
 
 def _chunk_messages(
-    body: bytes, on_channel: Callable[[int, str], None]
+    body: bytes, on_channel: Callable[[Any], None], on_schema: Callable[[Any], None]
 ) -> list[tuple[int, int, bytes]]:
     """(channel id, log time, data) of every message in a chunk record's body.
 
     The chunk is decompressed and its CRC checked as the MCAP spec says; its records are
     then split with ``struct`` directly, several times faster than decoding each message
     through ``mcap.records`` (that per-message cost is most of the mcap reader's own time).
-    Channel records inside the chunk go to ``on_channel``.
+    Channel and schema records inside the chunk go to ``on_channel`` and ``on_schema``.
     """
     import zlib
 
     import zstandard
     from mcap.data_stream import ReadDataStream
-    from mcap.records import Channel
+    from mcap.records import Channel, Schema
 
     _, _, size, crc, clen = _CHUNK_HEAD.unpack_from(body, 0)
     pos = _CHUNK_HEAD.size
@@ -521,8 +327,9 @@ def _chunk_messages(
             cid, _, t, _ = unpack_message(buf, pos)
             out.append((cid, t, buf[pos + 22 : pos + length]))
         elif opcode == _OP_CHANNEL:
-            ch = Channel.read(ReadDataStream(BytesIO(buf[pos : pos + length])))
-            on_channel(ch.id, ch.topic)
+            on_channel(Channel.read(ReadDataStream(BytesIO(buf[pos : pos + length]))))
+        elif opcode == _OP_SCHEMA:
+            on_schema(Schema.read(ReadDataStream(BytesIO(buf[pos : pos + length]))))
         pos += length
     return out
 
@@ -532,18 +339,19 @@ def _mcap_steps(
     records: _Records,
     pending: list[tuple[int, int, bytes]],
     it: Iterator[tuple[int, int, bytes]],
-    bindings: dict[str, list[_Binding]],
+    bindings: dict[str, list[Binding]],
     n: int,
     native: bool,
     deferred: LogError | None,
     expected: int = 0,
+    tolerance_ns: int = 0,
 ) -> Iterator[LogStep]:
     """The steps of the MCAP records; ``expected``: the steps an mfdiag log's scenario
     says it holds (0: unknown), checked at its data end."""
     from mcap.data_stream import ReadDataStream
-    from mcap.records import Channel, Message
+    from mcap.records import Channel, Message, Schema
 
-    asm = _Assembler(path, n, bindings, native)
+    asm = Assembler(path, n, bindings, native, tolerance_ns)
 
     def all_records() -> Iterator[tuple[int, int, bytes]]:
         yield from pending
@@ -554,16 +362,18 @@ def _mcap_steps(
             raise deferred
         for offset, opcode, body in all_records():
             stream = ReadDataStream(BytesIO(body))
-            if opcode == _OP_CHANNEL:
-                ch = _parse(path, offset, "channel", Channel.read, stream)
-                asm.channel(ch.id, ch.topic)
+            if opcode == _OP_SCHEMA:
+                asm.decoders.schema(_parse(path, offset, "schema", Schema.read, stream))
+            elif opcode == _OP_CHANNEL:
+                asm.channel(_parse(path, offset, "channel", Channel.read, stream))
             elif opcode == _OP_MESSAGE:
                 m = _parse(path, offset, "message", Message.read, stream, len(body))
                 step = asm.message(m.channel_id, m.log_time, m.data)
                 if step is not None:
                     yield step
             elif opcode == _OP_CHUNK:
-                messages = _parse(path, offset, "chunk", _chunk_messages, body, asm.channel)
+                messages = _parse(path, offset, "chunk", _chunk_messages, body, asm.channel,
+                                  asm.decoders.schema)  # fmt: skip
                 # MCAP orders messages by log time, not by position inside a chunk
                 if any(a[1] > b[1] for a, b in itertools.pairwise(messages)):
                     messages.sort(key=lambda m: m[1])

@@ -1,0 +1,220 @@
+"""The MCAP reader's step assembler: messages of one log time (within the tolerance) into
+one step of every agent, with the order, completeness and decoding checks of docs/files.md.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import orjson
+
+from mfdiag.exits import EXIT_BAD_INPUT
+from mfdiag.logs.decode import Decoders
+from mfdiag.logs.records import LogError, LogStep
+
+__all__ = ["Assembler", "Binding"]
+
+
+@dataclass
+class Binding:
+    kind: str  # "u", "y", "reference", "k", "fault", "faulty", "output"
+    get: Callable[[Any], Any]
+    agents: slice | int | None  # slice: an array field; int: one agent; None: a scalar
+    label: str
+
+
+class Assembler:
+    """Collects the messages of one log time into a step; checks order and completeness.
+
+    Values are kept as decoded JSON until the step is complete, then turned into arrays
+    once; the hot path of a replay, so it avoids per-value numpy calls.
+    """
+
+    def __init__(self, path: Path, n: int, bindings: dict[str, list[Binding]], native: bool,
+                 tolerance_ns: int = 0):  # fmt: skip
+        self.path, self.n, self.native = path, n, native
+        self.tol = tolerance_ns  # a step's messages lie within [t, t + tol] of its first
+        self.order = [b for bs in bindings.values() for b in bs]
+        index = {id(b): i for i, b in enumerate(self.order)}
+        self.bindings = {t: [(index[id(b)], b) for b in bs] for t, bs in bindings.items()}
+        self.channels: dict[int, list[tuple[int, Binding]]] = {}
+        self.decoders = Decoders()
+        self.decode: dict[int, Callable[[bytes], Any]] = {}  # channels not JSON
+        self.seen: set[int] = set()  # bindings on channels seen so far: a step needs them all
+        self.topics: set[str] = set()  # every channel's topic, for the hint on a typo
+        self.of_kind: dict[str, list[int]] = {}
+        for i, b in enumerate(self.order):
+            self.of_kind.setdefault(b.kind, []).append(i)
+        self.k = 0
+        self.t: int | None = None  # log time of the step being assembled
+        self.t_done: int | None = None  # log time of the last step emitted
+        self.slots: list[Any] = [None] * len(self.order)
+        self.filled = 0
+
+    def channel(self, ch: Any) -> None:
+        topic = ch.topic
+        self.topics.add(topic)
+        bs = self.bindings.get(topic, [])
+        self.channels[ch.id] = bs
+        self.seen |= {i for i, _ in bs}
+        if bs:  # a mapped channel must be readable; the others are never decoded
+            try:
+                decode = self.decoders.for_channel(ch)
+            except ValueError as exc:
+                raise LogError(f"{self.path}: {exc}", EXIT_BAD_INPUT) from None
+            if decode is not None:
+                self.decode[ch.id] = decode
+
+    def where(self, t: int) -> str:
+        return f"{self.path}: step {self.k} (log time {t} ns)"
+
+    def _missing(self) -> str:
+        return ", ".join(sorted(self.order[i].label for i in self.seen if self.slots[i] is None))
+
+    def message(self, cid: int, t: int, data: bytes) -> LogStep | None:
+        bs = self.channels.get(cid)
+        if bs is None and self.native:  # mfdiag declares every channel first
+            raise LogError(
+                f"{self.path}: step {self.k}: a message on channel {cid}, which no channel "
+                "record declared: the log is damaged"
+            )
+        if not bs:
+            return None
+        if self.t != t and not (self.t is not None and self.t < t <= self.t + self.tol):
+            if self.t_done is not None and t <= self.t_done:
+                what = "repeats" if t == self.t_done else "goes back before"
+                topic = bs[0][1].label.rpartition(":")[0]
+                raise LogError(
+                    f"{self.path}: step {self.k}: a message on {topic} at {t} ns {what} step "
+                    f"{self.k - 1} at {self.t_done} ns; steps must be in log-time order, each once"
+                )
+            if self.t is not None:
+                apart = (
+                    f" within --tolerance {self.tol / 1e9:g} s of its first"
+                    if self.tol
+                    else " (per-agent clocks? --tolerance SECONDS groups a step's messages)"
+                )
+                raise LogError(
+                    f"{self.where(self.t)}: missing samples {self._missing()} before the next "
+                    f"step; every step needs every agent's u and y{apart}"
+                )
+            self.t = t
+        decode = self.decode.get(cid)
+        if decode is not None:  # ROS 2 CDR (mfdiag.logs.decode)
+            try:
+                msg = decode(data)
+            except Exception as exc:  # the decoder's own errors: a damaged message
+                raise LogError(f"{self.where(t)}: message cannot be decoded ({exc})") from None
+        else:
+            try:
+                msg = orjson.loads(data)
+            except orjson.JSONDecodeError:
+                try:  # Python's json writes NaN and Infinity, reported by the NaN check
+                    msg = json.loads(data)
+                except (ValueError, UnicodeDecodeError) as exc:
+                    raise LogError(f"{self.where(t)}: message is not JSON ({exc})") from None
+        slots = self.slots
+        for i, b in bs:
+            if slots[i] is not None:
+                twice = " (is --tolerance as long as the period?)" if self.tol else ""
+                raise LogError(f"{self.where(t)}: {b.label} given twice for one step{twice}")
+            try:
+                slots[i] = b.get(msg)
+            except (KeyError, IndexError, TypeError, AttributeError):
+                raise LogError(
+                    f"{self.where(t)}: field {b.label} not in the message; fix the mapping",
+                    EXIT_BAD_INPUT,
+                ) from None
+            self.filled += 1
+        if self.filled == len(self.seen):
+            return self._emit(t)
+        return None
+
+    def _values(self, kind: str, t: int) -> list[Any] | None:
+        """The values of one kind for all agents, as a list of n, or None if not mapped."""
+        idx = self.of_kind.get(kind)
+        if not idx:
+            return None
+        slots = self.slots
+        v = (
+            slots[idx[0]]
+            if isinstance(self.order[idx[0]].agents, slice)
+            else [slots[i] for i in idx]
+        )
+        if type(v) is not list or len(v) != self.n:
+            label = self.order[idx[0]].label
+            topic = label.rpartition(":")[0]
+            if v is None and topic not in self.topics:  # a typo in the mapping, most often
+                known = ", ".join(sorted(self.topics)) or "none"
+                raise LogError(
+                    f"{self.where(t)}: no topic {topic!r} in the log up to here (its topics: "
+                    f"{known}); "
+                    "fix the mapping",
+                    EXIT_BAD_INPUT,
+                )
+            raise LogError(
+                f"{self.where(t)}: {label} is {str(v)[:40]!r}, expected "
+                f"{self.n} numbers; fix the mapping or the log"
+            )
+        return v
+
+    def _emit(self, t: int) -> LogStep:
+        u, y = self._values("u", t), self._values("y", t)
+        assert u is not None and y is not None
+        try:
+            finite = math.isfinite(sum(u) + sum(y))
+            u_arr, y_arr = np.array(u, dtype=np.float64), np.array(y, dtype=np.float64)
+        except (TypeError, ValueError):
+            bad = next(str(v) for v in [*u, *y] if not isinstance(v, int | float))
+            raise LogError(
+                f"{self.where(t)}: a u or y value is {bad[:40]!r}, expected a number; "
+                "fix the mapping or the log"
+            ) from None
+        if not finite:  # a sum of huge finite values may overflow: check one by one
+            for name, arr in (("u", u_arr), ("y", y_arr)):
+                if not np.isfinite(arr).all():
+                    a = int(np.flatnonzero(~np.isfinite(arr))[0])
+                    raise LogError(
+                        f"{self.where(t)}: {name} of agent {a} is {arr[a]}; "
+                        "the monitor needs finite samples"
+                    )
+        step = LogStep(self.k, t, u_arr, y_arr)
+        slots = self.slots
+        for kind in ("reference", "k"):
+            idx = self.of_kind.get(kind)
+            if idx and slots[idx[0]] is not None:
+                v = slots[idx[0]]
+                if isinstance(v, bool) or not isinstance(v, int | float):
+                    raise LogError(f"{self.where(t)}: {kind} is {str(v)[:40]!r}, expected a number")
+                if kind == "reference":
+                    step.reference = float(v)
+                elif v != self.k:
+                    raise LogError(
+                        f"{self.where(t)}: message says k={v}, expected {self.k}; "
+                        "steps are missing or out of order"
+                    )
+        if self.native:
+            truth = [self._values(kind, t) for kind in ("fault", "faulty", "output")]
+            try:
+                step.fault = np.array(truth[0], dtype=np.float64)
+                step.faulty = np.array(truth[1], dtype=bool)
+                step.output = np.array(truth[2], dtype=np.float64)
+            except (TypeError, ValueError):
+                raise LogError(f"{self.where(t)}: ground truth unreadable") from None
+        self.k += 1
+        self.t_done, self.t = t, None
+        self.slots = [None] * len(self.order)
+        self.filled = 0
+        return step
+
+    def finish(self) -> None:
+        if self.t is not None:
+            raise LogError(
+                f"{self.where(self.t)}: log ends inside a step; missing {self._missing()}"
+            )

@@ -1,0 +1,91 @@
+"""Message decoding of MCAP channels, and field paths into decoded messages.
+
+JSON messages (mfdiag's own and most foreign JSON logs) are decoded on the replay's hot path
+by the assembler itself; this module gives everything else a decoder per channel: ROS 2
+CDR messages with a ``ros2msg`` schema, through the maintained ``mcap-ros2-support``
+decoder (docs/files.md, "Logs from ROS 2"). A field path ``state.y[2]`` reads JSON objects
+and arrays and decoded ROS 2 messages alike.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+__all__ = ["ENCODINGS", "Decoders", "getter"]
+
+#: the message encodings a replay reads, and their schema encodings
+ENCODINGS = {"json": "any (or none)", "cdr": "ros2msg (ROS 2)"}
+
+Decode = Callable[[bytes], Any]
+
+
+class Decoders:
+    """The schemas of a log as they are read, and a decoder for each channel.
+
+    ``for_channel`` returns None for JSON (the assembler's own fast path), a function
+    ``bytes -> message`` for ROS 2 CDR, and raises ValueError naming the channel for an
+    encoding it cannot read.
+    """
+
+    def __init__(self) -> None:
+        self.schemas: dict[int, Any] = {}
+        self._factory: Any = None
+
+    def schema(self, record: Any) -> None:
+        self.schemas[record.id] = record
+
+    def for_channel(self, channel: Any) -> Decode | None:
+        encoding = channel.message_encoding
+        if encoding in ("json", ""):
+            return None
+        if encoding == "cdr":
+            schema = self.schemas.get(channel.schema_id)
+            if schema is None or schema.encoding != "ros2msg":
+                raise ValueError(
+                    f"channel {channel.topic!r}: CDR messages need a ros2msg schema, got "
+                    f"{getattr(schema, 'encoding', 'none')!r}"
+                )
+            if self._factory is None:
+                from mcap_ros2.decoder import DecoderFactory
+
+                self._factory = DecoderFactory()
+            decoder = self._factory.decoder_for(encoding, schema)
+            if decoder is None:
+                raise ValueError(f"channel {channel.topic!r}: cannot decode its ros2msg schema")
+            return decoder
+        known = ", ".join(f"{k} ({v})" for k, v in ENCODINGS.items())
+        raise ValueError(
+            f"channel {channel.topic!r}: message encoding {encoding!r} is not read; known: {known}"
+        )
+
+
+def getter(path: str) -> Callable[[Any], Any]:
+    """A function reading ``a.b[2].c`` from a decoded message: JSON objects by key, arrays
+    by index, decoded ROS 2 messages by attribute. A missing field raises KeyError,
+    IndexError, TypeError or AttributeError."""
+    keys: list[str | int] = []
+    for part in path.split("."):
+        name, _, rest = part.partition("[")
+        if name:
+            keys.append(name)
+        while rest:
+            idx, _, rest = rest.partition("]")
+            keys.append(int(idx))
+            rest = rest.lstrip("[")
+
+    def step(m: Any, key: str | int) -> Any:
+        if isinstance(key, int) or isinstance(m, dict):
+            return m[key]
+        return getattr(m, key)
+
+    if len(keys) == 1:
+        key = keys[0]
+        return lambda m: m[key] if isinstance(m, dict) else step(m, key)
+
+    def get(m: Any) -> Any:
+        for key in keys:
+            m = step(m, key)
+        return m
+
+    return get

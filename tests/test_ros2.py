@@ -1,0 +1,130 @@
+"""Logs mfdiag did not write, as robot fleets write them: ROS 2 MCAP (CDR messages with
+ros2msg schemas, written with ``mcap_ros2.writer``), per agent and as one fleet topic; each
+replays to the same diagnoses as the Parquet log of the same data."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from mfdiag.datasets.scenario import Scenario, simulate
+from mfdiag.logs import LogError, Mapping, open_log
+from mfdiag.replay.engine import ReplayOptions, replay
+
+PAIR = ReplayOptions(detector="mf-dsmo", estimator="mf-dfosme")
+PERIOD_NS = 100_000_000
+TIME = """
+================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+================================================================================
+MSG: builtin_interfaces/Time
+int32 sec
+uint32 nanosec
+"""
+AGENT_IO = "std_msgs/Header header\nfloat64 u\nfloat64 y\n" + TIME
+FLEET_IO = "std_msgs/Header header\nfloat64[] u\nfloat64[] y\n" + TIME
+
+
+@pytest.fixture(scope="module")
+def run() -> dict[str, np.ndarray]:
+    r = simulate(Scenario.paper())
+    return {"u": r.u, "y": r.y}
+
+
+def _header(k: int, frame: str) -> dict:
+    t = k * PERIOD_NS
+    return {"stamp": {"sec": t // 10**9, "nanosec": t % 10**9}, "frame_id": frame}
+
+
+def _write(path: Path, run: dict[str, np.ndarray], fleet: bool, jitter_ns: int = 0) -> None:
+    from mcap_ros2.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=4096)
+        schema = w.register_msgdef("fleet_msgs/FleetIO" if fleet else "fleet_msgs/AgentIO",
+                                   FLEET_IO if fleet else AGENT_IO)  # fmt: skip
+        for k in range(len(run["u"])):
+            t = k * PERIOD_NS
+            if fleet:
+                msg = {"header": _header(k, "fleet"), "u": run["u"][k].tolist(),
+                       "y": run["y"][k].tolist()}  # fmt: skip
+                w.write_message("/fleet/io", schema, msg, log_time=t)
+                continue
+            rng = np.random.default_rng(k)  # per-agent clocks: each message off by a jitter
+            offsets = rng.integers(0, jitter_ns + 1, run["u"].shape[1])
+            for i in np.argsort(offsets, kind="stable"):  # MCAP is in log-time order
+                msg = {"header": _header(k, f"robot{i}"), "u": float(run["u"][k, i]),
+                       "y": float(run["y"][k, i])}  # fmt: skip
+                w.write_message(f"/robot{i}/io", schema, msg, log_time=t + int(offsets[i]))
+        w.finish()
+
+
+def _parquet(path: Path, run: dict[str, np.ndarray]) -> Path:
+    k, n = run["u"].shape
+    pd.DataFrame({"t_ns": np.repeat(np.arange(k) * PERIOD_NS, n),
+                  "agent": np.tile(np.arange(n), k), "u": run["u"].ravel(),
+                  "y": run["y"].ravel()}).to_parquet(path)  # fmt: skip
+    return path
+
+
+def _diagnoses(out: Path) -> dict[str, pd.DataFrame]:
+    return {t: pd.read_parquet(out / f"{t}.parquet") for t in ("estimates", "alarms")}
+
+
+@pytest.mark.parametrize("fleet", [False, True])
+def test_ros2_mcap_replays_as_the_parquet_log(
+    fleet: bool, run: dict[str, np.ndarray], tmp_path: Path
+) -> None:
+    log = tmp_path / "ros2.mcap"
+    _write(log, run, fleet)
+    if fleet:  # one topic of arrays: N from its first message
+        mapping = Mapping(u=("/fleet/io:u",), y=("/fleet/io:y",))
+    else:
+        mapping = Mapping(u=tuple(f"/robot{i}/io:u" for i in range(3)),
+                          y=tuple(f"/robot{i}/io:y" for i in range(3)))  # fmt: skip
+    res = replay(open_log(log, mapping), tmp_path / "ros2", PAIR)
+    assert res.error is None and res.steps == 400
+    ref = replay(open_log(_parquet(tmp_path / "log.parquet", run)), tmp_path / "pq", PAIR)
+    assert ref.error is None
+    got, want = _diagnoses(tmp_path / "ros2"), _diagnoses(tmp_path / "pq")
+    for table in want:
+        pd.testing.assert_frame_equal(got[table], want[table])
+    assert res.metrics["methods"] == ref.metrics["methods"]
+
+
+def test_ros2_field_typo_names_the_field(run: dict[str, np.ndarray], tmp_path: Path) -> None:
+    small = {k: v[:5] for k, v in run.items()}
+    log = tmp_path / "ros2.mcap"
+    _write(log, small, fleet=False)
+    mapping = Mapping(u=tuple(f"/robot{i}/io:u" for i in range(3)),
+                      y=tuple(f"/robot{i}/io:state.y" for i in range(3)))  # fmt: skip
+    src = open_log(log, mapping)
+    with pytest.raises(LogError, match=r"field /robot0/io:state\.y not in the message"):
+        list(src.steps)
+
+
+def test_per_agent_clocks_align_within_the_tolerance(
+    run: dict[str, np.ndarray], tmp_path: Path
+) -> None:
+    """Messages of one step 0-50 µs apart (per-agent clocks): exit 4 "missing samples"
+    with a hint at --tolerance; with a 100 µs tolerance, the Parquet log's diagnoses."""
+    log = tmp_path / "jitter.mcap"
+    _write(log, run, fleet=False, jitter_ns=50_000)
+    fields = {"u": tuple(f"/robot{i}/io:u" for i in range(3)),
+              "y": tuple(f"/robot{i}/io:y" for i in range(3))}  # fmt: skip
+    res = replay(open_log(log, Mapping(**fields)), tmp_path / "strict", PAIR)
+    assert res.error is not None and res.error.exit_code == 4
+    assert "missing samples" in str(res.error) and "--tolerance" in str(res.error)
+    res = replay(open_log(log, Mapping(**fields, tolerance=1e-4)), tmp_path / "tol", PAIR)
+    assert res.error is None and res.steps == 400
+    ref = replay(open_log(_parquet(tmp_path / "log.parquet", run)), tmp_path / "pq", PAIR)
+    got, want = _diagnoses(tmp_path / "tol"), _diagnoses(tmp_path / "pq")
+    for table in ("estimates", "alarms"):  # the step's time is its first message's
+        cols = [c for c in want[table].columns if c != "t_ns"]
+        pd.testing.assert_frame_equal(got[table][cols], want[table][cols])
+    assert res.metrics["methods"] == ref.metrics["methods"]
