@@ -233,8 +233,9 @@ def _cmaes(
     return history, best_x
 
 
-def write_outputs(result: TuneResult, out: Path) -> list[Path]:
-    """params.toml, tuning.json and convergence.png in ``out``."""
+def write_outputs(result: TuneResult, out: Path, extra: dict[str, Any] | None = None) -> list[Path]:
+    """params.toml, tuning.json (with ``extra``: train and test objectives) and
+    convergence.png in ``out``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -243,7 +244,7 @@ def write_outputs(result: TuneResult, out: Path) -> list[Path]:
     from mfdiag.params import write_params
 
     out.mkdir(parents=True, exist_ok=True)
-    s = result.summary()
+    s = {**result.summary(), **(extra or {})}
     write_params(result.params, out / "params.toml",
                  f"mfdiag tune --target {result.target} --method {result.method}: "
                  f"objective {result.start_objective:.6g} -> {result.best_objective:.6g} "

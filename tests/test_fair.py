@@ -141,3 +141,34 @@ def test_a_claim_holds_only_when_the_ranges_do_not_overlap() -> None:
     assert _verdict(cell(0.12, 0.13), cell(0.10, 0.11)) == "no"
     assert _verdict(cell(0.10, 0.125), cell(0.12, 0.13)) == "overlap"
     assert _verdict(0.1, 0.2) == "yes"
+
+
+def test_tune_train_test_suites_report_both_objectives(tmp_path: Path) -> None:
+    """`mfdiag tune --train A --test B`: tuned on suite A's runs, scored on suite B's
+    (another noise seed), tuning.json with train_objective and test_objective."""
+    from conftest import small_suite
+
+    from mfdiag.params import load_params
+    from mfdiag.tune import total_objective
+
+    (tmp_path / "train.toml").write_text(small_suite(seed=11, n_steps=250))
+    (tmp_path / "test.toml").write_text(small_suite(seed=12, n_steps=250))
+    res = CliRunner().invoke(app, [
+        "tune", "--target", "ref28", "--budget", "6", "--workers", "1", "--out",
+        str(tmp_path / "o"), "--train", str(tmp_path / "train.toml"), "--test",
+        str(tmp_path / "test.toml"), "--json",
+    ])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    report = json.loads(res.stdout)
+    assert report["train_objective"] <= report["start_objective"]
+    assert (
+        json.loads((tmp_path / "o" / "tuning.json").read_text())["test_objective"]
+        == (report["test_objective"])
+    )
+    from mfdiag.score import load_suite
+
+    _, _, scenarios = load_suite(tmp_path / "test.toml")
+    tuned = load_params(tmp_path / "o" / "params.toml")
+    runs = [(tuned.apply(s.scenario), simulate(tuned.apply(s.scenario))) for s in scenarios]
+    assert report["test_objective"] == pytest.approx(total_objective("ref28", runs, tuned))
+    assert report["test_objective"] != report["train_objective"]  # other noise: other runs

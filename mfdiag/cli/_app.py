@@ -118,7 +118,9 @@ def _root(
     """mfdiag: model-free distributed control and fault diagnosis of multi-agent systems."""
 
 
-def _scenario(spec: str, steps: int | None, seed: int | None, period: float | None) -> Scenario:
+def _scenario(
+    spec: str, steps: int | None, seed: int | None, period: float | None, command: str = "simulate"
+) -> Scenario:
     import dataclasses
 
     from mfdiag._config import ConfigError
@@ -133,7 +135,7 @@ def _scenario(spec: str, steps: int | None, seed: int | None, period: float | No
         }
         return dataclasses.replace(sc, **changes) if changes else sc
     except (ConfigError, ValueError) as exc:
-        raise _fail("simulate", str(exc)) from None
+        raise _fail(command, str(exc)) from None
 
 
 def _mapping(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
@@ -123,28 +123,44 @@ def tune(
         "tune-out"
     ),
     as_json: Annotated[bool, typer.Option("--json", help="Print tuning.json on stdout.")] = False,
+    train: Annotated[
+        Path | None,
+        typer.Option(help="Tune on every scenario of this suite TOML (instead of --scenario)."),
+    ] = None,
+    test: Annotated[
+        Path | None,
+        typer.Option(help="Report the tuned parameters' objective on this suite too."),
+    ] = None,
 ) -> None:
     """Tune one stage's parameters (reward -Σ|error|, the paper's objective)."""
     import os
 
     from mfdiag.knobs import ALIASES, TARGETS
+    from mfdiag.tune import total_objective, write_outputs
     from mfdiag.tune import tune as run_tune
-    from mfdiag.tune import write_outputs
 
     if target not in (*ALIASES, *TARGETS):  # an option value: exit 2, like --detector
         raise _fail("tune", f"--target must be one of {(*ALIASES, *TARGETS)}, got {target!r}",
                     EXIT_USAGE)  # fmt: skip
-    sc = _scenario(scenario, None, None, None)
+    sc = _scenario(scenario, None, None, None, "tune")
     base = _params("tune", params)
     workers = workers or os.cpu_count() or 1
+    train_runs = _suite_runs("tune", train) if train is not None else None
     try:
-        result = run_tune(
-            target, sc, base=base, budget=budget, seed=seed, workers=workers, method=method
-        )
+        result = run_tune(target, sc, base=base, budget=budget, seed=seed, workers=workers,
+                          method=method, train=train_runs)  # fmt: skip
+        extra: dict[str, Any] = {}
+        if train is not None or test is not None:
+            extra["train_objective"] = result.best_objective
+            extra["train"] = str(train) if train is not None else f"scenario {scenario}"
+        if test is not None:
+            test_runs = _suite_runs("tune", test, result.params)
+            extra["test_objective"] = total_objective(result.target, test_runs, result.params)
+            extra["test"] = str(test)
     except ValueError as exc:
         raise _fail("tune", str(exc)) from None
-    paths = write_outputs(result, out)
-    s = result.summary()
+    paths = write_outputs(result, out, extra)
+    s = {**result.summary(), **extra}
     if as_json:
         sys.stdout.write(json.dumps({**s, "history": result.history}, indent=2) + "\n")
     else:
@@ -155,7 +171,29 @@ def tune(
         )
         for k, v in s["best"].items():
             typer.echo(f"  {k} = {v:.6g}")
+        if "test_objective" in s:
+            typer.echo(f"  out of sample ({test}): Σ|error| {s['test_objective']:.6g}")
         typer.echo(f"wrote {', '.join(str(p) for p in paths)}")
+
+
+def _suite_runs(command: str, path: Path, params: Any = None) -> list[Any]:
+    """(scenario, run) pairs of a suite file's scenarios: the run of a monitor target is
+    the MF-DSMC run of its scenario under ``params`` (made by ``tune``; here for --test)."""
+    from mfdiag._config import ConfigError
+    from mfdiag.datasets.scenario import simulate
+    from mfdiag.score import load_suite
+
+    try:
+        _, _, scenarios = load_suite(path)
+    except (ConfigError, ValueError) as exc:
+        raise _fail(command, str(exc)) from None
+    if params is None:
+        return [(s.scenario, None) for s in scenarios]
+    runs = []
+    for s in scenarios:
+        sc = params.apply(s.scenario)
+        runs.append((sc, simulate(sc, "mf-dsmc")))
+    return runs
 
 
 @app.command()
