@@ -9,11 +9,5 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
 
 __all__ = ["__version__", "diagnose"]
 
-
-def __getattr__(name: str) -> object:
-    # mfdiag.diagnose without importing pandas and the engine at `import mfdiag`
-    if name == "diagnose":
-        from mfdiag.api import diagnose
-
-        return diagnose
-    raise AttributeError(f"module 'mfdiag' has no attribute {name!r}")
+# after __version__: mfdiag.api imports only the standard library at import time
+from mfdiag.api import diagnose
