@@ -106,3 +106,15 @@ def test_named_topology_shapes():
     with pytest.raises(ValueError, match="unknown topology"):
         Topology.named("torus", 4)
     assert Topology.from_dict({"preset": "star", "n": 5, "pinned": [2]}).pinning[2] == 1.0
+
+
+def test_sizes_are_checked_before_allocating() -> None:
+    """A table declaring 10⁹ agents, or a random graph of 200,000, is refused before
+    anything of its size is allocated (it would take GiB)."""
+    from mfdiag._config import ConfigError
+
+    for table in ({"preset": "ring", "n": 10**9},
+                  {"n_agents": 10**9, "edges": [[0, 1, 1.0]], "pinning": [1.0]},
+                  {"preset": "random", "n": 200_000}):  # fmt: skip
+        with pytest.raises(ConfigError, match="agents"):
+            Topology.from_dict(table)

@@ -28,6 +28,8 @@ __all__ = ["DENSE_MAX", "Operator", "Topology", "step_operator"]
 DENSE_MAX = 32
 #: the most pairs a random graph draws (one uniform number and two indices each)
 RANDOM_PAIRS_MAX = 50_000_000
+#: the most agents a topology table may declare (a monitor holds ~100 arrays of N)
+MAX_AGENTS = 1_000_000
 RANDOM_MAX_AGENTS = 10_000
 Operator: TypeAlias = sp.csr_array | NDArray[np.float64]
 
@@ -171,6 +173,12 @@ class Topology:
             raise ConfigError(f"{where}: give exactly one of preset, adjacency, laplacian or edges")
         form = chosen[0]
         check_keys(data, sorted(forms[form]), f"{where} ({form} form)")
+        size = data.get("n") if form == "preset" else data.get("n_agents")
+        if isinstance(size, int | float) and size > MAX_AGENTS:  # before any allocation
+            raise ConfigError(
+                f"{where}: {size:g} agents; at most {MAX_AGENTS:,} (every agent's state is "
+                "held in memory): split the fleet, or check the file"
+            )
         try:
             if form == "preset":
                 return cls.named(
