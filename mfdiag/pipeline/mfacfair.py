@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from mfdiag.pipeline.controller import Controller, ControlSample, LoopState, loop_init, loop_step
 from mfdiag.pipeline.mfac import METHODS as MFAC_METHODS
-from mfdiag.pipeline.mfac import MFACParams
+from mfdiag.pipeline.mfac import MFACParams, mfac_law
 from mfdiag.pipeline.registry import Method
 from mfdiag.pipeline.topology import Topology
 
@@ -30,7 +30,7 @@ def mfac_fair_law(p: MFACParams, s: LoopState, e: Array, theta: Array, d_ref: fl
     """Δu(k) of (66-fair) from E(k), θ̂(k) and ΔO_d(k+1)."""
     # (66) with MF-DSMC's preview B_i ΔO_d(k+1) and normalisation 1/(d_i + B_i) (D4)
     previewed = (e + s.topology.pinning * d_ref) / s.topology.diagonal_pinned
-    return p.xi * theta / (p.mu + theta * theta) * previewed
+    return mfac_law(p, s, previewed, theta, d_ref)
 
 
 def _step(

@@ -26,7 +26,7 @@ from mfdiag.pipeline.estimator import (
 from mfdiag.pipeline.registry import Knob, Method
 from mfdiag.pipeline.topology import Topology
 
-__all__ = ["METHODS", "Ref28", "Ref28Params", "ref28_step"]
+__all__ = ["METHODS", "Ref28", "Ref28Params", "ref28_gain", "ref28_step"]
 
 Array = NDArray[np.float64]
 
@@ -46,9 +46,14 @@ class Ref28Params:
         check_common(self.anchor, self.warmup)
 
 
+def ref28_gain(p: Ref28Params, theta: Array) -> Array:
+    """ℓ θ̂(k)² / (φ + θ̂(k)) of (69'), causal θ̂(k) in place of the printed θ̂(k+1)."""
+    return p.ell * theta * theta / (p.phi + theta)
+
+
 def _update(p: Ref28Params, s: EstimatorState, q: Array, theta: Array) -> tuple[Array, None]:
-    # (69'), causal θ̂(k) in place of the printed θ̂(k+1)
-    return s.f_hat + p.ell * theta * theta / (p.phi + theta) * (s.m @ q), None
+    # (69'): F̂(k) = F̂(k-1) + gain · (M Q)(k)
+    return s.f_hat + ref28_gain(p, theta) * (s.m @ q), None
 
 
 def ref28_step(

@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from mfdiag.pipeline.estimator import EstimatorState, estimator_init, method_step
 from mfdiag.pipeline.ref28 import METHODS as REF28_METHODS
-from mfdiag.pipeline.ref28 import Ref28Params
+from mfdiag.pipeline.ref28 import Ref28Params, ref28_gain
 from mfdiag.pipeline.registry import Method
 
 __all__ = ["METHODS"]
@@ -27,7 +27,7 @@ Array = NDArray[np.float64]
 
 def _update(p: Ref28Params, s: EstimatorState, q: Array, theta: Array) -> tuple[Array, Any]:
     # (69-local): (69') on the agent's own Q(k), not the distributed (M Q)(k)
-    return s.f_hat + p.ell * theta * theta / (p.phi + theta) * q, None
+    return s.f_hat + ref28_gain(p, theta) * q, None
 
 
 METHODS = (
