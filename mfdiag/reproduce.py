@@ -118,65 +118,79 @@ def format_table(table: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
-def write_figures(rep: Reproduction, out: Path) -> list[Path]:
-    """Figures 2–6 as PNG files in ``out``."""
+FORMATS = ("png", "svg", "pdf")
+
+
+def write_figures(rep: Reproduction, out: Path, fmt: str = "png") -> list[Path]:
+    """Figures 2–6 in ``out`` as ``fmt`` (png at 150 dpi, svg or pdf): legends, axis labels
+    with units (outputs, inputs and faults are in the plant's output units, time in steps
+    k of the sampling period) and the scenario in every title."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    if fmt not in FORMATS:
+        raise ValueError(f"format must be one of {FORMATS}, got {fmt!r}")
     out.mkdir(parents=True, exist_ok=True)
-    k = np.arange(rep.scenario.n_steps)
-    names = {"mf-dsmc": "MF-DSMC", "mfac": "MFAC"}
+    sc = rep.scenario
+    k = np.arange(sc.n_steps)
+    n = sc.topology.n_agents
+    names = {"mf-dsmc": "MF-DSMC", "mfac": "MFAC (66)"}
+    agents = [f"agent {i + 1}" for i in range(n)]
+    where = f"scenario '{sc.name}', {sc.fault.entry if sc.fault else 'no'} fault"
     paths: list[Path] = []
 
     def save(fig: Any, name: str) -> None:
-        path = out / name
+        path = out / f"{name}.{fmt}"
         fig.tight_layout()
-        fig.savefig(path, dpi=110)
+        fig.savefig(path, dpi=150, format=fmt)
         plt.close(fig)
         paths.append(path)
 
-    for fname, title, series in (
-        ("fig2_outputs.png", "Outputs and reference", lambda r: r.o),
-        (
-            "fig3_tracking_errors.png",
-            "Tracking errors O_d - O",
-            lambda r: r.reference[:, None] - r.o,
-        ),
-        ("fig4_control.png", "Control signals u", lambda r: r.u),
-    ):
+    for fname, title, ylabel, series in (
+        ("fig2_outputs", "Fig. 2: outputs O and reference O_d", "output O", lambda r: r.o),
+        ("fig3_tracking_errors", "Fig. 3: tracking errors", "O_d − O",
+         lambda r: r.reference[:, None] - r.o),
+        ("fig4_control", "Fig. 4: control inputs", "input u", lambda r: r.u),
+    ):  # fmt: skip
         fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
         for ax, (key, run) in zip(axes, rep.runs.items(), strict=True):
-            ax.plot(k, series(run), lw=1)
-            if fname == "fig2_outputs.png":
-                ax.plot(k, run.reference, "k--", lw=1.2, label="O_d")
-                ax.legend(["agent 1", "agent 2", "agent 3", "O_d"], fontsize=8)
-            ax.set_title(f"{title}: {names[key]}")
-            ax.set_xlabel("k")
+            ax.plot(k, series(run), lw=1, label=agents)
+            if fname == "fig2_outputs":
+                ax.plot(k, run.reference, "k--", lw=1.2, label="reference O_d")
+            ax.set_title(names[key])
+            ax.set_xlabel("step k")
+            ax.legend(fontsize=8)
+        axes[0].set_ylabel(ylabel)
+        fig.suptitle(f"{title} ({where})")
         save(fig, fname)
 
     tr = rep.traces["mf-dfosme"]
-    fig, axes = plt.subplots(rep.scenario.topology.n_agents, 1, figsize=(9, 7), sharex=True)
+    fig, axes = plt.subplots(n, 1, figsize=(9, 7), sharex=True)
     for i, ax in enumerate(np.atleast_1d(axes)):
-        ax.plot(k, np.abs(tr.residual[:, i]), lw=1, label="|r|")
-        ax.plot(k, tr.threshold, "r--", lw=1, label="δ")
+        ax.plot(k, np.abs(tr.residual[:, i]), lw=1, label="|r| (42)")
+        ax.plot(k, tr.threshold, "r--", lw=1, label="threshold δ (7)")
         ax.set_ylim(0, 0.3)
         ax.set_ylabel(f"agent {i + 1}")
         ax.legend(fontsize=8, loc="upper right")
-    fig.suptitle("Fig. 5: MF-DSMO residual vs threshold")
-    save(fig, "fig5_residuals.png")
+    np.atleast_1d(axes)[-1].set_xlabel("step k")
+    fig.suptitle(f"Fig. 5: MF-DSMO residual against its threshold ({where})")
+    save(fig, "fig5_residuals")
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     truth = rep.runs["mf-dsmc"].fault
     for ax, (key, label) in zip(
         axes, (("mf-dfosme", "MF-DFOSME"), ("ref28", "method [28]")), strict=True
     ):
-        ax.plot(k, rep.traces[key].fault_estimate, lw=1)
-        ax.plot(k, truth[:, 0], "k--", lw=1.2)
-        ax.set_title(f"Fig. 6: fault estimate, {label}")
-        ax.set_xlabel("k")
-    save(fig, "fig6_fault_estimates.png")
+        ax.plot(k, rep.traces[key].fault_estimate, lw=1, label=[f"F̂, {a}" for a in agents])
+        ax.plot(k, truth[:, 0], "k--", lw=1.2, label="true fault F")
+        ax.set_title(label)
+        ax.set_xlabel("step k")
+        ax.legend(fontsize=8)
+    axes[0].set_ylabel("sensor fault (output units)")
+    fig.suptitle(f"Fig. 6: fault estimates ({where})")
+    save(fig, "fig6_fault_estimates")
     return paths
 
 

@@ -95,6 +95,18 @@ def test_cli_reproduce_json_and_files(tmp_path):
         assert (tmp_path / f"{name}.png").stat().st_size > 10_000
 
 
+def test_figures_as_svg_with_legends_and_units(tmp_path):
+    """--format svg: every figure, each with a legend and axis labels (issue 15); a bad
+    format is a usage error."""
+    res = CliRunner().invoke(app, ["reproduce", "--out", str(tmp_path), "--format", "svg"])
+    assert res.exit_code == 0, res.output
+    fig6 = (tmp_path / "fig6_fault_estimates.svg").read_text()
+    assert "true fault F" in fig6 and "step k" in fig6 and "sensor fault (output units)" in fig6
+    assert len(list(tmp_path.glob("fig*.svg"))) == 5 and not list(tmp_path.glob("fig*.png"))
+    bad = CliRunner().invoke(app, ["reproduce", "--out", str(tmp_path), "--format", "gif"])
+    assert bad.exit_code == 2
+
+
 def test_cli_reproduce_unwritable_out(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")

@@ -38,6 +38,9 @@ def reproduce(
         typer.Option(help="With --tuned or --fair: evaluations per method (200; --fair: 100)."),
     ] = None,
     seed: Annotated[int, typer.Option(help="With --tuned: the tuner's seed.")] = 0,
+    fmt: Annotated[
+        str, typer.Option("--format", help="Figures as png (150 dpi), svg or pdf.")
+    ] = "png",
     fair: Annotated[
         bool,
         typer.Option(
@@ -47,6 +50,10 @@ def reproduce(
     ] = False,
 ) -> None:
     """Run the paper's Section 6 setup and print Table I beside the paper's values."""
+    from mfdiag.reproduce import FORMATS
+
+    if fmt not in FORMATS:  # an option value: exit 2
+        raise _fail("reproduce", f"--format must be one of {FORMATS}, got {fmt!r}", EXIT_USAGE)
     if fair:
         _reproduce_fair(out, as_json, budget or 100)
         return
@@ -88,7 +95,7 @@ def reproduce(
     rep = reproduce(p.apply(Scenario.paper()), p.monitor)
     try:
         path = write_table(rep.table, out)
-        figs = write_figures(rep, out)
+        figs = write_figures(rep, out, fmt)
     except OSError as exc:
         raise _fail(
             "reproduce", f"cannot write to {out}: {exc.strerror or exc}; choose another --out"
