@@ -16,6 +16,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from mfdiag import __version__
 from mfdiag._io import write_text
 from mfdiag.exits import EXIT_MISMATCH, EXIT_OK, EXIT_REGRESSION
@@ -154,6 +156,8 @@ def _check_entries(metrics: dict[str, Any], path: Path) -> None:
                     raise RegressError(f"{where}: tolerances abs and rel must be numbers >= 0")
                 if e.get("better") not in ("lower", "higher"):
                     raise RegressError(f"{where}: better must be 'lower' or 'higher'")
+                if "ci" in e and not (_number(e["ci"]) and e["ci"] >= 0):
+                    raise RegressError(f"{where}: ci must be a number >= 0")
 
 
 def suite_hash(name: str, score_from: int, scenarios: list[SuiteScenario]) -> str:
@@ -167,16 +171,37 @@ def suite_hash(name: str, score_from: int, scenarios: list[SuiteScenario]) -> st
     return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
 
 
+def _half_width(v: list[float]) -> float:
+    """Half-width of the 95 % t-interval of the mean of ``v`` (over a scenario's seeds)."""
+    from scipy.stats import t
+
+    return round(float(t.ppf(0.975, len(v) - 1) * np.std(v, ddof=1) / math.sqrt(len(v))), 6)
+
+
 def collect(
     scenarios: list[SuiteScenario], score_from: int, out: Path, monitor: MonitorParams | None
 ) -> dict[str, dict[str, dict[str, Any]]]:
-    """values[scenario][method][metric] of the suite and of the Table I setup."""
+    """values[scenario][method][metric] of the suite and of the Table I setup: a scenario
+    run over several seeds gives the mean over them and, as ``METRIC_ci``, the half-width
+    of its 95 % t-interval (which widens that metric's tolerance, :func:`compare`)."""
     from mfdiag.reproduce import reproduce
 
     card = score(scenarios, out, score_from, monitor=monitor)
-    values: dict[str, dict[str, dict[str, Any]]] = {}
+    runs: dict[str, dict[str, dict[str, list[float]]]] = {}
     for r in card["scenarios"]:
-        values.setdefault(r["scenario"], {})[r["method"]] = {m: r[m] for m in APPLIES[r["method"]]}
+        per = runs.setdefault(r["scenario"], {}).setdefault(r["method"], {})
+        for m in APPLIES[r["method"]]:
+            per.setdefault(m, [])
+            if r[m] is not None:
+                per[m].append(r[m])
+    values: dict[str, dict[str, dict[str, Any]]] = {}
+    for sc, methods in runs.items():
+        for method, metrics in methods.items():
+            cell = values.setdefault(sc, {}).setdefault(method, {})
+            for m, v in metrics.items():
+                cell[m] = (round(float(np.mean(v)), 6) if len(v) > 1 else v[0]) if v else None
+                if len(v) > 1:
+                    cell[f"{m}_ci"] = _half_width(v)
     t = reproduce(monitor=monitor).table
     det = t["detection"]
     delays = [d for d in det["delay_steps"] if d is not None]
@@ -221,7 +246,9 @@ def compare(baseline: dict[str, Any], current: dict[str, Any]) -> list[Finding]:
             continue
         cur = current[sc][method][metric]
         base = b["value"]
-        tol = max(b["abs"], b["rel"] * abs(base)) if base is not None else 0.0
+        # the seeds' own spread: a change within the interval of the mean is not a regression
+        ci = b.get("ci", 0.0)
+        tol = max(b["abs"], b["rel"] * abs(base), ci) if base is not None else 0.0
         status, note = _judge(metric, b["better"], base, cur, tol)
         out.append(Finding(sc, method, metric, base, cur, tol, status, note))
     return out
@@ -248,7 +275,11 @@ def _judge(metric: str, better: str, base: Any, cur: Any, tol: float) -> tuple[s
 
 
 def _keys(d: dict[str, Any]) -> set[tuple[str, str, str]]:
-    return {(s, m, k) for s, ms in d.items() for m, ks in ms.items() for k in ks}
+    """(scenario, method, metric) of a values table; a metric's ``_ci`` is not a metric."""
+    return {
+        (s, m, k) for s, ms in d.items() for m, ks in ms.items() for k in ks
+        if not k.endswith("_ci")
+    }  # fmt: skip
 
 
 def new_baseline(
@@ -260,9 +291,12 @@ def new_baseline(
     for sc, method, metric in sorted(_keys(current)):
         kept = prev.get(sc, {}).get(method, {}).get(metric)
         a, r = (kept["abs"], kept["rel"]) if kept else TOLERANCE[metric]
-        metrics.setdefault(sc, {}).setdefault(method, {})[metric] = {
-            "value": current[sc][method][metric], "better": DIRECTION[metric], "abs": a, "rel": r,
-        }  # fmt: skip
+        entry = {"value": current[sc][method][metric], "better": DIRECTION[metric], "abs": a,
+                 "rel": r}  # fmt: skip
+        ci = current[sc][method].get(f"{metric}_ci")
+        if ci:
+            entry["ci"] = ci
+        metrics.setdefault(sc, {}).setdefault(method, {})[metric] = entry
     return {"suite": suite, "suite_hash": digest, "mfdiag_version": __version__, "metrics": metrics}
 
 

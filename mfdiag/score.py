@@ -70,6 +70,19 @@ class SuiteScenario:
     scenario: Scenario
     calibration_seeds: tuple[int, ...] = ()
     """Seeds of the fault-free runs LFD is calibrated on (never the scored seed)."""
+    seeded: bool = False
+    """Whether the suite runs this scenario over several seeds (its noise or noise burst
+    depend on the seed); its outputs then go under ``NAME_seedS``."""
+
+    @property
+    def seed(self) -> int:
+        return self.scenario.seed
+
+    @property
+    def label(self) -> str:
+        """The scenario's directory name under logs/ and replays/."""
+        base = self.name.replace("/", "_")
+        return f"{base}_seed{self.seed}" if self.seeded else base
 
 
 def load_suite(path: Path | None = None) -> tuple[str, int, list[SuiteScenario]]:
@@ -81,18 +94,22 @@ def load_suite(path: Path | None = None) -> tuple[str, int, list[SuiteScenario]]
         data, where = tomllib.loads(text), "standard suite"
     else:
         data, where = load_toml(path, "suite"), str(path)
-    known = {"name", "noise_std", "seed", "score_from", "base", "fault", "calibration_runs",
-             "calibration_seed"}  # fmt: skip
+    known = {"name", "noise_std", "seed", "seeds", "score_from", "base", "fault",
+             "calibration_runs", "calibration_seed"}  # fmt: skip
     check_keys(data, sorted(known), where)
+    n_seeds, seed0 = data.get("seeds", 1), data.get("seed", 0)
+    if isinstance(n_seeds, bool) or not isinstance(n_seeds, int) or not 1 <= n_seeds <= 100:
+        raise ConfigError(f"{where}: seeds must be a whole number in 1 … 100, got {n_seeds!r}")
+    scored_seeds = list(range(int(seed0), int(seed0) + n_seeds))
     bases, faults = data.get("base", {}), data.get("fault", {})
     if not bases or not faults:
         raise ConfigError(f"{where}: a suite needs at least one [base.NAME] and [fault.NAME]")
     n_cal, cal_seed = int(data.get("calibration_runs", 4)), int(data.get("calibration_seed", 1000))
     cal_seeds = tuple(range(cal_seed, cal_seed + n_cal))
-    if n_cal < 1 or int(data.get("seed", 0)) in cal_seeds:
+    if n_cal < 1 or set(scored_seeds) & set(cal_seeds):
         raise ConfigError(
             f"{where}: need calibration_runs >= 1 and calibration seeds {list(cal_seeds)} "
-            f"apart from the scored seed {data.get('seed', 0)}"
+            f"apart from the scored seeds {scored_seeds}"
         )
     sigmas = data.get("noise_std", [0.0])
     sigmas = sigmas if isinstance(sigmas, list) else [sigmas]
@@ -104,10 +121,15 @@ def load_suite(path: Path | None = None) -> tuple[str, int, list[SuiteScenario]]
             fault = from_dict(Fault, {**ftable, "agents": agents}, f"{where}: fault.{fname}")
             for sigma in sigmas:
                 name = f"{fname}/{bname}/sigma={sigma:g}"
-                table = {**btable, "name": name, "noise_std": sigma, "seed": data.get("seed", 0)}
+                table = {**btable, "name": name, "noise_std": sigma, "seed": seed0}
                 sc = Scenario.from_dict({**table, "fault": {}}, f"{where}: base.{bname}")
                 sc = dataclasses.replace(sc, fault=fault)
-                out.append(SuiteScenario(name, fault.kind, bname, float(sigma), sc, cal_seeds))
+                # a run that no seed changes is run once; the others once per seed
+                seeded = n_seeds > 1 and (sigma > 0 or fault.kind == "noise_burst")
+                for seed in scored_seeds if seeded else scored_seeds[:1]:
+                    run = dataclasses.replace(sc, seed=seed)
+                    out.append(SuiteScenario(name, fault.kind, bname, float(sigma), run,
+                                             cal_seeds, seeded))  # fmt: skip
     return str(data.get("name", where)), int(data.get("score_from", 0)), out
 
 
@@ -150,8 +172,8 @@ def score(
     calibrations: dict[tuple[str, float], MonitorParams] = {}
     for i, s in enumerate(scenarios):
         if progress:
-            print(f"[{i + 1}/{len(scenarios)}] {s.name}", file=sys.stderr)
-        logdir = out / "logs" / s.name.replace("/", "_")
+            print(f"[{i + 1}/{len(scenarios)}] {s.label}", file=sys.stderr)
+        logdir = out / "logs" / s.label
         w = LogWriter(logdir, s.scenario.log_meta("mf-dsmc"))
         for step in closed_loop(s.scenario):
             w.write(step)
@@ -161,7 +183,7 @@ def score(
         if key not in calibrations:
             calibrations[key] = calibrated(s, base_monitor)
         for det, est in RUNS:
-            rep_dir = out / "replays" / s.name.replace("/", "_") / f"{det}+{est}"
+            rep_dir = out / "replays" / s.label / f"{det}+{est}"
             opts = ReplayOptions(
                 detector=det,
                 estimator=est,
@@ -188,7 +210,8 @@ def score(
                 estimation_rmse=None if actuator else rmse,
                 relative_rmse=None if actuator or not rms else round(rmse / rms, 4),
             )
-        info = {"scenario": s.name, "fault": s.fault, "base": s.base, "noise_std": s.noise_std}
+        info = {"scenario": s.name, "seed": s.seed, "fault": s.fault, "base": s.base,
+                "noise_std": s.noise_std}  # fmt: skip
         rows += [{**info, "method": method, **figures[method]} for method in METHODS]
     return {
         "mfdiag_version": __version__,
@@ -214,10 +237,42 @@ def calibrated(s: SuiteScenario, monitor: MonitorParams) -> MonitorParams:
     return calibrate_monitor(runs, monitor)
 
 
-def _aggregate(rows: list[dict[str, Any]], kinds: list[str]) -> dict[str, Any]:
-    """table[fault kind or "overall"][method][metric]: mean over scenarios where defined.
+#: resamples of the bootstrap interval of a table mean, and its generator's seed
+BOOTSTRAP = 2000
+BOOTSTRAP_SEED = 0
 
-    ``detected_scenarios`` counts the scenarios with a delay (a detected fault episode).
+
+def interval(groups: list[list[float]]) -> list[float]:
+    """The 95 % bootstrap interval of the mean over scenarios of each scenario's mean over
+    its seeds: a two-stage (cluster) percentile bootstrap that resamples the scenarios,
+    then each drawn scenario's seeds, with replacement; a fixed generator, so a scorecard
+    is reproducible. Rounded as the means are.
+
+    >>> interval([[1.0], [1.0, 1.0]])
+    [1.0, 1.0]
+    """
+    rng = np.random.default_rng(BOOTSTRAP_SEED)
+    counts = np.array([len(g) for g in groups])
+    values = np.zeros((len(groups), counts.max()))
+    for i, g in enumerate(groups):
+        values[i, : len(g)] = g
+    picked = rng.integers(0, len(groups), (BOOTSTRAP, len(groups)))  # scenarios
+    n = counts[picked][..., None]  # each drawn scenario's number of seeds
+    seeds = (rng.random((BOOTSTRAP, len(groups), counts.max())) * n).astype(int)  # < n
+    used = np.arange(counts.max()) < n
+    draws = np.where(used, values[picked[..., None], seeds], 0.0)
+    means = (draws.sum(axis=2) / n[..., 0]).mean(axis=1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return [round(float(lo), 4), round(float(hi), 4)]
+
+
+def _aggregate(rows: list[dict[str, Any]], kinds: list[str]) -> dict[str, Any]:
+    """table[fault kind or "overall"][method][metric]: the mean over scenarios of each
+    scenario's mean over its seeds, where defined (every scenario weighs the same, run
+    once or over seeds), and ``METRIC_ci95``, its bootstrap interval (:func:`interval`).
+
+    ``detected_scenarios`` counts the scenarios × seeds with a delay (a detected fault
+    episode) among all of them.
     """
     table: dict[str, Any] = {}
     for g in [*dict.fromkeys(kinds), "overall"]:
@@ -226,10 +281,16 @@ def _aggregate(rows: list[dict[str, Any]], kinds: list[str]) -> dict[str, Any]:
             sel = [r for r in rows if r["method"] == method and g in (r["fault"], "overall")]
             cell: dict[str, Any] = {}
             for metric in APPLIES[method]:
-                vals = [r[metric] for r in sel if r[metric] is not None]
-                cell[metric] = round(float(np.mean(vals)), 4) if vals else None
+                by: dict[str, list[float]] = {}
+                for r in sel:
+                    if r[metric] is not None:
+                        by.setdefault(r["scenario"], []).append(r[metric])
+                groups = list(by.values())
+                mean = float(np.mean([np.mean(v) for v in groups])) if groups else None
+                cell[metric] = None if mean is None else round(mean, 4)
+                cell[f"{metric}_ci95"] = interval(groups) if groups else None
                 if metric == "detection_delay_steps":
-                    cell["detected_scenarios"] = f"{len(vals)}/{len(sel)}"
+                    cell["detected_scenarios"] = f"{sum(map(len, groups))}/{len(sel)}"
             table[g][method] = cell
     return table
 
@@ -243,9 +304,15 @@ def format_markdown(card: dict[str, Any]) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for group, methods in card["table"].items():
         for method, cell in methods.items():
-            vals = [_fmt(cell[k]) if k in cell else "" for k in keys]
+            vals = [_with_ci(cell, k) if k in cell else "" for k in keys]
             lines.append(f"| {group} | {method} | " + " | ".join(vals) + " |")
     return "\n".join(lines)
+
+
+def _with_ci(cell: dict[str, Any], key: str) -> str:
+    ci = cell.get(f"{key}_ci95")
+    text = _fmt(cell[key])
+    return f"{text} [{_fmt(ci[0])}, {_fmt(ci[1])}]" if ci and ci[0] != ci[1] else text
 
 
 def _fmt(v: Any) -> str:
@@ -269,18 +336,21 @@ def write_chart(card: dict[str, Any], path: Path) -> None:
         methods = [m for m in METHODS if metric in APPLIES[m]]
         width = 0.8 / len(methods)
         for j, method in enumerate(methods):
-            vals = [card["table"][g][method].get(metric) for g in groups]
+            cells = [card["table"][g][method] for g in groups]
+            vals = [math.nan if c.get(metric) is None else c[metric] for c in cells]
+            cis = [c.get(f"{metric}_ci95") or [v, v] for c, v in zip(cells, vals, strict=True)]
+            err = np.array([[v - lo, hi - v] for v, (lo, hi) in zip(vals, cis, strict=True)]).T
             x = np.arange(len(groups)) + (j - (len(methods) - 1) / 2) * width
             color = f"C{METHODS.index(method)}"  # one colour per method in every panel
-            ax.bar(
-                x, [math.nan if v is None else v for v in vals], width, label=method, color=color
-            )
+            ax.bar(x, vals, width, label=method, color=color, yerr=np.maximum(err, 0),
+                   error_kw={"elinewidth": 0.6, "capsize": 1.5})  # fmt: skip
         if metric == "estimation_rmse":  # a stuck sensor's deviation dwarfs the others
             ax.set_yscale("log")
         ax.set_ylabel(metric.replace("_", " "), fontsize=8)
         ax.legend(fontsize=7, loc="upper right")
     axes[-1].set_xticks(np.arange(len(groups)), groups, rotation=20)
-    fig.suptitle("mfdiag score: per fault kind and overall (means over scenarios)")
+    fig.suptitle("mfdiag score: per fault kind and overall (means over scenarios × seeds, "
+                 "95 % bootstrap intervals)")  # fmt: skip
     fig.tight_layout()
     with atomic(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")

@@ -145,3 +145,16 @@ def test_cli_exit_codes(small: tuple[Path, Path], tmp_path: Path) -> None:
 def test_committed_baseline_passes(tmp_path: Path) -> None:
     code, findings, _ = run_regress(None, ROOT / "baselines" / "metrics.json", tmp_path)
     assert code == 0, [f for f in findings if f.status != "ok"][:5]
+
+
+def test_a_change_within_the_seeds_interval_is_not_a_regression() -> None:
+    """A baseline mean over seeds carries its interval's half-width `ci`: a later run may
+    move by that much (other seeds, or code that reorders the noise) without a finding."""
+    from mfdiag.regress import compare
+
+    entry = {"value": 0.010, "better": "lower", "abs": 0.002, "rel": 0.02, "ci": 0.004}
+    baseline = {"s": {"lfd": {"false_alarm_rate": entry}}}
+    within = compare(baseline, {"s": {"lfd": {"false_alarm_rate": 0.0135}}})
+    beyond = compare(baseline, {"s": {"lfd": {"false_alarm_rate": 0.0145}}})
+    assert within[0].status == "ok" and within[0].tolerance == 0.004
+    assert beyond[0].status == "regression"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import small_suite
 from typer.testing import CliRunner
@@ -122,3 +123,52 @@ def test_interrupted_score_writes_no_scorecard(tmp_path: Path) -> None:
     assert proc.returncode == 130, err
     assert "interrupted; no scorecard written" in err and "Traceback" not in err
     assert not (tmp_path / "o" / "scorecard.json").exists() and out == ""
+
+
+def test_seeds_change_the_noise_and_nothing_else(tmp_path: Path) -> None:
+    """`seeds = 3`: a noisy scenario runs with seeds 5, 6, 7 and differs only in its seed;
+    the fault and the plant are those of seed 5, the measured noise is not."""
+    from mfdiag.datasets.scenario import simulate
+    from mfdiag.score import load_suite
+
+    text = small_suite(seed=5, n_steps=250).replace("seed = 5", "seed = 5\nseeds = 3")
+    (tmp_path / "s.toml").write_text(text)
+    _, _, scenarios = load_suite(tmp_path / "s.toml")
+    assert [s.seed for s in scenarios] == [5, 6, 7] and all(s.seeded for s in scenarios)
+    tables = [s.scenario.to_dict() for s in scenarios]
+    assert all({k: v for k, v in t.items() if k != "seed"} == {
+        k: v for k, v in tables[0].items() if k != "seed"} for t in tables)  # fmt: skip
+    runs = [simulate(s.scenario) for s in scenarios]
+    assert all(np.array_equal(r.fault, runs[0].fault) for r in runs)
+    assert not np.array_equal(runs[0].y - runs[0].o, runs[1].y - runs[1].o)
+
+
+def test_a_calibration_seed_is_never_scored(tmp_path: Path) -> None:
+    from mfdiag._config import ConfigError
+    from mfdiag.score import load_suite
+
+    text = small_suite(seed=998, n_steps=250).replace("seed = 998", "seed = 998\nseeds = 3")
+    (tmp_path / "s.toml").write_text(text)  # scores 998, 999, 1000; calibrates on 1000-1003
+    with pytest.raises(ConfigError, match="apart from the scored seeds"):
+        load_suite(tmp_path / "s.toml")
+
+
+def test_every_interval_covers_its_mean(tmp_path: Path) -> None:
+    """scorecard.json: every table cell's METRIC_ci95 holds its mean; markdown shows it."""
+    from mfdiag.score import format_markdown, load_suite, score
+
+    text = small_suite(seed=5, n_steps=250).replace("seed = 5", "seed = 5\nseeds = 3")
+    (tmp_path / "s.toml").write_text(text)
+    _, score_from, scenarios = load_suite(tmp_path / "s.toml")
+    card = score(scenarios, tmp_path / "o", score_from)
+    assert {r["seed"] for r in card["scenarios"]} == {5, 6, 7}
+    cells = [c for g in card["table"].values() for c in g.values()]
+    checked = 0
+    for cell in cells:
+        for key, value in cell.items():
+            if key.endswith("_ci95") and value is not None:
+                mean = cell[key.removesuffix("_ci95")]
+                assert value[0] <= mean + 1e-4 and mean - 1e-4 <= value[1], (key, value, mean)
+                checked += 1
+    assert checked > 10
+    assert "[" in format_markdown(card)  # intervals beside the means
