@@ -5,7 +5,9 @@ seeds 1000-1003, never scored).
 
 Per fault kind: each method's mean over scenarios × seeds, and a 95 % interval from a
 bootstrap over seeds (2,000 resamples of the seed set, the scenarios fixed: the spread a
-different noise draw would give), for each metric and for the difference LFD − KF.
+different noise draw would give), for each metric and for the paired difference LFD − KF.
+The scorecard's own intervals (``mfdiag score``) resample the scenarios too; this one asks
+only whether another noise draw could reverse the difference.
 
     python benchmarks/score_seeds.py [--seeds 5] [--out DIR]
 """
@@ -13,7 +15,6 @@ different noise draw would give), for each metric and for the difference LFD −
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import tempfile
 from pathlib import Path
 
@@ -29,20 +30,11 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
-    _, start, suite = load_suite()
+    _, start, suite = load_suite(seeds=args.seeds)  # the suite's own seeds, 1 … --seeds
     noisy = [s for s in suite if s.noise_std > 0]
-    seeds = list(range(1, args.seeds + 1))
+    seeds = sorted({s.seed for s in noisy})
     out = args.out or Path(tempfile.mkdtemp(prefix="score-seeds-"))
-    rows = []
-    for seed in seeds:
-        runs = [
-            dataclasses.replace(
-                s, name=f"{s.name}/seed={seed}", scenario=dataclasses.replace(s.scenario, seed=seed)
-            )
-            for s in noisy
-        ]
-        for r in score(runs, out / f"seed{seed}", start)["scenarios"]:
-            rows.append({**r, "seed": seed})
+    rows = score(noisy, out, start)["scenarios"]
     kinds = sorted({r["fault"] for r in rows})
     rng = np.random.default_rng(0)
     boot = rng.integers(0, len(seeds), size=(2000, len(seeds)))

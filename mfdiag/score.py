@@ -85,8 +85,11 @@ class SuiteScenario:
         return f"{base}_seed{self.seed}" if self.seeded else base
 
 
-def load_suite(path: Path | None = None) -> tuple[str, int, list[SuiteScenario]]:
-    """(suite name, score_from, scenarios) of a suite file (default: the standard suite)."""
+def load_suite(
+    path: Path | None = None, seeds: int | None = None
+) -> tuple[str, int, list[SuiteScenario]]:
+    """(suite name, score_from, scenarios) of a suite file (default: the standard suite);
+    ``seeds`` overrides the file's ``seeds``."""
     if path is None:
         text = (files("mfdiag") / "datasets" / "suites" / "standard.toml").read_text("utf-8")
         import tomllib
@@ -97,7 +100,7 @@ def load_suite(path: Path | None = None) -> tuple[str, int, list[SuiteScenario]]
     known = {"name", "noise_std", "seed", "seeds", "score_from", "base", "fault",
              "calibration_runs", "calibration_seed"}  # fmt: skip
     check_keys(data, sorted(known), where)
-    n_seeds, seed0 = data.get("seeds", 1), data.get("seed", 0)
+    n_seeds, seed0 = seeds if seeds is not None else data.get("seeds", 1), data.get("seed", 0)
     if isinstance(n_seeds, bool) or not isinstance(n_seeds, int) or not 1 <= n_seeds <= 100:
         raise ConfigError(f"{where}: seeds must be a whole number in 1 … 100, got {n_seeds!r}")
     scored_seeds = list(range(int(seed0), int(seed0) + n_seeds))
