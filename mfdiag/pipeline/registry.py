@@ -4,7 +4,7 @@ A method module (any module of :mod:`mfdiag.pipeline`) holds a tuple ``METHODS``
 :class:`Method` declarations: name, role, the parameter tables it reads, its pure
 ``init(params, topology) -> state`` and ``step(params, state, sample) -> (state, result)``,
 how its result reads as the role's output, its tuning knobs and its equations. The monitor,
-parameter files, ``tune``, ``rl``, ``score``, the CLI's choices and help, and ``mfdiag
+parameter files, ``tune``, ``rl``, ``score``, the CLI's checks of its choices, and ``mfdiag
 methods`` all read the declarations here; adding a method is one new module plus its tests
 (docs/conventions.md).
 
@@ -146,14 +146,11 @@ class Method:
         """Methods with one engine share their state in a monitor."""
         return (self.tables, self.init, self.step)
 
-    def defaults(self) -> tuple[Any, ...]:
-        return tuple(cls() for cls in self.params)
-
 
 @cache
 def _registry() -> tuple[Method, ...]:
-    """Every ``METHODS`` declared in a module of mfdiag.pipeline, in ROLES order then the
-    modules' own ``ORDER`` (the paper's methods first)."""
+    """Every ``METHODS`` declared in a module of mfdiag.pipeline, by role (:data:`ROLES`),
+    then by :func:`rank` (the paper's methods first)."""
     import mfdiag.pipeline as pkg
 
     found: list[Method] = []
