@@ -128,3 +128,41 @@ def test_per_agent_clocks_align_within_the_tolerance(
         cols = [c for c in want[table].columns if c != "t_ns"]
         pd.testing.assert_frame_equal(got[table][cols], want[table][cols])
     assert res.metrics["methods"] == ref.metrics["methods"]
+
+
+TRUTH_IO = "std_msgs/Header header\nfloat64 u\nfloat64 y\nfloat64 fault\nbool faulty\n" + TIME
+
+
+def test_mcap_truth_fields_score_as_truth_columns(tmp_path: Path) -> None:
+    """A ROS 2 log with the user's own truth (``fault``, ``faulty`` fields, mapped with
+    --fault/--faulty): the metrics equal those of the Parquet log with truth columns."""
+    from mcap_ros2.writer import Writer
+
+    r = simulate(Scenario.paper())
+    k_n, n = r.u.shape
+    log = tmp_path / "truth.mcap"
+    with open(log, "wb") as f:
+        w = Writer(f, chunk_size=4096)
+        schema = w.register_msgdef("fleet_msgs/AgentTruth", TRUTH_IO)
+        for k in range(k_n):
+            for i in range(n):
+                msg = {"header": _header(k, f"robot{i}"), "u": float(r.u[k, i]),
+                       "y": float(r.y[k, i]), "fault": float(r.fault[k, i]),
+                       "faulty": bool(r.faulty[k, i])}  # fmt: skip
+                w.write_message(f"/robot{i}/io", schema, msg, log_time=k * PERIOD_NS)
+        w.finish()
+    per = {key: tuple(f"/robot{i}/io:{key}" for i in range(n)) for key in ("u", "y", "fault",
+                                                                            "faulty")}  # fmt: skip
+    res = replay(open_log(log, Mapping(**per)), tmp_path / "mcap", PAIR)
+    assert res.error is None and res.metrics["has_truth"]
+    pq_log = tmp_path / "truth.parquet"
+    pd.DataFrame({"t_ns": np.repeat(np.arange(k_n) * PERIOD_NS, n),
+                  "agent": np.tile(np.arange(n), k_n), "u": r.u.ravel(), "y": r.y.ravel(),
+                  "f": r.fault.ravel(), "on": r.faulty.ravel()}).to_parquet(pq_log)  # fmt: skip
+    ref = replay(open_log(pq_log, Mapping(fault_column="f", faulty_column="on")),
+                 tmp_path / "pq", PAIR)  # fmt: skip
+    assert ref.error is None
+    assert res.metrics["methods"] == ref.metrics["methods"]
+    assert res.metrics["methods"]["mf-dsmo"]["false_alarm_rate"] is not None
+    with pytest.raises(Exception, match="needs a faulty field"):
+        Mapping(u=per["u"], y=per["y"], fault=per["fault"])

@@ -71,6 +71,14 @@ YColOption = Annotated[str | None, typer.Option("--y-col", help="Parquet/CSV out
 FaultColOption = Annotated[
     str | None, typer.Option("--fault-col", help="Parquet/CSV true fault column (truth).")
 ]
+FaultOption = Annotated[
+    list[str] | None,
+    typer.Option("--fault", help="MCAP TOPIC:FIELD of the true fault (truth; repeat per agent)."),
+]
+FaultyOption = Annotated[
+    list[str] | None,
+    typer.Option("--faulty", help="MCAP TOPIC:FIELD: is the agent faulty (truth; repeat)."),
+]
 ToleranceOption = Annotated[
     float | None,
     typer.Option(
@@ -193,12 +201,15 @@ def _columns(
     fault_col: str | None = None,
     faulty_col: str | None = None,
     tolerance: float | None = None,
+    truth: tuple[list[str] | None, list[str] | None] = (None, None),
 ) -> dict[str, Any]:
     """The log-reading options (tidy-log columns, the MCAP time tolerance) as Mapping
     fields."""
     return {"time_column": time_col, "time_unit": time_unit, "agent_column": agent_col,
             "u_column": u_col, "y_column": y_col, "fault_column": fault_col,
-            "faulty_column": faulty_col, "tolerance": tolerance}  # fmt: skip
+            "faulty_column": faulty_col, "tolerance": tolerance,
+            "fault": tuple(truth[0]) if truth[0] else None,
+            "faulty": tuple(truth[1]) if truth[1] else None}  # fmt: skip
 
 
 def _summary(result: ReplayResult) -> None:

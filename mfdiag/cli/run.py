@@ -15,7 +15,9 @@ from mfdiag.cli._app import (
     AgentColOption,
     AgentsOption,
     FaultColOption,
+    FaultOption,
     FaultyColOption,
+    FaultyOption,
     MappingFileOption,
     ParamsOption,
     PinnedOption,
@@ -149,6 +151,8 @@ def replay(
     y_col: YColOption = None,
     fault_col: FaultColOption = None,
     faulty_col: FaultyColOption = None,
+    fault: FaultOption = None,
+    faulty: FaultyOption = None,
     tolerance: ToleranceOption = None,
     params: ParamsOption = None,
 ) -> None:
@@ -168,7 +172,8 @@ def replay(
         )
     except ValueError as exc:
         raise _fail("replay", str(exc), EXIT_USAGE) from None
-    cols = _columns(time_col, time_unit, agent_col, u_col, y_col, fault_col, faulty_col, tolerance)
+    cols = _columns(time_col, time_unit, agent_col, u_col, y_col, fault_col, faulty_col, tolerance,
+                    (fault, faulty))  # fmt: skip
     mp = _mapping("replay", mapping, u, y, reference, agents, (topology, pinned), cols)
     show = not quiet and sys.stderr.isatty()
     try:

@@ -199,12 +199,15 @@ class Assembler:
                         f"{self.where(t)}: message says k={v}, expected {self.k}; "
                         "steps are missing or out of order"
                     )
-        if self.native:
-            truth = [self._values(kind, t) for kind in ("fault", "faulty", "output")]
+        if self.native or "faulty" in self.of_kind:  # mfdiag's truth, or the user's mapped
+            fault, faulty, output = (self._values(kind, t) for kind in ("fault", "faulty",
+                                                                         "output"))  # fmt: skip
             try:
-                step.fault = np.array(truth[0], dtype=np.float64)
-                step.faulty = np.array(truth[1], dtype=bool)
-                step.output = np.array(truth[2], dtype=np.float64)
+                step.faulty = np.array(faulty, dtype=bool)
+                if fault is not None:
+                    step.fault = np.array(fault, dtype=np.float64)
+                if output is not None:
+                    step.output = np.array(output, dtype=np.float64)
             except (TypeError, ValueError):
                 raise LogError(f"{self.where(t)}: ground truth unreadable") from None
         self.k += 1

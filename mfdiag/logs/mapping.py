@@ -45,6 +45,12 @@ class Mapping:
     is faulty; with ``faulty_column`` the metrics score the log as one of mfdiag's."""
     faulty_column: str | None = None
     topology: Topology | None = None
+    fault: tuple[str, ...] = ()
+    """MCAP ground truth (optional): the true fault, ``TOPIC:FIELD`` per agent or one array
+    field; it needs ``faulty``."""
+    faulty: tuple[str, ...] = ()
+    """MCAP ground truth: whether each agent is faulty, as ``fault``; with it the metrics
+    score the log as one of mfdiag's."""
     tolerance: float = 0.0
     """MCAP: seconds by which the log times of one step's messages may differ (per-agent
     clocks); 0: one step is one log time."""
@@ -68,6 +74,11 @@ class Mapping:
             raise ConfigError(f"time_unit must be one of {sorted(UNIT_NS)}, got {self.time_unit!r}")
         if len(self.u) != len(self.y):
             raise ConfigError(f"mapping gives {len(self.u)} u fields but {len(self.y)} y fields")
+        if self.fault and not self.faulty:
+            raise ConfigError(
+                "a fault field needs a faulty field too (--faulty): which agent is faulty "
+                "when is the truth every metric scores"
+            )
         if self.n_agents is not None and self.n_agents < 1:
             raise ConfigError(f"agents must be >= 1, got {self.n_agents}")
 
@@ -83,7 +94,7 @@ class Mapping:
         check_keys(data, sorted(known), str(path))
         mc, co = data.get("mcap", {}), data.get("columns", {})
         for name, table, keys in (
-            ("mcap", mc, {"u", "y", "reference", "tolerance"}),
+            ("mcap", mc, {"u", "y", "reference", "tolerance", "fault", "faulty"}),
             (
                 "columns",
                 co,
@@ -107,6 +118,8 @@ class Mapping:
                 u=_fields(mc.get("u", ()), path, "u"),
                 y=_fields(mc.get("y", ()), path, "y"),
                 reference=mc.get("reference"),
+                fault=_fields(mc.get("fault", ()), path, "fault"),
+                faulty=_fields(mc.get("faulty", ()), path, "faulty"),
                 tolerance=mc.get("tolerance", 0.0),
                 time_column=co.get("time", "t_ns"),
                 time_unit=co.get("time_unit", "ns"),

@@ -217,6 +217,13 @@ def _mcap_source(path: Path, records: _Records, mapping: Mapping) -> Source:
         bind(f"{TOPIC_IO}:k", "k", None)
         for kind in ("fault", "faulty", "output"):
             bind(f"{TOPIC_TRUTH}:{kind}", kind, slice(0, n))
+    else:  # the user's own truth, if mapped
+        for kind, specs in (("faulty", mapping.faulty), ("fault", mapping.fault)):
+            if len(specs) not in (0, 1, n):
+                raise LogError(f"{path}: {len(specs)} {kind} fields for {n} agents: give one "
+                               "per agent or one array field", EXIT_BAD_INPUT)  # fmt: skip
+            for i, spec in enumerate(specs):
+                bind(spec, kind, slice(0, n) if len(specs) == 1 else i)
     expected = int(metadata["scenario"].get("n_steps", 0)) if native else 0
     tol = round(mapping.tolerance * 1e9)
     steps = _mcap_steps(path, records, pending, it, bindings, n, native, deferred, expected, tol)
@@ -228,7 +235,7 @@ def _mcap_source(path: Path, records: _Records, mapping: Mapping) -> Source:
         metadata=metadata,
         steps=steps,
         progress=lambda: (records.offset, max(path.stat().st_size, records.offset)),
-        has_truth=native,
+        has_truth=native or bool(mapping.faulty),
         labels=tuple(spec.split(":")[0] for spec in u_specs) if len(u_specs) > 1 else (),
         integrity="checksums" if metadata else "partial",
         topology_source=topo_from,
