@@ -27,8 +27,19 @@ if TYPE_CHECKING:
     from mfdiag.params import Params
     from mfdiag.replay.engine import ReplayResult
 
-# the app's help is this docstring: the exit codes; commands live in run, study and data
-app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__)
+HELP = """mfdiag: model-free distributed control and fault diagnosis of multi-agent systems.
+
+Simulate a closed loop into a log, replay a log (yours or mfdiag's) through a detector and
+an estimator, calibrate on normal operation, score every method on a suite, and gate
+metric regressions. `mfdiag COMMAND --help` for each; `mfdiag methods` lists the methods.
+
+Exit codes: 0 success; 1 a metric regressed (regress); 2 usage error; 3 an input that
+cannot be used at all; 4 a log damaged part-way (the outputs hold every step before the
+damage) or a dataset that fails validate; 130 interrupted (Ctrl-C, SIGTERM, SIGHUP; the
+outputs are valid)."""
+
+# plain help (no rich markup: it ate "[rl]" in "mfdiag[rl]"); commands live in run, study, data
+app = typer.Typer(add_completion=False, no_args_is_help=True, help=HELP, rich_markup_mode=None)
 
 
 ParamsOption = Annotated[

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
@@ -19,7 +19,9 @@ if TYPE_CHECKING:
     pass
 
 
-datasets_app = typer.Typer(no_args_is_help=True, help="Labelled datasets over a grid of runs.")
+datasets_app = typer.Typer(
+    no_args_is_help=True, help="Labelled datasets over a grid of runs.", rich_markup_mode=None
+)
 app.add_typer(datasets_app, name="datasets")
 
 
@@ -73,12 +75,21 @@ def datasets_generate(
                 BarColumn,
                 MofNCompleteColumn,
                 Progress,
+                ProgressColumn,
                 TextColumn,
                 TimeRemainingColumn,
             )
+            from rich.text import Text
+
+            class Rate(ProgressColumn):
+                """Scenarios per second, whole ("–" until rich has measured it)."""
+
+                def render(self, task: Any) -> Text:
+                    speed = task.speed
+                    return Text("– scenarios/s" if speed is None else f"{speed:,.0f} scenarios/s")
 
             columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                       TextColumn("{task.speed} scenarios/s"), TimeRemainingColumn())  # fmt: skip
+                       Rate(), TimeRemainingColumn())  # fmt: skip
             with Progress(*columns, console=Console(stderr=True)) as bar:
                 job = bar.add_task("scenarios", total=total)
                 manifest = generate(grid, out, workers=n_workers, client=client, mcap=mcap,
