@@ -28,6 +28,7 @@ from mfdiag.pipeline.estimator import (
     DEFAULT_ANCHOR,
     DEFAULT_WARMUP,
     EstimateResult,
+    EstimatorStage,
     EstimatorState,
     check_common,
     estimator_init,
@@ -103,7 +104,7 @@ def dfosme_step(
     return estimator_step(params, state, y, theta, du, _update)
 
 
-class MFDFOSME:
+class MFDFOSME(EstimatorStage):
     """Streaming MF-DFOSME. ``step`` takes y(k), θ̂(k), Δu(k).
 
     Examples
@@ -116,17 +117,8 @@ class MFDFOSME:
     [0.1357, 0.1357, 0.1357]
     """
 
-    def __init__(self, params: MFDFOSMEParams, topology: Topology) -> None:
-        self.params = params
-        self.topology = topology
-        self.reset()
-
-    def reset(self) -> None:
-        self.state = dfosme_init(self.params, self.topology)
-
-    def step(self, y: Array, theta: Array, du: Array) -> EstimateResult:
-        self.state, out = dfosme_step(self.params, self.state, y, theta, du)
-        return out
+    init = staticmethod(dfosme_init)
+    step_fn = staticmethod(dfosme_step)
 
 
 METHODS = (

@@ -34,6 +34,7 @@ __all__ = [
     "DEFAULT_ANCHOR",
     "DEFAULT_WARMUP",
     "EstimateResult",
+    "EstimatorStage",
     "EstimatorState",
     "check_common",
     "estimator_init",
@@ -118,3 +119,24 @@ def method_step(update: Update) -> Callable[..., tuple[EstimatorState, Array]]:
         return state, out.fault_estimate
 
     return step
+
+
+class EstimatorStage:
+    """The thin stage of an estimator on this model: holds the state; ``step`` takes y(k),
+    θ̂(k), Δu(k) and returns the :class:`EstimateResult`. Subclasses name their pure
+    ``init`` and ``step`` functions."""
+
+    init: Callable[[Any, Topology], EstimatorState]
+    step_fn: Callable[..., tuple[EstimatorState, EstimateResult]]
+
+    def __init__(self, params: Any, topology: Topology) -> None:
+        self.params = params
+        self.topology = topology
+        self.reset()
+
+    def reset(self) -> None:
+        self.state = type(self).init(self.params, self.topology)
+
+    def step(self, y: Array, theta: Array, du: Array) -> EstimateResult:
+        self.state, out = type(self).step_fn(self.params, self.state, y, theta, du)
+        return out

@@ -17,6 +17,7 @@ from mfdiag.pipeline.estimator import (
     DEFAULT_ANCHOR,
     DEFAULT_WARMUP,
     EstimateResult,
+    EstimatorStage,
     EstimatorState,
     check_common,
     estimator_init,
@@ -26,7 +27,7 @@ from mfdiag.pipeline.estimator import (
 from mfdiag.pipeline.registry import Knob, Method
 from mfdiag.pipeline.topology import Topology
 
-__all__ = ["METHODS", "Ref28", "Ref28Params", "ref28_gain", "ref28_step"]
+__all__ = ["METHODS", "Ref28", "Ref28Params", "ref28_gain", "ref28_init", "ref28_step"]
 
 Array = NDArray[np.float64]
 
@@ -63,7 +64,11 @@ def ref28_step(
     return estimator_step(params, state, y, theta, du, _update)
 
 
-class Ref28:
+def ref28_init(params: Ref28Params, topology: Topology) -> EstimatorState:
+    return estimator_init(topology)
+
+
+class Ref28(EstimatorStage):
     """Streaming [28] estimator. ``step`` takes y(k), θ̂(k), Δu(k).
 
     Examples
@@ -76,17 +81,8 @@ class Ref28:
     [0.0225, 0.0225, 0.0225]
     """
 
-    def __init__(self, params: Ref28Params, topology: Topology) -> None:
-        self.params = params
-        self.topology = topology
-        self.reset()
-
-    def reset(self) -> None:
-        self.state = estimator_init(self.topology)
-
-    def step(self, y: Array, theta: Array, du: Array) -> EstimateResult:
-        self.state, out = ref28_step(self.params, self.state, y, theta, du)
-        return out
+    init = staticmethod(ref28_init)
+    step_fn = staticmethod(ref28_step)
 
 
 METHODS = (
@@ -95,7 +91,7 @@ METHODS = (
         role="estimator",
         tables=("ref28",),
         params=(Ref28Params,),
-        init=lambda params, topology: estimator_init(topology),
+        init=lambda params, topology: ref28_init(params[0], topology),
         step=method_step(_update),
         summary="the baseline estimator of the paper's reference [28]",
         equations="(47')/(52') output model, (69') update; D10",
