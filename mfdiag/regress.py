@@ -12,6 +12,7 @@ import hashlib
 import json
 import math
 import xml.etree.ElementTree as ET
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -73,6 +74,7 @@ def run_regress(
     update: bool = False,
     monitor: MonitorParams | None = None,
     params: Params | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
 ) -> tuple[int, list[Finding], dict[str, Any]]:
     """Run the gate: (exit code, findings, report header). Raises RegressError (exit 3)
     for a baseline or suite that cannot be used; ``update`` rewrites the baseline.
@@ -111,7 +113,7 @@ def run_regress(
     if params is not None:
         scenarios = [dataclasses.replace(s, scenario=params.apply(s.scenario)) for s in scenarios]
         monitor = monitor or params.monitor
-    current = collect(scenarios, score_from, out, monitor)
+    current = collect(scenarios, score_from, out, monitor, progress)
     header = {"mfdiag_version": __version__, "suite": name, "suite_hash": digest,
               "baseline": str(baseline_path)}  # fmt: skip
     if update:
@@ -179,14 +181,18 @@ def _half_width(v: list[float]) -> float:
 
 
 def collect(
-    scenarios: list[SuiteScenario], score_from: int, out: Path, monitor: MonitorParams | None
+    scenarios: list[SuiteScenario],
+    score_from: int,
+    out: Path,
+    monitor: MonitorParams | None,
+    progress: Callable[[int, int, str], None] | None = None,
 ) -> dict[str, dict[str, dict[str, Any]]]:
     """values[scenario][method][metric] of the suite and of the Table I setup: a scenario
     run over several seeds gives the mean over them and, as ``METRIC_ci``, the half-width
     of its 95 % t-interval (which widens that metric's tolerance, :func:`compare`)."""
     from mfdiag.reproduce import reproduce
 
-    card = score(scenarios, out, score_from, monitor=monitor)
+    card = score(scenarios, out, score_from, monitor=monitor, progress=progress)
     runs: dict[str, dict[str, dict[str, list[float]]]] = {}
     for r in card["scenarios"]:
         per = runs.setdefault(r["scenario"], {}).setdefault(r["method"], {})

@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib.resources import files
 from pathlib import Path
@@ -160,7 +160,7 @@ def score(
     scenarios: list[SuiteScenario],
     out: Path,
     score_from: int = 0,
-    progress: bool = False,
+    progress: Callable[[int, int, str], None] | None = None,
     monitor: MonitorParams | None = None,
 ) -> dict[str, Any]:
     """Simulate and replay every scenario; the scorecard as a dict (docs/score.md).
@@ -174,8 +174,8 @@ def score(
     base_monitor = monitor or MonitorParams()
     calibrations: dict[tuple[str, float], MonitorParams] = {}
     for i, s in enumerate(scenarios):
-        if progress:
-            print(f"[{i + 1}/{len(scenarios)}] {s.label}", file=sys.stderr)
+        if progress is not None:  # (runs done, runs, the run starting)
+            progress(i, len(scenarios), s.label)
         logdir = out / "logs" / s.label
         w = LogWriter(logdir, s.scenario.log_meta("mf-dsmc"))
         for step in closed_loop(s.scenario):

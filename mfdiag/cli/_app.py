@@ -9,6 +9,9 @@ a dataset that fails ``validate``; 130 interrupted by Ctrl-C (the outputs are va
 
 from __future__ import annotations
 
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -237,3 +240,27 @@ def _summary(result: ReplayResult) -> None:
             table.add_row(method, name, "-" if value is None else str(value))
     table.add_row("log", "tracking_rmse", str(m["tracking_rmse"]))
     Console(stderr=True).print(table)
+
+
+@contextmanager
+def _runs_progress(title: str, quiet: bool) -> Iterator[Callable[[int, int, str], None] | None]:
+    """A callback showing (runs done, runs, the run starting) on stderr: a rich bar on a
+    terminal, a line per run otherwise (CI logs), nothing when ``quiet``."""
+    if quiet:
+        yield None
+        return
+    if not sys.stderr.isatty():
+        yield lambda i, n, label: print(f"[{i + 1}/{n}] {label}", file=sys.stderr)
+        return
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+    columns = (TextColumn(title), BarColumn(), MofNCompleteColumn(),
+               TextColumn("{task.description}"))  # fmt: skip
+    with Progress(*columns, console=Console(stderr=True), transient=True) as bar:
+        task = bar.add_task("", total=None)
+
+        def tick(i: int, n: int, label: str) -> None:
+            bar.update(task, completed=i, total=n, description=label)
+
+        yield tick

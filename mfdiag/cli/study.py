@@ -13,6 +13,7 @@ from mfdiag.cli._app import (
     ParamsOption,
     _fail,
     _params,
+    _runs_progress,
     _scenario,
     app,
 )
@@ -215,6 +216,7 @@ def score(
         bool, typer.Option("--json", help="Print scorecard.json on stdout.")
     ] = False,
     params: ParamsOption = None,
+    quiet: Annotated[bool, typer.Option(help="No progress on stderr.")] = False,
 ) -> None:
     """Run every detector and estimator on every scenario of a suite: one scorecard."""
     import dataclasses
@@ -230,7 +232,8 @@ def score(
     try:
         p = _params("score", params)
         scenarios = [dataclasses.replace(s, scenario=p.apply(s.scenario)) for s in scenarios]
-        card = run_score(scenarios, out, score_from, progress=not as_json, monitor=p.monitor)
+        with _runs_progress("score", quiet or as_json) as tick:
+            card = run_score(scenarios, out, score_from, progress=tick, monitor=p.monitor)
         card["suite"] = name
         paths = write_card(card, out)
     except KeyboardInterrupt:
@@ -263,6 +266,7 @@ def regress(
         bool, typer.Option(help="Rewrite the baseline from this run, keeping its tolerances.")
     ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print report.json on stdout.")] = False,
+    quiet: Annotated[bool, typer.Option(help="No progress on stderr.")] = False,
     params: ParamsOption = None,
 ) -> None:
     """Gate on the diagnosis metrics: exit 1 if any moved towards worse beyond tolerance.
@@ -273,9 +277,11 @@ def regress(
     from mfdiag.regress import RegressError, run_regress
 
     try:
-        code, findings, _ = run_regress(
-            suite, baseline, out, update_baseline, params=_params("regress", params)
-        )
+        p = _params("regress", params)
+        with _runs_progress("regress", quiet or as_json) as tick:
+            code, findings, _ = run_regress(
+                suite, baseline, out, update_baseline, params=p, progress=tick
+            )
     except KeyboardInterrupt:
         raise _fail(
             "regress", "interrupted; no report and no baseline written", EXIT_INTERRUPTED
