@@ -23,7 +23,16 @@ from mfdiag.pipeline.ppd import PPDParams, PPDState, ppd_init, ppd_step
 from mfdiag.pipeline.registry import Method
 from mfdiag.pipeline.topology import Topology
 
-__all__ = ["ControlResult", "ControlSample", "Controller", "LoopState", "loop_init", "loop_step"]
+__all__ = [
+    "ControlResult",
+    "ControlSample",
+    "Controller",
+    "LoopState",
+    "loop_init",
+    "loop_step",
+    "method_init",
+    "method_step",
+]
 
 Array = NDArray[np.float64]
 
@@ -90,6 +99,20 @@ def loop_step(
         u = np.full(x.y.shape, p.u0)
         du = u - s.u
     return LoopState(s.topology, ppd, u, du, e, s.e1, True), ControlResult(u, du, ppd.theta, e)
+
+
+def method_init(params: tuple[Any], topology: Topology) -> LoopState:
+    """The registry's init of a controller on this shell (its one table's params)."""
+    return loop_init(params[0], topology)
+
+
+def method_step(law: Law) -> Callable[[tuple[Any], LoopState, ControlSample], tuple[Any, Any]]:
+    """The registry's step of a controller on this shell with ``law``."""
+
+    def step(params: tuple[Any], state: LoopState, x: ControlSample) -> tuple[Any, Any]:
+        return loop_step(params[0], state, x, law)
+
+    return step
 
 
 class Controller:

@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mfdiag.pipeline._check import check_positive, check_range
-from mfdiag.pipeline.controller import Controller, ControlSample, LoopState, loop_init, loop_step
+from mfdiag.pipeline.controller import Controller, LoopState, method_init, method_step
 from mfdiag.pipeline.ppd import PPDParams
 from mfdiag.pipeline.registry import Knob, Method
 from mfdiag.pipeline.topology import Topology
@@ -75,12 +75,6 @@ def dsmc_law(p: MFDSMCParams, s: LoopState, e: Array, theta: Array, d_ref: float
     return (eq + p.lam3 * np.sign(sigma)) / theta
 
 
-def _step(
-    params: tuple[MFDSMCParams], state: LoopState, x: ControlSample
-) -> tuple[LoopState, object]:
-    return loop_step(params[0], state, x, dsmc_law)
-
-
 class MFDSMC(Controller):
     """Model-free distributed sliding mode controller (19)–(25), as decided in D3–D4.
 
@@ -102,8 +96,8 @@ METHODS = (
         role="controller",
         tables=("mf_dsmc",),
         params=(MFDSMCParams,),
-        init=lambda params, topology: loop_init(params[0], topology),
-        step=_step,
+        init=method_init,
+        step=method_step(dsmc_law),
         summary="the paper's model-free distributed sliding mode controller",
         equations="(16)-(17) distributed error, (19) surface, (20)-(25) law, (3) PPD; D3, D4",
         knobs=(

@@ -160,14 +160,14 @@ class KFState:
     """The params ``gate`` was computed from (recomputed when others are passed)."""
     gate: float
     """The bound on |ν|/√S (:attr:`KFParams.threshold`) of ``source``."""
-    k: int = 0
-    y_prev: Array | None = None
-    e_prev: Array = dataclasses.field(default_factory=lambda: np.zeros(0))
-    sums: Array = dataclasses.field(default_factory=lambda: np.zeros(0))
+    k: int
+    y_prev: Array | None
+    e_prev: Array
+    sums: Array
     """count, Σe, Σe², Σe(k)e(k-1) over the calibration window."""
-    filters: list[KalmanFilter] = dataclasses.field(default_factory=list)
-    q: Array = dataclasses.field(default_factory=lambda: np.zeros(0))
-    r: Array = dataclasses.field(default_factory=lambda: np.zeros(0))
+    filters: list[KalmanFilter]
+    q: Array
+    r: Array
 
 
 def kf_init(params: KFParams, n_agents: int) -> KFState:

@@ -51,7 +51,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -401,14 +401,14 @@ class LFDState:
     n_agents: int
     source: LFDParams
     """The params this state was built for (a run cannot change them)."""
-    k: int = 0
-    u_lags: Array = field(default_factory=lambda: np.zeros(0))
+    k: int
+    u_lags: Array
     """Row j: u(k-1-j)."""
-    x_lags: Array = field(default_factory=lambda: np.zeros(0))
+    x_lags: Array
     """Row j: x(k-1-j) of (L2)."""
-    warm: list[tuple[Array, Array]] = field(default_factory=list)
+    warm: list[tuple[Array, Array]]
     """Online calibration samples."""
-    ev: _Evidence = field(default_factory=lambda: _Evidence.start(0))
+    ev: _Evidence
     calibration: LFDParams | None = None
     """The calibration in force: the file's, or the one learnt online."""
     model: tuple[Array, ...] = ()

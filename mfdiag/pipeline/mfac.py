@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mfdiag.pipeline._check import check_positive
-from mfdiag.pipeline.controller import Controller, ControlSample, LoopState, loop_init, loop_step
+from mfdiag.pipeline.controller import Controller, LoopState, method_init, method_step
 from mfdiag.pipeline.ppd import PPDParams
 from mfdiag.pipeline.registry import Knob, Method
 from mfdiag.pipeline.topology import Topology
@@ -47,12 +47,6 @@ def mfac_law(p: MFACParams, s: LoopState, e: Array, theta: Array, d_ref: float) 
     return p.xi * theta / (p.mu + theta * theta) * e
 
 
-def _step(
-    params: tuple[MFACParams], state: LoopState, x: ControlSample
-) -> tuple[LoopState, object]:
-    return loop_step(params[0], state, x, mfac_law)
-
-
 class MFAC(Controller):
     """Distributed model-free adaptive control (66), the paper's baseline.
 
@@ -74,8 +68,8 @@ METHODS = (
         role="controller",
         tables=("mfac",),
         params=(MFACParams,),
-        init=lambda params, topology: loop_init(params[0], topology),
-        step=_step,
+        init=method_init,
+        step=method_step(mfac_law),
         summary="the paper's baseline: distributed model-free adaptive control",
         equations="(16)-(17) distributed error, (66) law, (3) PPD",
         knobs=(

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from mfdiag.pipeline.controller import Controller, ControlSample, LoopState, loop_init, loop_step
+from mfdiag.pipeline.controller import Controller, LoopState, method_init, method_step
 from mfdiag.pipeline.mfac import METHODS as MFAC_METHODS
 from mfdiag.pipeline.mfac import MFACParams, mfac_law
 from mfdiag.pipeline.registry import Method
@@ -31,12 +31,6 @@ def mfac_fair_law(p: MFACParams, s: LoopState, e: Array, theta: Array, d_ref: fl
     # (66) with MF-DSMC's preview B_i ΔO_d(k+1) and normalisation 1/(d_i + B_i) (D4)
     previewed = (e + s.topology.pinning * d_ref) / s.topology.diagonal_pinned
     return mfac_law(p, s, previewed, theta, d_ref)
-
-
-def _step(
-    params: tuple[MFACParams], state: LoopState, x: ControlSample
-) -> tuple[LoopState, object]:
-    return loop_step(params[0], state, x, mfac_fair_law)
 
 
 class MFACFair(Controller):
@@ -60,8 +54,8 @@ METHODS = (
         role="controller",
         tables=("mfac",),
         params=(MFACParams,),
-        init=lambda params, topology: loop_init(params[0], topology),
-        step=_step,
+        init=method_init,
+        step=method_step(mfac_fair_law),
         summary="MFAC (66) with MF-DSMC's reference preview and normalisation (equal "
         "information), on MFAC's parameters",
         equations="(66-fair): (66) with B_i ΔO_d(k+1) and 1/(d_i + B_i) of D4; (3) PPD",

@@ -118,15 +118,16 @@ class Monitor:
         self._du_prev = np.zeros(n)  # Δu(k-1)
         self._k = 0
         self._det, self._est = get("detector", p.detector), get("estimator", p.estimator)
-        # one state per engine: a detector and an estimator of one engine share it
-        self._states: dict[tuple[Any, ...], Any] = {}
-        for m in (self._det, self._est):
-            if m.engine not in self._states:
-                self._states[m.engine] = m.init(p.tables(m), self.topology)
+        # a detector and an estimator of one engine share one state, stepped once
+        self._shared = self._det.engine == self._est.engine
+        self._det_state = self._det.init(p.tables(self._det), self.topology)
+        self._est_state = (
+            None if self._shared else self._est.init(p.tables(self._est), self.topology)
+        )
 
     def state(self, role: str) -> Any:
         """The current state of the detector's or estimator's engine (for inspection)."""
-        return self._states[(self._det if role == "detector" else self._est).engine]
+        return self._est_state if role == "estimator" and not self._shared else self._det_state
 
     def step(self, k: int, u: ArrayLike, y: ArrayLike) -> MonitorResult:
         """Feed (k, u(k), y(k)) of every agent; k must be the next step, from 0.
@@ -144,13 +145,13 @@ class Monitor:
         self._ppd, ppd = ppd_step(p.ppd, self._ppd, y_k, self._du_prev)
         du = u_k - self._u_prev
         sample = Sample(k, u_k, y_k, du, self._du_prev, ppd.theta)
-        results: dict[tuple[Any, ...], Any] = {}
-        for m in (self._det, self._est):
-            if m.engine not in results:
-                state, results[m.engine] = m.step(p.tables(m), self._states[m.engine], sample)
-                self._states[m.engine] = state
-        det: Detection = self._det.read(results[self._det.engine])
-        f_hat = self._est.read(results[self._est.engine])
+        self._det_state, det_out = self._det.step(p.tables(self._det), self._det_state, sample)
+        if self._shared:
+            est_out = det_out
+        else:
+            self._est_state, est_out = self._est.step(p.tables(self._est), self._est_state, sample)
+        det: Detection = self._det.read(det_out)
+        f_hat = self._est.read(est_out)
         self._u_prev = u_k
         self._du_prev = du
         self._k = k + 1
