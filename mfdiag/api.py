@@ -73,10 +73,11 @@ def diagnose(
     unknown = sorted(set(cols) - set(COLUMNS))
     if unknown:
         raise ValueError(f"columns: unknown role {unknown[0]!r}; known: {', '.join(COLUMNS)}")
+    csv = None
     if isinstance(topology, str | Path):
         path = Path(topology)
-        if path.suffix.lower() == ".csv":
-            topology = Topology.from_csv(str(path))
+        if path.suffix.lower() == ".csv":  # read against the frame's agent labels
+            csv, topology = (str(path), ("0",)), None
         else:
             data = load_toml(path, "topology")
             topology = Topology.from_dict(data.get("topology", data), str(path))
@@ -97,6 +98,7 @@ def diagnose(
             u_column=cols["u"],
             y_column=cols["y"],
             topology=topology,
+            topology_csv=csv,
         )
     except (ConfigError, ValueError) as exc:
         raise ValueError(str(exc)) from None

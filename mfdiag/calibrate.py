@@ -10,7 +10,7 @@ calibrate on. The result is a parameter file (``[monitor.lfd]``, ``[monitor.kf]`
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -33,8 +33,11 @@ class CalibrationError(Exception):
         self.exit_code = exit_code
 
 
-def read_healthy(path: Path, mapping: Mapping | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(u, y) of shape (K, N) of a fault-free log; raises CalibrationError otherwise."""
+def read_healthy(
+    path: Path, mapping: Mapping | None = None, dropped: list[int] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(u, y) of shape (K, N) of a fault-free log; raises CalibrationError otherwise.
+    ``dropped`` gets the log's unaligned message count (MCAP with a tolerance)."""
     us, ys = [], []
     try:
         source = open_log(path, mapping)
@@ -48,6 +51,8 @@ def read_healthy(path: Path, mapping: Mapping | None = None) -> tuple[np.ndarray
                     )
                 us.append(step.u)
                 ys.append(step.y)
+            if dropped is not None:
+                dropped.append(source.unaligned())
         finally:
             close = getattr(source.steps, "close", None)
             if close is not None:
@@ -72,11 +77,19 @@ def calibrate_monitor(
 
 
 def calibrate_logs(
-    paths: Sequence[Path], mapping: Mapping | None = None, settings: MonitorParams | None = None
+    paths: Sequence[Path],
+    mapping: Mapping | None = None,
+    settings: MonitorParams | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
 ) -> tuple[MonitorParams, dict[str, Any]]:
     """``settings`` (default: MonitorParams()) with LFD and the Kalman filter calibrated
-    on ``paths``, and a summary."""
-    runs = [read_healthy(p, mapping) for p in paths]
+    on ``paths``, and a summary. ``progress(i, logs, name)`` before reading log i."""
+    dropped: list[int] = []
+    runs = []
+    for i, p in enumerate(paths):
+        if progress is not None:
+            progress(i, len(paths), p.name)
+        runs.append(read_healthy(p, mapping, dropped))
     n = {u.shape[1] for u, _ in runs}
     if len(n) != 1:
         raise CalibrationError(
@@ -96,5 +109,6 @@ def calibrate_logs(
         "scale": [round(v, 6) for v in cal.lfd.scale],
         "threshold": round(cal.lfd.threshold[0], 6),
         "kf_gate": round(cal.kf.gate, 6),
+        "unaligned_messages": sum(dropped),
     }
     return cal, summary

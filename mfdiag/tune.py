@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -148,6 +148,7 @@ def tune(
     method: str = "cmaes",
     data: SimResult | None = None,
     train: Runs | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
 ) -> TuneResult:
     """Tune ``target`` on ``scenario`` with ``budget`` objective evaluations.
 
@@ -155,6 +156,8 @@ def tune(
     MF-DSMC run of ``scenario`` under ``base``. ``train``: tune on these (scenario, run)
     pairs instead, the objective summed over them (a run of None for a monitor target is
     the MF-DSMC run of its scenario under ``base``); ``scenario`` is then not used.
+    ``progress(evaluations done - 1, budget, best so far)`` is called after each CMA-ES
+    generation.
     """
     target = ALIASES.get(target, target)
     if target not in KNOBS:
@@ -177,7 +180,7 @@ def tune(
     t0 = time.perf_counter()
     start_obj = _evaluate(x0)
     if method == "cmaes":
-        history, best_x = _cmaes(x0, budget, seed, workers, (target, runs, base))
+        history, best_x = _cmaes(x0, budget, seed, workers, (target, runs, base), progress)
     elif method == "ddpg":
         from mfdiag.rl import ddpg_tune
 
@@ -197,7 +200,12 @@ def tune(
 
 
 def _cmaes(
-    x0: list[float], budget: int, seed: int, workers: int, context: tuple[Any, ...]
+    x0: list[float],
+    budget: int,
+    seed: int,
+    workers: int,
+    context: tuple[Any, ...],
+    progress: Callable[[int, int, str], None] | None = None,
 ) -> tuple[list[float], list[float]]:
     """CMA-ES (Hansen's ``cma``) in the unit cube; candidates evaluated over ``workers``."""
     import cma
@@ -226,6 +234,8 @@ def _cmaes(
                         history.append(f)
                         if f < best_f:
                             best_x, best_f = list(x), f
+                if progress is not None:
+                    progress(len(history) - 1, budget, f"best Σ|error| {best_f:.6g}")
             restart += 1
     finally:
         if pool:

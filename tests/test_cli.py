@@ -73,14 +73,17 @@ def test_simulate_scenario_file_with_overrides(tmp_path: Path) -> None:
         (["replay", "nope.mcap"], 3, "no such file"),
         (["replay", "{bad_toml}"], 3, "not an MCAP, Parquet or .csv file"),
         (["replay", "{cut}"], 4, "log cut at byte"),
-        (["replay", "{mcap}", "--estimator", "kalman"], 2, "estimator must be one of"),
+        (["replay", "{mcap}", "--estimator", "kalman"], 2, "'kalman' is not one of 'kf'"),
         (["replay", "{mcap}", "--mapping", "{bad_toml}"], 3, "not valid TOML"),
         (["simulate", "--out", "{tmp}/s", "--scenario", "{bad_toml}"], 3, "not valid TOML"),
         (["simulate", "--out", "{tmp}/s", "--scenario", "{bad_key}"], 3, "unknown key 'lam9'"),
         (["simulate", "--out", "{tmp}/s", "--scenario", "{diverging}"], 3, "diverged at step"),
         # option values are usage errors (exit 2) for every option (were 3 for these two)
-        (["tune", "--target", "nope", "--out", "{tmp}/t"], 2, "--target must be one of"),
-        (["replay", "{mcap}", "--time-unit", "years"], 2, "--time-unit must be one of"),
+        # (the choices come from the registry and --help lists them)
+        (["tune", "--target", "nope", "--out", "{tmp}/t"], 2, "'nope' is not one of 'control"),
+        (["replay", "{mcap}", "--time-unit", "years"], 2, "'years' is not one of 'ns', 'us'"),
+        (["simulate", "--out", "{tmp}/s", "--controller", "pid"], 2, "not one of 'mf-dsmc'"),
+        (["reproduce", "--out", "{tmp}/r", "--format", "gif"], 2, "not one of 'png'"),
         (["replay", "{mcap}", "--topology", "{bad_toml}", "--pinned", "1"], 2, "--pinned goes"),
         # refused before allocating (it asked for 7.28 TiB)
         (["simulate", "--out", "{tmp}/s", "--steps", "1000000000000"], 3, "n_steps must be"),
@@ -209,6 +212,13 @@ def test_methods_lists_the_registry() -> None:
 
 
 def test_unknown_method_is_a_usage_error(tmp_path: Path) -> None:
+    """The choices are the registry's: a bad one is exit 2 listing them, and --help lists
+    them too."""
+    from mfdiag.pipeline.registry import names
+
     res = CliRunner().invoke(app, ["replay", str(tmp_path / "x.mcap"), "--detector", "nope"])
     assert res.exit_code == 2
-    assert "detector must be one of ('mf-dsmo', 'kf', 'lfd'), got 'nope'" in res.output
+    assert "'nope' is not one of 'mf-dsmo', 'kf', 'lfd'" in res.output
+    listed = CliRunner().invoke(app, ["replay", "--help"], env={"TERM": "dumb", "COLUMNS": "200"})
+    assert f"--detector <{'|'.join(names('detector'))}>" in listed.output
+    assert f"--estimator <{'|'.join(names('estimator'))}>" in listed.output

@@ -28,6 +28,7 @@ from mfdiag.logs import (
 from mfdiag.pipeline.monitor import Monitor, MonitorParams
 from mfdiag.replay import engine
 from mfdiag.replay.engine import ReplayOptions, replay
+from mfdiag.replay.outputs import OFF_DELAY, DiagnosisWriter
 
 CHUNK = 2048  # small chunks: a cut log keeps many complete ones
 
@@ -148,10 +149,65 @@ def test_alarm_events_and_foxglove_log(full: dict, logdir: Path, tmp_path: Path)
         reader = make_reader(f)
         logs = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/mfdiag/alarms"])]
         diag = [m for _, _, m in reader.iter_messages(topics=["/mfdiag/diagnosis"])]
-    assert len(diag) == 400 and len(logs) == len(alarms)
+    assert len(diag) == 400
     # Foxglove shows a message's sequence: it is the step k
     assert [m.sequence for m in diag] == [json.loads(m.data)["k"] for m in diag]
     assert logs[0]["level"] == 3 and "raised" in logs[0]["message"]
+    # one raised/cleared pair per alarm episode, not a message per crossing
+    assert [_event(log) for log in logs] == _episodes(flags, OFF_DELAY)
+    assert len(logs) < len(alarms)
+
+
+def _event(log: dict) -> tuple[int, int, bool]:
+    words = log["message"].split()  # "agent 2: alarm raised at k=151, ..."
+    return int(words[1].rstrip(":")), int(words[5].strip("k=,")), words[3] == "raised"
+
+
+def _episodes(flags: np.ndarray, off: int) -> list[tuple[int, int, bool]]:
+    """(agent, k, raised) of every episode edge, by the definition in docs/files.md: an
+    episode opens at a raise outside an episode and clears at its last flip to off once
+    the alarm has then stayed off ``off`` steps (said at that step), ordered by that step."""
+    said: list[tuple[int, int, int, bool]] = []  # (step said, agent, k, raised)
+    for a in range(flags.shape[1]):
+        on, off_since = False, None
+        for k, f in enumerate(flags[:, a]):
+            if f and not on:
+                on = True
+                said.append((k, a, k, True))
+            if f:
+                off_since = None
+            elif on and off_since is None:
+                off_since = k
+            if on and off_since is not None and k - off_since + 1 == off:
+                on = False
+                said.append((k, a, off_since, False))
+    return [(a, k, raised) for _, a, k, raised in sorted(said)]
+
+
+def test_alarm_episodes_do_not_depend_on_blocks(tmp_path: Path) -> None:
+    """A flickering alarm written in one block or in blocks of 7 steps: the same
+    foxglove.Log messages, each at the step it is said."""
+    rng = np.random.default_rng(3)
+    m, n = 120, 4
+    alarm = rng.random((m, n)) < np.linspace(0.05, 0.6, n)
+    b = {"k": np.arange(m), "t_ns": np.arange(m) * 10, "threshold": np.ones(m),
+         "ready": np.ones(m, bool), "residual": rng.normal(size=(m, n)), "alarm": alarm,
+         "fault_estimate": np.zeros((m, n))}  # fmt: skip
+    got = []
+    for size in (m, 7):
+        w = DiagnosisWriter(tmp_path / str(size), n, "lfd", {})
+        for i in range(0, m, size):
+            w.write({key: v[i : i + size] for key, v in b.items()})
+        w.close()
+        with open(tmp_path / str(size) / "diagnosis.mcap", "rb") as f:
+            got.append([(json.loads(msg.data), msg.log_time) for _, _, msg in
+                        make_reader(f).iter_messages(topics=["/mfdiag/alarms"])])  # fmt: skip
+    assert got[0] == got[1]
+    assert [_event(log) for log, _ in got[0]] == _episodes(alarm, OFF_DELAY)
+    # a clear is said at the step its alarm has been off OFF_DELAY steps
+    for log, t in got[0]:
+        _, k, raised = _event(log)
+        assert t == 10 * (k if raised else k + OFF_DELAY - 1)
 
 
 def test_start_end_window(logdir: Path, tmp_path: Path) -> None:
@@ -654,6 +710,24 @@ def test_csv_topology_files(logdir: Path, full: dict, tmp_path: Path) -> None:
         assert res.metrics["topology"] == "mapping"
         got = pd.read_parquet(tmp_path / f.stem / "estimates.parquet")
         np.testing.assert_array_equal(got["residual"], full["estimates"]["residual"])
+    # the agents by label: an edge list of names and --pinned west, read against the
+    # log's labels (a tidy log of robots west, mid, east: agent i is the i-th given)
+    named = tmp_path / "named.csv"
+    named.write_text("source,target\nwest,mid\nwest,east\nmid,west\nmid,east\neast,west\n"
+                     "east,mid\n")  # fmt: skip
+    log = pd.read_parquet(logdir / "log.parquet", columns=["t_ns", "agent", "u", "y"])
+    log["agent"] = np.array(["west", "mid", "east"])[log["agent"]]
+    tidy = tmp_path / "robots.parquet"
+    log.to_parquet(tidy)
+    order = ("west", "mid", "east")
+    for pinned in (("west",), ("0",)):
+        m = Mapping(agent_labels=order, topology_csv=(str(named), pinned))
+        res = replay(open_log(tidy, m), tmp_path / "named", PAPER)
+        assert res.error is None and res.metrics["agent_labels"] == list(order)
+        got = pd.read_parquet(tmp_path / "named" / "estimates.parquet")
+        np.testing.assert_array_equal(got["residual"], full["estimates"]["residual"])
+    with pytest.raises(LogError, match="no agent 'north': the log's agents are west, mid, east"):
+        open_log(tidy, Mapping(agent_labels=order, topology_csv=(str(named), ("north",))))
     bad = tmp_path / "bad.csv"
     bad.write_text("0,1\n1,0\n2,2\n")  # 3 rows of 2 numbers, no header
     with pytest.raises(ConfigError, match="not a square adjacency matrix"):

@@ -4,6 +4,7 @@ replays to the same diagnoses as the Parquet log of the same data."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -36,12 +37,23 @@ def run() -> dict[str, np.ndarray]:
     return {"u": r.u, "y": r.y}
 
 
-def _header(k: int, frame: str) -> dict:
-    t = k * PERIOD_NS
+def _header(k: int, frame: str, offset_ns: int = 0) -> dict:
+    t = k * PERIOD_NS + offset_ns
     return {"stamp": {"sec": t // 10**9, "nanosec": t % 10**9}, "frame_id": frame}
 
 
-def _write(path: Path, run: dict[str, np.ndarray], fleet: bool, jitter_ns: int = 0) -> None:
+def _write(
+    path: Path,
+    run: dict[str, np.ndarray],
+    fleet: bool,
+    jitter_ns: int = 0,
+    latency_ns: int = 0,
+    skip: frozenset[tuple[int, int]] = frozenset(),
+) -> None:
+    """A ROS 2 MCAP of ``run``. Per agent: each message's clock is off by up to
+    ``jitter_ns``; with ``latency_ns`` that offset is its header.stamp's, and its log time
+    (the time it was received) is later by up to ``latency_ns`` more. ``skip``: (step,
+    agent) messages left out."""
     from mcap_ros2.writer import Writer
 
     with open(path, "wb") as f:
@@ -57,10 +69,17 @@ def _write(path: Path, run: dict[str, np.ndarray], fleet: bool, jitter_ns: int =
                 continue
             rng = np.random.default_rng(k)  # per-agent clocks: each message off by a jitter
             offsets = rng.integers(0, jitter_ns + 1, run["u"].shape[1])
-            for i in np.argsort(offsets, kind="stable"):  # MCAP is in log-time order
-                msg = {"header": _header(k, f"robot{i}"), "u": float(run["u"][k, i]),
-                       "y": float(run["y"][k, i])}  # fmt: skip
-                w.write_message(f"/robot{i}/io", schema, msg, log_time=t + int(offsets[i]))
+            received = offsets + rng.integers(0, latency_ns + 1, run["u"].shape[1])
+            if latency_ns:  # the clock offset is in the stamp, the delay in the log time
+                stamps = offsets
+            else:
+                stamps, received = np.zeros_like(offsets), offsets
+            for i in np.argsort(received, kind="stable"):  # MCAP is in log-time order
+                if (k, int(i)) in skip:
+                    continue
+                msg = {"header": _header(k, f"robot{i}", int(stamps[i])),
+                       "u": float(run["u"][k, i]), "y": float(run["y"][k, i])}  # fmt: skip
+                w.write_message(f"/robot{i}/io", schema, msg, log_time=t + int(received[i]))
         w.finish()
 
 
@@ -130,6 +149,64 @@ def test_per_agent_clocks_align_within_the_tolerance(
     assert res.metrics["methods"] == ref.metrics["methods"]
 
 
+AGENTS = {"u": tuple(f"/robot{i}/io:u" for i in range(3)),
+          "y": tuple(f"/robot{i}/io:y" for i in range(3))}  # fmt: skip
+
+
+def _same_diagnoses(got: Path, want: Path) -> None:
+    a, b = _diagnoses(got), _diagnoses(want)
+    for table in ("estimates", "alarms"):  # the step's time is its first message's
+        cols = [c for c in b[table].columns if c != "t_ns"]
+        pd.testing.assert_frame_equal(a[table][cols], b[table][cols])
+
+
+def test_header_stamp_aligns_what_log_time_cannot(
+    run: dict[str, np.ndarray], tmp_path: Path
+) -> None:
+    """Clocks 0-50 µs apart in header.stamp, messages received 0-3 ms later (log time):
+    log time with a 100 µs tolerance cannot group a step (every sample is dropped); with
+    --time-field header.stamp the replay is the Parquet log's, nothing dropped."""
+    log = tmp_path / "stamped.mcap"
+    _write(log, run, fleet=False, jitter_ns=50_000, latency_ns=3_000_000)
+    res = replay(open_log(log, Mapping(**AGENTS, tolerance=1e-4)), tmp_path / "logtime", PAIR)
+    assert res.metrics["unaligned_messages"] > 600 and res.steps < 200
+    mapping = Mapping(**AGENTS, tolerance=1e-4, time_field="header.stamp")
+    res = replay(open_log(log, mapping), tmp_path / "stamp", PAIR)
+    assert res.error is None and res.steps == 400 and res.metrics["unaligned_messages"] == 0
+    ref = replay(open_log(_parquet(tmp_path / "log.parquet", run)), tmp_path / "pq", PAIR)
+    _same_diagnoses(tmp_path / "stamp", tmp_path / "pq")
+    assert res.metrics["methods"] == ref.metrics["methods"]
+    t_ns = pd.read_parquet(tmp_path / "stamp" / "estimates.parquet")["t_ns"].unique()
+    assert np.all(np.abs(t_ns - np.arange(400) * PERIOD_NS) <= 50_000)  # stamps, not log time
+
+
+def test_a_missing_sample_drops_its_step_and_is_counted(
+    run: dict[str, np.ndarray], tmp_path: Path
+) -> None:
+    """Agent 1's message of step 50 is lost: exactly (exit 4, "missing samples") without a
+    tolerance; with one, the two other messages of step 50 are dropped and counted and
+    the other 399 steps are diagnosed."""
+    log = tmp_path / "gap.mcap"
+    _write(log, run, fleet=False, jitter_ns=50_000, skip=frozenset({(50, 1)}))
+    res = replay(open_log(log, Mapping(**AGENTS)), tmp_path / "strict", PAIR)
+    assert res.error is not None and res.error.exit_code == 4 and res.steps == 0
+    res = replay(open_log(log, Mapping(**AGENTS, tolerance=1e-4)), tmp_path / "tol", PAIR)
+    assert res.error is None and res.steps == 399
+    assert res.metrics["unaligned_messages"] == 2
+    t_ns = pd.read_parquet(tmp_path / "tol" / "estimates.parquet")["t_ns"].unique()
+    assert len(t_ns) == 399 and not np.any((t_ns >= 50 * PERIOD_NS) & (t_ns < 51 * PERIOD_NS))
+
+
+def test_a_tolerance_of_half_the_period_is_refused(
+    run: dict[str, np.ndarray], tmp_path: Path
+) -> None:
+    log = tmp_path / "jitter.mcap"
+    _write(log, {k: v[:10] for k, v in run.items()}, fleet=False, jitter_ns=50_000)
+    res = replay(open_log(log, Mapping(**AGENTS, tolerance=0.05)), tmp_path / "out", PAIR)
+    assert res.error is not None and res.error.exit_code == 3
+    assert "under half the period" in str(res.error)
+
+
 TRUTH_IO = "std_msgs/Header header\nfloat64 u\nfloat64 y\nfloat64 fault\nbool faulty\n" + TIME
 
 
@@ -166,3 +243,38 @@ def test_mcap_truth_fields_score_as_truth_columns(tmp_path: Path) -> None:
     assert res.metrics["methods"]["mf-dsmo"]["false_alarm_rate"] is not None
     with pytest.raises(Exception, match="needs a faulty field"):
         Mapping(u=per["u"], y=per["y"], fault=per["fault"])
+
+
+def test_cli_time_field_and_mapping_file(run: dict[str, np.ndarray], tmp_path: Path) -> None:
+    """`--time-field` and `--tolerance` on the command line, and the same keys in a mapping
+    file, replay alike; a lost message is a note on stderr, exit 0."""
+    from typer.testing import CliRunner
+
+    from mfdiag.cli import app
+
+    log = tmp_path / "stamped.mcap"
+    small = {k: v[:60] for k, v in run.items()}
+    _write(log, small, fleet=False, jitter_ns=50_000, latency_ns=3_000_000,
+           skip=frozenset({(20, 2)}))  # fmt: skip
+    fields = [a for i in range(3) for a in ("--u", f"/robot{i}/io:u", "--y", f"/robot{i}/io:y")]
+    opts = ["--time-field", "header.stamp", "--tolerance", "1e-4", "--json"]
+    res = CliRunner().invoke(app, ["replay", str(log), "--out", str(tmp_path / "a"),
+                                   *fields, *opts])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["unaligned_messages"] == 2
+    assert "2 messages dropped" in res.stderr
+    mapping = tmp_path / "mapping.toml"
+    mapping.write_text(
+        '[mcap]\nu = ["/robot0/io:u", "/robot1/io:u", "/robot2/io:u"]\n'
+        'y = ["/robot0/io:y", "/robot1/io:y", "/robot2/io:y"]\n'
+        'time_field = "header.stamp"\ntolerance = 1e-4\n'
+    )
+    res = CliRunner().invoke(app, ["replay", str(log), "--out", str(tmp_path / "b"),
+                                   "--mapping", str(mapping), "--quiet"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    for t in ("estimates", "alarms"):
+        pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "a" / f"{t}.parquet"),
+                                      pd.read_parquet(tmp_path / "b" / f"{t}.parquet"))  # fmt: skip
+    res = CliRunner().invoke(app, ["replay", str(log), "--out", str(tmp_path / "c"), *fields,
+                                   "--time-field", "header.when"])  # fmt: skip
+    assert res.exit_code == 3 and "--time-field header.when" in res.stderr

@@ -13,22 +13,37 @@ import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import typer
 
 from mfdiag.exits import EXIT_BAD_INPUT, EXIT_USAGE
+from mfdiag.logs.mapping import TimeUnit
 
-# the registry's names are not listed here (loading it costs --help 0.4 s): the choices
-# are checked against it, and `mfdiag methods` lists them
-DETECTOR_HELP = "A detector of 'mfdiag methods': lfd (mfdiag's own), mf-dsmo (the paper's), …"
-ESTIMATOR_HELP = "An estimator of 'mfdiag methods': lfd, mf-dfosme (the paper's), …"
+DETECTOR_HELP = "A detector of 'mfdiag methods' (lfd: mfdiag's own; mf-dsmo: the paper's)."
+ESTIMATOR_HELP = "An estimator of 'mfdiag methods' (lfd; mf-dfosme: the paper's)."
 
 if TYPE_CHECKING:
     from mfdiag.datasets.scenario import Scenario
     from mfdiag.logs import Mapping
     from mfdiag.params import Params
     from mfdiag.replay.engine import ReplayResult
+
+    Detector = str
+    Estimator = str
+    Controller = str
+    Target = str
+else:  # the choices --help lists and a bad value is exit 2 for, from the methods registry
+    # (loading it costs every command ~0.4 s of imports, which all but --help pay anyway)
+    from mfdiag.knobs import ALIASES, TARGETS
+    from mfdiag.pipeline.registry import names
+
+    Detector = Literal[names("detector")]
+    Estimator = Literal[names("estimator")]
+    Controller = Literal[names("controller")]
+    Target = Literal[(*ALIASES, *TARGETS)]
+Tuner = Literal["cmaes", "ddpg"]
+FigureFormat = Literal["png", "svg", "pdf"]
 
 HELP = """mfdiag: model-free distributed control and fault diagnosis of multi-agent systems.
 
@@ -53,10 +68,12 @@ MappingFileOption = Annotated[
     Path | None, typer.Option("--mapping", help="Mapping TOML for logs mfdiag did not write.")
 ]
 UOption = Annotated[
-    list[str] | None, typer.Option("--u", help="MCAP TOPIC:FIELD of u (repeat per agent).")
+    list[str] | None,
+    typer.Option("--u", metavar="TOPIC:FIELD", help="MCAP TOPIC:FIELD of u (repeat per agent)."),
 ]
 YOption = Annotated[
-    list[str] | None, typer.Option("--y", help="MCAP TOPIC:FIELD of y (repeat per agent).")
+    list[str] | None,
+    typer.Option("--y", metavar="TOPIC:FIELD", help="MCAP TOPIC:FIELD of y (repeat per agent)."),
 ]
 AgentsOption = Annotated[
     int | None, typer.Option("--agents", help="Number of agents, where the log does not say.")
@@ -69,13 +86,15 @@ TopologyOption = Annotated[
     ),
 ]
 PinnedOption = Annotated[
-    list[int] | None,
-    typer.Option("--pinned", help="With a CSV --topology: an agent that hears the reference "
-                 "(repeat it; default 0)."),
+    list[str] | None,
+    typer.Option("--pinned", metavar="AGENT",
+                 help="With a CSV --topology: an agent that hears the reference, by index or "
+                 "label (repeat it; default 0)."),
 ]  # fmt: skip
 TimeColOption = Annotated[str | None, typer.Option("--time-col", help="Parquet/CSV time column.")]
 TimeUnitOption = Annotated[
-    str | None, typer.Option("--time-unit", help="Unit of the time column: ns, us, ms, s.")
+    TimeUnit | None,
+    typer.Option("--time-unit", help="Unit of the time column (and of a numeric --time-field)."),
 ]
 AgentColOption = Annotated[
     str | None, typer.Option("--agent-col", help="Parquet/CSV agent column.")
@@ -87,18 +106,36 @@ FaultColOption = Annotated[
 ]
 FaultOption = Annotated[
     list[str] | None,
-    typer.Option("--fault", help="MCAP TOPIC:FIELD of the true fault (truth; repeat per agent)."),
+    typer.Option(
+        "--fault",
+        metavar="TOPIC:FIELD",
+        help="MCAP TOPIC:FIELD of the true fault (truth; repeat per agent).",
+    ),
 ]
 FaultyOption = Annotated[
     list[str] | None,
-    typer.Option("--faulty", help="MCAP TOPIC:FIELD: is the agent faulty (truth; repeat)."),
+    typer.Option(
+        "--faulty",
+        metavar="TOPIC:FIELD",
+        help="MCAP TOPIC:FIELD: is the agent faulty (truth; repeat).",
+    ),
 ]
 ToleranceOption = Annotated[
     float | None,
     typer.Option(
         "--tolerance",
-        help="MCAP: seconds by which one step's messages may differ in log time "
-        "(per-agent clocks; default 0: the same log time).",
+        help="MCAP: seconds by which one step's messages may differ in time "
+        "(per-agent clocks; default 0: the same time). A step missing a sample is then "
+        "dropped and counted.",
+    ),
+]
+TimeFieldOption = Annotated[
+    str | None,
+    typer.Option(
+        "--time-field",
+        metavar="FIELD",
+        help="MCAP: take each message's time from this field (header.stamp: a ROS 2 time, "
+        "or a number in --time-unit) instead of log time.",
     ),
 ]
 FaultyColOption = Annotated[
@@ -167,22 +204,17 @@ def _mapping(
     y: list[str] | None,
     reference: str | None,
     agents: int | None,
-    graph: tuple[Path | None, list[int] | None],
+    graph: tuple[Path | None, list[str] | None],
     columns: dict[str, Any],
 ) -> Mapping:
     """The mapping of ``--mapping`` and the mapping options; errors exit 3 naming
     ``command``. ``columns``: the tidy-log column options by Mapping field."""
     import dataclasses
-    from typing import get_args
 
     from mfdiag._config import ConfigError, load_toml
-    from mfdiag.logs import Mapping, TimeUnit
+    from mfdiag.logs import Mapping
     from mfdiag.pipeline.topology import Topology
 
-    unit = columns.get("time_unit")
-    if unit is not None and unit not in get_args(TimeUnit):  # an option value: exit 2
-        raise _fail(command, f"--time-unit must be one of {get_args(TimeUnit)}, got {unit!r}",
-                    EXIT_USAGE)  # fmt: skip
     try:
         m = Mapping.load(mapping) if mapping else Mapping()
         changes: dict[str, Any] = {k: v for k, v in columns.items() if v is not None}
@@ -194,7 +226,9 @@ def _mapping(
             changes["n_agents"] = agents
         topology, pinned = graph
         if topology is not None and topology.suffix.lower() == ".csv":
-            changes["topology"] = Topology.from_csv(str(topology), tuple(pinned or (0,)))
+            # read once the log's agent labels are known (--pinned may name them)
+            changes["topology"] = None
+            changes["topology_csv"] = (str(topology), tuple(pinned or ("0",)))
         elif topology is not None:
             if pinned:
                 raise _fail(command, "--pinned goes with a CSV --topology; a TOML topology "
@@ -216,12 +250,13 @@ def _columns(
     faulty_col: str | None = None,
     tolerance: float | None = None,
     truth: tuple[list[str] | None, list[str] | None] = (None, None),
+    time_field: str | None = None,
 ) -> dict[str, Any]:
-    """The log-reading options (tidy-log columns, the MCAP time tolerance) as Mapping
-    fields."""
+    """The log-reading options (tidy-log columns, the MCAP time field and tolerance) as
+    Mapping fields."""
     return {"time_column": time_col, "time_unit": time_unit, "agent_column": agent_col,
             "u_column": u_col, "y_column": y_col, "fault_column": fault_col,
-            "faulty_column": faulty_col, "tolerance": tolerance,
+            "faulty_column": faulty_col, "tolerance": tolerance, "time_field": time_field,
             "fault": tuple(truth[0]) if truth[0] else None,
             "faulty": tuple(truth[1]) if truth[1] else None}  # fmt: skip
 

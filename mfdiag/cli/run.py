@@ -14,6 +14,9 @@ from mfdiag.cli._app import (
     ESTIMATOR_HELP,
     AgentColOption,
     AgentsOption,
+    Controller,
+    Detector,
+    Estimator,
     FaultColOption,
     FaultOption,
     FaultyColOption,
@@ -22,6 +25,7 @@ from mfdiag.cli._app import (
     ParamsOption,
     PinnedOption,
     TimeColOption,
+    TimeFieldOption,
     TimeUnitOption,
     ToleranceOption,
     TopologyOption,
@@ -33,6 +37,7 @@ from mfdiag.cli._app import (
     _fail,
     _mapping,
     _params,
+    _runs_progress,
     _scenario,
     _summary,
     app,
@@ -50,7 +55,7 @@ def simulate(
         str, typer.Option(help="'paper' or a scenario TOML file (docs/files.md).")
     ] = "paper",
     controller: Annotated[
-        str, typer.Option(help="A controller of 'mfdiag methods' (mf-dsmc, the paper's; mfac).")
+        Controller, typer.Option(help="A controller of 'mfdiag methods' (mf-dsmc: the paper's).")
     ] = "mf-dsmc",
     steps: Annotated[
         int | None, typer.Option(help="Number of steps K (default: the scenario's).")
@@ -64,17 +69,14 @@ def simulate(
         int, typer.Option(help="MCAP chunk size in bytes (a cut log loses at most one chunk).")
     ] = 256 * 1024,
     params: ParamsOption = None,
+    quiet: Annotated[bool, typer.Option(help="No progress or summary on stderr.")] = False,
 ) -> None:
     """Run the closed loop and write its log as MCAP and Parquet, ground truth included."""
     import time
 
-    from mfdiag.datasets.scenario import CONTROLLERS, closed_loop
+    from mfdiag.datasets.scenario import closed_loop
     from mfdiag.logs import LogWriter
 
-    if controller not in CONTROLLERS:
-        raise _fail(
-            "simulate", f"unknown controller {controller!r}; use one of {', '.join(CONTROLLERS)}", 2
-        )
     sc = _params("simulate", params).apply(_scenario(scenario, steps, seed, period))
     try:
         writer = LogWriter(out, sc.log_meta(controller), live=realtime, chunk_size=chunk_size)
@@ -84,14 +86,18 @@ def simulate(
         ) from None
     t0 = time.monotonic()
     written = 0
+    every = max(sc.n_steps // 10, 1)  # progress in tenths of the run
     try:
-        for s in closed_loop(sc, controller):
-            if realtime:
-                delay = t0 + s.k * sc.period - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-            writer.write(s)
-            written += 1
+        with _runs_progress("simulate", quiet or (sc.n_steps < 20_000 and not realtime)) as tick:
+            for s in closed_loop(sc, controller):
+                if realtime:
+                    delay = t0 + s.k * sc.period - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                writer.write(s)
+                written += 1
+                if tick is not None and written % every == 0:
+                    tick(written - 1, sc.n_steps, "steps")
         writer.close()
     except KeyboardInterrupt:
         writer.abort()
@@ -108,11 +114,12 @@ def simulate(
     except ValueError as exc:  # the closed loop diverged
         writer.abort()
         raise _fail("simulate", f"{exc}; no log written") from None
-    typer.echo(
-        f"wrote {writer.mcap_path} and {writer.parquet_path} "
-        f"({sc.n_steps} steps, {sc.topology.n_agents} agents)",
-        err=True,
-    )
+    if not quiet:
+        typer.echo(
+            f"wrote {writer.mcap_path} and {writer.parquet_path} "
+            f"({sc.n_steps} steps, {sc.topology.n_agents} agents)",
+            err=True,
+        )
 
 
 @app.command()
@@ -121,8 +128,8 @@ def replay(
     out: Annotated[Path, typer.Option(help="Directory for the diagnosis files.")] = Path(
         "replay-out"
     ),
-    detector: Annotated[str, typer.Option(help=DETECTOR_HELP)] = "lfd",
-    estimator: Annotated[str, typer.Option(help=ESTIMATOR_HELP)] = "lfd",
+    detector: Annotated[Detector, typer.Option(help=DETECTOR_HELP)] = "lfd",
+    estimator: Annotated[Estimator, typer.Option(help=ESTIMATOR_HELP)] = "lfd",
     start: Annotated[int, typer.Option(help="First step of the log to diagnose.")] = 0,
     end: Annotated[int | None, typer.Option(help="Stop before this step.")] = None,
     rate: Annotated[
@@ -139,7 +146,7 @@ def replay(
     u: UOption = None,
     y: YOption = None,
     reference: Annotated[
-        str | None, typer.Option(help="MCAP TOPIC:FIELD of the reference.")
+        str | None, typer.Option(metavar="TOPIC:FIELD", help="MCAP field of the reference.")
     ] = None,
     agents: AgentsOption = None,
     topology: TopologyOption = None,
@@ -154,6 +161,7 @@ def replay(
     fault: FaultOption = None,
     faulty: FaultyOption = None,
     tolerance: ToleranceOption = None,
+    time_field: TimeFieldOption = None,
     params: ParamsOption = None,
 ) -> None:
     """Diagnose a log sample by sample: alarms, fault estimates and metrics."""
@@ -173,7 +181,7 @@ def replay(
     except ValueError as exc:
         raise _fail("replay", str(exc), EXIT_USAGE) from None
     cols = _columns(time_col, time_unit, agent_col, u_col, y_col, fault_col, faulty_col, tolerance,
-                    (fault, faulty))  # fmt: skip
+                    (fault, faulty), time_field)  # fmt: skip
     mp = _mapping("replay", mapping, u, y, reference, agents, (topology, pinned), cols)
     show = not quiet and sys.stderr.isatty()
     try:
@@ -227,6 +235,13 @@ def replay(
             f'"{source.integrity}")',
             err=True,
         )
+    if result.metrics["unaligned_messages"]:
+        typer.echo(
+            f"mfdiag replay: note: {result.metrics['unaligned_messages']} messages dropped: "
+            "no step within --tolerance had every agent's sample for them (metrics.json: "
+            '"unaligned_messages")',
+            err=True,
+        )
     if as_json:
         sys.stdout.write(json.dumps(result.metrics, indent=2) + "\n")
     if result.error is not None:
@@ -266,8 +281,10 @@ def calibrate(
     fault_col: FaultColOption = None,
     faulty_col: FaultyColOption = None,
     tolerance: ToleranceOption = None,
+    time_field: TimeFieldOption = None,
     params: ParamsOption = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+    quiet: Annotated[bool, typer.Option(help="No progress or summary on stderr.")] = False,
 ) -> None:
     """Learn LFD's data model and threshold and the Kalman filter's Q, R and gate from
     fault-free logs; write a parameter file."""
@@ -281,10 +298,13 @@ def calibrate(
         lfd = dataclasses.replace(base.monitor.lfd, far=far)
     except ValueError as exc:
         raise _fail("calibrate", str(exc), EXIT_USAGE) from None
-    cols = _columns(time_col, time_unit, agent_col, u_col, y_col, fault_col, faulty_col, tolerance)
+    cols = _columns(time_col, time_unit, agent_col, u_col, y_col, fault_col, faulty_col, tolerance,
+                    time_field=time_field)  # fmt: skip
     mp = _mapping("calibrate", mapping, u, y, None, agents, (topology, pinned), cols)
     try:
-        cal, summary = calibrate_logs(logs, mp, dataclasses.replace(base.monitor, lfd=lfd))
+        with _runs_progress("calibrate", quiet or as_json) as tick:
+            settings = dataclasses.replace(base.monitor, lfd=lfd)
+            cal, summary = calibrate_logs(logs, mp, settings, tick)
     except CalibrationError as exc:
         raise _fail("calibrate", str(exc), exc.exit_code) from None
     except KeyboardInterrupt:
@@ -294,9 +314,16 @@ def calibrate(
         write_params(merged, out, "mfdiag calibrate " + " ".join(str(p) for p in logs))
     except OSError as exc:
         raise _fail("calibrate", f"cannot write {out}: {exc.strerror or exc}") from None
+    if summary["unaligned_messages"] and not quiet:
+        typer.echo(
+            f"mfdiag calibrate: note: {summary['unaligned_messages']} messages dropped (no "
+            "step within --tolerance had every agent's sample): the data model was fitted "
+            "across those gaps",
+            err=True,
+        )
     if as_json:
         sys.stdout.write(json.dumps(summary, indent=2) + "\n")
-    else:
+    elif not quiet:
         typer.echo(
             f"calibrated {summary['n_agents']} agents on {sum(summary['steps'])} steps "
             f"for a false-alarm rate of {far:g}; wrote {out}",

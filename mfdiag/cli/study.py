@@ -10,14 +10,17 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from mfdiag.cli._app import (
+    FigureFormat,
     ParamsOption,
+    Target,
+    Tuner,
     _fail,
     _params,
     _runs_progress,
     _scenario,
     app,
 )
-from mfdiag.exits import EXIT_INTERRUPTED, EXIT_USAGE
+from mfdiag.exits import EXIT_INTERRUPTED
 
 if TYPE_CHECKING:
     pass
@@ -33,14 +36,14 @@ def reproduce(
     tuned: Annotated[
         bool, typer.Option(help="Tune every method with the same tuner and budget first.")
     ] = False,
-    method: Annotated[str, typer.Option(help="With --tuned: cmaes or ddpg.")] = "cmaes",
+    method: Annotated[Tuner, typer.Option(help="With --tuned: the tuner.")] = "cmaes",
     budget: Annotated[
         int | None,
         typer.Option(help="With --tuned or --fair: evaluations per method (200; --fair: 100)."),
     ] = None,
     seed: Annotated[int, typer.Option(help="With --tuned: the tuner's seed.")] = 0,
     fmt: Annotated[
-        str, typer.Option("--format", help="Figures as png (150 dpi), svg or pdf.")
+        FigureFormat, typer.Option("--format", help="Figures as png (150 dpi), svg or pdf.")
     ] = "png",
     fair: Annotated[
         bool,
@@ -51,10 +54,6 @@ def reproduce(
     ] = False,
 ) -> None:
     """Run the paper's Section 6 setup and print Table I beside the paper's values."""
-    from mfdiag.reproduce import FORMATS
-
-    if fmt not in FORMATS:  # an option value: exit 2
-        raise _fail("reproduce", f"--format must be one of {FORMATS}, got {fmt!r}", EXIT_USAGE)
     if fair:
         _reproduce_fair(out, as_json, budget or 100)
         return
@@ -111,15 +110,13 @@ def reproduce(
 @app.command()
 def tune(
     target: Annotated[
-        str,
+        Target,
         typer.Option(
-            help="controller|detector|estimator, or any method with knobs in "
-            "'mfdiag methods' (mf-dsmc, mf-dsmo, kf, …)."
+            help="A role (its paper method: controller is mf-dsmc, detector mf-dsmo, "
+            "estimator mf-dfosme) or any method with knobs in 'mfdiag methods'."
         ),
     ] = "controller",
-    method: Annotated[
-        str, typer.Option(help="cmaes (default) or ddpg (needs mfdiag[rl]).")
-    ] = "cmaes",
+    method: Annotated[Tuner, typer.Option(help="The tuner (ddpg needs mfdiag[rl]).")] = "cmaes",
     scenario: Annotated[str, typer.Option(help="'paper' or a scenario TOML file.")] = "paper",
     budget: Annotated[int, typer.Option(help="Objective evaluations (DDPG: episodes).")] = 200,
     seed: Annotated[int, typer.Option(help="Seed of the tuner.")] = 0,
@@ -139,24 +136,22 @@ def tune(
         Path | None,
         typer.Option(help="Report the tuned parameters' objective on this suite too."),
     ] = None,
+    quiet: Annotated[bool, typer.Option(help="No progress on stderr.")] = False,
 ) -> None:
     """Tune one stage's parameters (reward -Σ|error|, the paper's objective)."""
     import os
 
-    from mfdiag.knobs import ALIASES, TARGETS
     from mfdiag.tune import total_objective, write_outputs
     from mfdiag.tune import tune as run_tune
 
-    if target not in (*ALIASES, *TARGETS):  # an option value: exit 2, like --detector
-        raise _fail("tune", f"--target must be one of {(*ALIASES, *TARGETS)}, got {target!r}",
-                    EXIT_USAGE)  # fmt: skip
     sc = _scenario(scenario, None, None, None, "tune")
     base = _params("tune", params)
     workers = workers or os.cpu_count() or 1
     train_runs = _suite_runs("tune", train) if train is not None else None
     try:
-        result = run_tune(target, sc, base=base, budget=budget, seed=seed, workers=workers,
-                          method=method, train=train_runs)  # fmt: skip
+        with _runs_progress("tune", quiet or as_json) as tick:
+            result = run_tune(target, sc, base=base, budget=budget, seed=seed, workers=workers,
+                              method=method, train=train_runs, progress=tick)  # fmt: skip
         extra: dict[str, Any] = {}
         if train is not None or test is not None:
             extra["train_objective"] = result.best_objective

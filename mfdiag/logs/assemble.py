@@ -1,5 +1,11 @@
-"""The MCAP reader's step assembler: messages of one log time (within the tolerance) into
-one step of every agent, with the order, completeness and decoding checks of docs/files.md.
+"""The MCAP reader's step assembler: messages of one time (log time or the messages' own
+``--time-field``, within the tolerance) into one step of every agent, with the order,
+completeness and decoding checks of docs/files.md.
+
+With a tolerance the alignment is approximate, in the manner of ROS message_filters'
+ApproximateTime policy but greedy: a step opens at its first message and takes the messages
+within the tolerance of it; a step that cannot be completed (an agent's sample is missing)
+and a message older than the last step are dropped and counted (``unaligned``).
 """
 
 from __future__ import annotations
@@ -37,9 +43,13 @@ class Assembler:
     """
 
     def __init__(self, path: Path, n: int, bindings: dict[str, list[Binding]], native: bool,
-                 tolerance_ns: int = 0):  # fmt: skip
+                 tolerance_ns: int = 0,
+                 stamp: tuple[str, Callable[[Any], Any], int] | None = None):  # fmt: skip
         self.path, self.n, self.native = path, n, native
-        self.tol = tolerance_ns  # a step's messages lie within [t, t + tol] of its first
+        self.tol = tolerance_ns  # a step's messages lie within tol of its first
+        self.stamp = stamp  # --time-field: (its path, its getter, ns per unit of a number)
+        self.unaligned = 0  # messages dropped (with a tolerance): no complete step took them
+        self.held = 0  # messages in the step being assembled
         self.order = [b for bs in bindings.values() for b in bs]
         index = {id(b): i for i, b in enumerate(self.order)}
         self.bindings = {t: [(index[id(b)], b) for b in bs] for t, bs in bindings.items()}
@@ -86,44 +96,38 @@ class Assembler:
             )
         if not bs:
             return None
-        if self.t != t and not (self.t is not None and self.t < t <= self.t + self.tol):
-            if self.t_done is not None and t <= self.t_done:
+        msg = self._decode(cid, t, data)
+        if self.stamp is not None:  # --time-field: the message's own time, not log time
+            t = self._stamped(msg, bs[0][1], t)
+        if self.t is None or abs(t - self.t) > self.tol:  # not the step being assembled
+            if self.t_done is not None and t <= self.t_done + self.tol:
+                if self.tol:  # a late message: its step is gone (approximate alignment)
+                    self.unaligned += 1
+                    return None
                 what = "repeats" if t == self.t_done else "goes back before"
                 topic = bs[0][1].label.rpartition(":")[0]
                 raise LogError(
                     f"{self.path}: step {self.k}: a message on {topic} at {t} ns {what} step "
-                    f"{self.k - 1} at {self.t_done} ns; steps must be in log-time order, each once"
+                    f"{self.k - 1} at {self.t_done} ns; steps must be in {self._clock()} "
+                    "order, each once"
                 )
             if self.t is not None:
-                apart = (
-                    f" within --tolerance {self.tol / 1e9:g} s of its first"
-                    if self.tol
-                    else " (per-agent clocks? --tolerance SECONDS groups a step's messages)"
-                )
-                raise LogError(
-                    f"{self.where(self.t)}: missing samples {self._missing()} before the next "
-                    f"step; every step needs every agent's u and y{apart}"
-                )
+                if not self.tol:
+                    raise LogError(
+                        f"{self.where(self.t)}: missing samples {self._missing()} before the "
+                        "next step; every step needs every agent's u and y (per-agent "
+                        "clocks? --tolerance SECONDS groups a step's messages)"
+                    )
+                self._drop()
             self.t = t
-        decode = self.decode.get(cid)
-        if decode is not None:  # ROS 2 CDR (mfdiag.logs.decode)
-            try:
-                msg = decode(data)
-            except Exception as exc:  # the decoder's own errors: a damaged message
-                raise LogError(f"{self.where(t)}: message cannot be decoded ({exc})") from None
-        else:
-            try:
-                msg = orjson.loads(data)
-            except orjson.JSONDecodeError:
-                try:  # Python's json writes NaN and Infinity, reported by the NaN check
-                    msg = json.loads(data)
-                except (ValueError, UnicodeDecodeError) as exc:
-                    raise LogError(f"{self.where(t)}: message is not JSON ({exc})") from None
         slots = self.slots
+        if any(slots[i] is not None for i, _ in bs):  # a field twice: a sample is missing
+            if not self.tol:
+                b = next(b for i, b in bs if slots[i] is not None)
+                raise LogError(f"{self.where(t)}: {b.label} given twice for one step")
+            self._drop()
+            self.t = t
         for i, b in bs:
-            if slots[i] is not None:
-                twice = " (is --tolerance as long as the period?)" if self.tol else ""
-                raise LogError(f"{self.where(t)}: {b.label} given twice for one step{twice}")
             try:
                 slots[i] = b.get(msg)
             except (KeyError, IndexError, TypeError, AttributeError):
@@ -132,9 +136,60 @@ class Assembler:
                     EXIT_BAD_INPUT,
                 ) from None
             self.filled += 1
+        self.held += 1
         if self.filled == len(self.seen):
-            return self._emit(t)
+            return self._emit(t if self.t is None else self.t)
         return None
+
+    def _decode(self, cid: int, t: int, data: bytes) -> Any:
+        decode = self.decode.get(cid)
+        if decode is not None:  # ROS 2 CDR (mfdiag.logs.decode)
+            try:
+                return decode(data)
+            except Exception as exc:  # the decoder's own errors: a damaged message
+                raise LogError(f"{self.where(t)}: message cannot be decoded ({exc})") from None
+        try:
+            return orjson.loads(data)
+        except orjson.JSONDecodeError:
+            try:  # Python's json writes NaN and Infinity, reported by the NaN check
+                return json.loads(data)
+            except (ValueError, UnicodeDecodeError) as exc:
+                raise LogError(f"{self.where(t)}: message is not JSON ({exc})") from None
+
+    def _stamped(self, msg: Any, b: Binding, t: int) -> int:
+        """The message's --time-field in ns: a ROS ``builtin_interfaces/Time`` (sec,
+        nanosec), a JSON object of the same keys, or a number in --time-unit."""
+        topic = b.label.rpartition(":")[0]
+        assert self.stamp is not None
+        try:
+            v = self.stamp[1](msg)
+            if isinstance(v, dict):
+                sec, nsec = v["sec"], v.get("nanosec", 0)
+            elif hasattr(v, "sec"):
+                sec, nsec = v.sec, getattr(v, "nanosec", 0)
+            elif isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v):
+                return round(v * self.stamp[2])
+            else:
+                raise TypeError(v)
+            if not all(isinstance(x, int) and not isinstance(x, bool) for x in (sec, nsec)):
+                raise TypeError(v)
+            return int(sec) * 1_000_000_000 + int(nsec)
+        except (KeyError, IndexError, TypeError, AttributeError):
+            raise LogError(
+                f"{self.where(t)}: --time-field {self.stamp[0]} of a message on {topic} is "
+                "missing or not a time (sec and nanosec, or a number in --time-unit); fix "
+                "--time-field",
+                EXIT_BAD_INPUT,
+            ) from None
+
+    def _clock(self) -> str:
+        return "log-time" if self.stamp is None else f"{self.stamp[0]}"
+
+    def _drop(self) -> None:
+        """Drops the step being assembled (a sample of it is missing); counts its messages."""
+        self.unaligned += self.held
+        self.held = self.filled = 0
+        self.slots = [None] * len(self.order)
 
     def _values(self, kind: str, t: int) -> list[Any] | None:
         """The values of one kind for all agents, as a list of n, or None if not mapped."""
@@ -165,6 +220,13 @@ class Assembler:
         return v
 
     def _emit(self, t: int) -> LogStep:
+        if self.tol and self.t_done is not None and 2 * self.tol >= t - self.t_done:
+            raise LogError(
+                f"{self.where(t)}: --tolerance {self.tol / 1e9:g} s is half or more of the "
+                f"{(t - self.t_done) / 1e9:g} s between this step and the last: steps would "
+                "merge; give a tolerance under half the period",
+                EXIT_BAD_INPUT,
+            )
         u, y = self._values("u", t), self._values("y", t)
         assert u is not None and y is not None
         try:
@@ -213,11 +275,13 @@ class Assembler:
         self.k += 1
         self.t_done, self.t = t, None
         self.slots = [None] * len(self.order)
-        self.filled = 0
+        self.filled = self.held = 0
         return step
 
     def finish(self) -> None:
-        if self.t is not None:
+        if self.t is not None and self.tol:
+            self._drop()
+        elif self.t is not None:
             raise LogError(
                 f"{self.where(self.t)}: log ends inside a step; missing {self._missing()}"
             )

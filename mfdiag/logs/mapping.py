@@ -45,12 +45,19 @@ class Mapping:
     is faulty; with ``faulty_column`` the metrics score the log as one of mfdiag's."""
     faulty_column: str | None = None
     topology: Topology | None = None
+    topology_csv: tuple[str, tuple[str, ...]] | None = None
+    """A CSV topology file and its pinned agents (indices or labels), read once the log's
+    agent labels are known (:func:`mapped_topology`); ``topology`` wins over it."""
     fault: tuple[str, ...] = ()
     """MCAP ground truth (optional): the true fault, ``TOPIC:FIELD`` per agent or one array
     field; it needs ``faulty``."""
     faulty: tuple[str, ...] = ()
     """MCAP ground truth: whether each agent is faulty, as ``fault``; with it the metrics
     score the log as one of mfdiag's."""
+    time_field: str | None = None
+    """MCAP: the field holding each message's own time (``header.stamp``: a ROS 2
+    ``builtin_interfaces/Time``, a JSON ``{sec, nanosec}``, or a number in ``time_unit``);
+    None: steps follow log time."""
     tolerance: float = 0.0
     """MCAP: seconds by which the log times of one step's messages may differ (per-agent
     clocks); 0: one step is one log time."""
@@ -94,7 +101,7 @@ class Mapping:
         check_keys(data, sorted(known), str(path))
         mc, co = data.get("mcap", {}), data.get("columns", {})
         for name, table, keys in (
-            ("mcap", mc, {"u", "y", "reference", "tolerance", "fault", "faulty"}),
+            ("mcap", mc, {"u", "y", "reference", "tolerance", "time_field", "fault", "faulty"}),
             (
                 "columns",
                 co,
@@ -121,6 +128,7 @@ class Mapping:
                 fault=_fields(mc.get("fault", ()), path, "fault"),
                 faulty=_fields(mc.get("faulty", ()), path, "faulty"),
                 tolerance=mc.get("tolerance", 0.0),
+                time_field=mc.get("time_field"),
                 time_column=co.get("time", "t_ns"),
                 time_unit=co.get("time_unit", "ns"),
                 agent_column=co.get("agent", "agent"),
@@ -143,6 +151,16 @@ def _fields(value: Any, path: Path, key: str) -> tuple[str, ...]:
     if isinstance(value, list | tuple) and all(isinstance(v, str) for v in value):
         return tuple(value)
     raise ConfigError(f'{path}: [mcap] {key} must be "TOPIC:FIELD" or a list of them')
+
+
+def mapped_topology(mapping: Mapping, labels: tuple[str, ...]) -> Topology | None:
+    """The mapping's topology, a CSV one read against the log's agent ``labels`` (agent i
+    is ``labels[i]``; empty: agents by index); None if the mapping gives none. Raises
+    ConfigError naming the file."""
+    if mapping.topology is not None or mapping.topology_csv is None:
+        return mapping.topology
+    path, pinned = mapping.topology_csv
+    return Topology.from_csv(path, pinned, labels)
 
 
 def default_topology(n: int) -> Topology:

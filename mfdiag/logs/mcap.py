@@ -14,10 +14,11 @@ import numpy as np
 import orjson
 from numpy.typing import NDArray
 
+from mfdiag._config import ConfigError
 from mfdiag.exits import EXIT_BAD_INPUT
 from mfdiag.logs.assemble import Assembler, Binding
 from mfdiag.logs.decode import Decoders, getter
-from mfdiag.logs.mapping import Mapping, default_topology
+from mfdiag.logs.mapping import UNIT_NS, Mapping, default_topology, mapped_topology
 from mfdiag.logs.records import (
     METADATA_NAME,
     RECORD_LIMIT,
@@ -191,8 +192,13 @@ def _mcap_source(path: Path, records: _Records, mapping: Mapping) -> Source:
             )
         topo = default_topology(n)
     topo_from: Literal["log", "mapping", "default"] = "log" if native else "default"
-    if mapping.topology is not None:
-        topo, topo_from = mapping.topology, "mapping"
+    labels = tuple(spec.split(":")[0] for spec in u_specs) if len(u_specs) > 1 else ()
+    try:
+        mapped = mapped_topology(mapping, labels)
+    except ConfigError as exc:
+        raise LogError(str(exc), EXIT_BAD_INPUT) from None
+    if mapped is not None:
+        topo, topo_from = mapped, "mapping"
     if topo.n_agents != n:
         raise LogError(f"{path}: topology has {topo.n_agents} agents, the log {n}", EXIT_BAD_INPUT)
     bindings: dict[str, list[Binding]] = {}
@@ -225,8 +231,10 @@ def _mcap_source(path: Path, records: _Records, mapping: Mapping) -> Source:
             for i, spec in enumerate(specs):
                 bind(spec, kind, slice(0, n) if len(specs) == 1 else i)
     expected = int(metadata["scenario"].get("n_steps", 0)) if native else 0
-    tol = round(mapping.tolerance * 1e9)
-    steps = _mcap_steps(path, records, pending, it, bindings, n, native, deferred, expected, tol)
+    asm = Assembler(
+        path, n, bindings, native, round(mapping.tolerance * 1e9), _stamp(path, mapping)
+    )
+    steps = _mcap_steps(path, records, pending, it, asm, deferred, expected)
     return Source(
         path=path,
         kind="mcap",
@@ -236,10 +244,24 @@ def _mcap_source(path: Path, records: _Records, mapping: Mapping) -> Source:
         steps=steps,
         progress=lambda: (records.offset, max(path.stat().st_size, records.offset)),
         has_truth=native or bool(mapping.faulty),
-        labels=tuple(spec.split(":")[0] for spec in u_specs) if len(u_specs) > 1 else (),
+        labels=labels,
         integrity="checksums" if metadata else "partial",
         topology_source=topo_from,
+        unaligned=lambda: asm.unaligned,
     )
+
+
+def _stamp(path: Path, mapping: Mapping) -> tuple[str, Callable[[Any], Any], int] | None:
+    """--time-field as the assembler takes it: (the path, its getter, ns per unit)."""
+    if mapping.time_field is None:
+        return None
+    try:
+        return mapping.time_field, getter(mapping.time_field), UNIT_NS[mapping.time_unit]
+    except ValueError:
+        raise LogError(
+            f"{path}: --time-field {mapping.time_field!r}: an index in [ ] must be a whole number",
+            EXIT_BAD_INPUT,
+        ) from None
 
 
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, len(compression)
@@ -346,19 +368,16 @@ def _mcap_steps(
     records: _Records,
     pending: list[tuple[int, int, bytes]],
     it: Iterator[tuple[int, int, bytes]],
-    bindings: dict[str, list[Binding]],
-    n: int,
-    native: bool,
+    asm: Assembler,
     deferred: LogError | None,
     expected: int = 0,
-    tolerance_ns: int = 0,
 ) -> Iterator[LogStep]:
     """The steps of the MCAP records; ``expected``: the steps an mfdiag log's scenario
     says it holds (0: unknown), checked at its data end."""
     from mcap.data_stream import ReadDataStream
     from mcap.records import Channel, Message, Schema
 
-    asm = Assembler(path, n, bindings, native, tolerance_ns)
+    native = asm.native
 
     def all_records() -> Iterator[tuple[int, int, bytes]]:
         yield from pending

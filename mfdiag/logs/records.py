@@ -167,3 +167,7 @@ class Source:
     topology_source: Literal["log", "mapping", "default"] = "log"
     """Where the topology came from: the log's metadata, the mapping or ``--topology``,
     or :func:`default_topology` (said in metrics.json: it changes the paper's methods)."""
+    unaligned: Callable[[], int] = field(default=lambda: 0, repr=False)
+    """Messages dropped so far because no step could take them (MCAP with --tolerance: a
+    step missing an agent's sample, or a message older than the last step); said in
+    metrics.json and on stderr."""

@@ -13,8 +13,9 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from mfdiag._config import ConfigError
 from mfdiag.exits import EXIT_BAD_INPUT, EXIT_DAMAGED_LOG
-from mfdiag.logs.mapping import UNIT_NS, Mapping, default_topology
+from mfdiag.logs.mapping import UNIT_NS, Mapping, default_topology, mapped_topology
 from mfdiag.logs.records import LogError, LogStep, Source, decode_metadata
 
 Array = NDArray[np.float64]
@@ -114,8 +115,12 @@ def open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) -> 
             f"{path}: the first step has {len(labels)} agents, expected {n}", EXIT_DAMAGED_LOG
         )
     topo_from: Literal["log", "mapping", "default"]
-    if mapping.topology is not None:
-        topo, topo_from = mapping.topology, "mapping"
+    try:
+        mapped = mapped_topology(mapping, tuple(str(v) for v in labels.tolist()))
+    except ConfigError as exc:
+        raise LogError(str(exc), EXIT_BAD_INPUT) from None
+    if mapped is not None:
+        topo, topo_from = mapped, "mapping"
     elif native:
         topo, topo_from = metadata["topology"], "log"
     else:

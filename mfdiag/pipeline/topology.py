@@ -203,11 +203,17 @@ class Topology:
             raise ConfigError(f"{where}: {missing}") from None
 
     @classmethod
-    def from_csv(cls, path: str, pinned: tuple[int, ...] = (0,)) -> Topology:
+    def from_csv(
+        cls, path: str, pinned: tuple[int | str, ...] = (0,), labels: tuple[str, ...] = ()
+    ) -> Topology:
         r"""A topology from a CSV file: an edge list under a header line of names (rows
-        ``i,j`` or ``i,j,a_ij``: agent i hears agent j; agents 0 … N-1, N the largest index
-        + 1), or, without a header, an N×N adjacency matrix of numbers a_ij. ``pinned``:
-        the agents that hear the reference, with pinning gain 1 (the file has none).
+        ``i,j`` or ``i,j,a_ij``: agent i hears agent j), or, without a header, an N×N
+        adjacency matrix of numbers a_ij. ``pinned``: the agents that hear the reference,
+        with pinning gain 1 (the file has none).
+
+        An agent in an edge row or in ``pinned`` is an index 0 … N-1 or, given the log's
+        agent ``labels`` (agent i is ``labels[i]``), a label; N is ``len(labels)``, else the
+        largest index + 1.
 
         Examples
         --------
@@ -216,38 +222,45 @@ class Topology:
         >>> _ = f.write_text("source,target\n0,1\n1,0\n1,2\n2,1\n")
         >>> Topology.from_csv(str(f)).n_agents
         3
+        >>> _ = f.write_text("source,target\neast,west\nwest,east\n")
+        >>> Topology.from_csv(str(f), ("west",), ("west", "east")).pinning.tolist()
+        [1.0, 0.0]
         """
         try:
             with open(path, encoding="utf-8") as fh:
                 rows = [line.strip() for line in fh if line.strip()]
             edges = bool(rows) and not _numeric(rows[0])  # a header: an edge list
-            table = np.array([[float(v) for v in r.split(",")] for r in rows[edges:]])
-            if table.ndim != 2 or table.size == 0:
-                raise ValueError("no rows of numbers")
-            n_rows, n_cols = table.shape
             a: Any
             if edges:
-                if n_cols not in (2, 3):
-                    raise ValueError(f"an edge list has 2 or 3 columns (i,j[,a_ij]), not {n_cols}")
-                i, j = table[:, 0].astype(int), table[:, 1].astype(int)
-                if (
-                    (i != table[:, 0]).any()
-                    or (j != table[:, 1]).any()
-                    or min(i.min(), j.min()) < 0
-                ):
-                    raise ValueError("edge rows need agent indices 0, 1, …")
-                w = table[:, 2] if n_cols == 3 else np.ones(n_rows)
-                n = int(max(i.max(), j.max())) + 1
+                cells = [[v.strip() for v in r.split(",")] for r in rows[1:]]
+                if not cells:
+                    raise ValueError("no rows of numbers")
+                widths = {len(c) for c in cells}
+                if not widths <= {2, 3} or len(widths) != 1:
+                    raise ValueError("an edge list has 2 or 3 columns (i,j[,a_ij]) in every row")
+                ij = [[_agent(v, labels) for v in c[:2]] for c in cells]
+                i, j = (np.array(col, dtype=int) for col in zip(*ij, strict=True))
+                w = (np.array([float(c[2]) for c in cells]) if widths == {3}
+                     else np.ones(len(cells)))  # fmt: skip
+                n = len(labels) or int(max(i.max(), j.max())) + 1
+                if max(i.max(), j.max()) >= n:
+                    raise ValueError(
+                        f"an edge names agent {max(i.max(), j.max())}, the log has {n}"
+                    )
                 a = sp.csr_array((w, (i, j)), shape=(n, n))
-            elif n_rows == n_cols:
-                a = table
             else:
-                raise ValueError(
-                    f"{n_rows} rows of {n_cols} numbers: not a square adjacency matrix (an edge "
-                    "list needs a header line, e.g. source,target,weight)"
-                )
+                table = np.array([[float(v) for v in r.split(",")] for r in rows])
+                if table.ndim != 2 or table.size == 0:
+                    raise ValueError("no rows of numbers")
+                n_rows, n_cols = table.shape
+                if n_rows != n_cols:
+                    raise ValueError(
+                        f"{n_rows} rows of {n_cols} numbers: not a square adjacency matrix (an "
+                        "edge list needs a header line, e.g. source,target,weight)"
+                    )
+                a = table
             pin = np.zeros(a.shape[0])
-            pin[list(pinned)] = 1.0
+            pin[[_agent(str(p), labels) for p in pinned]] = 1.0
             return cls(a, pin)
         except (OSError, ValueError, IndexError, TypeError) as exc:
             raise ConfigError(f"{path}: not a topology CSV ({exc})") from None
@@ -390,6 +403,22 @@ def _check_spanning_tree(a: sp.csr_array, b: NDArray[np.float64]) -> None:
             f"no spanning tree rooted at a pinned agent: agent(s) {shown}{more} receive no "
             "information from any pinned agent (Lemma 1); add edges or pin them"
         )
+
+
+def _agent(v: str, labels: tuple[str, ...]) -> int:
+    """An agent named in a topology CSV or by --pinned: its index, or its label's."""
+    if v in labels:
+        return labels.index(v)
+    try:
+        i = int(v)
+    except ValueError:
+        known = f"the log's agents are {', '.join(labels[:8])}{', …' if len(labels) > 8 else ''}"
+        raise ValueError(
+            f"no agent {v!r}: {known}" if labels else f"agent {v!r} is not an index 0, 1, …"
+        ) from None
+    if i < 0 or (labels and i >= len(labels)):
+        raise ValueError(f"agent index {i} out of range")
+    return i
 
 
 def _numeric(line: str) -> bool:

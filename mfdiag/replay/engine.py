@@ -258,6 +258,7 @@ def replay(
         "has_truth": source.has_truth,
         "topology": source.topology_source,
         "integrity": source.integrity,
+        "unaligned_messages": source.unaligned(),
         "detector": opts.detector,
         "estimator": opts.estimator,
         "methods": _merge(

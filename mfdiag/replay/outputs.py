@@ -60,6 +60,9 @@ DIAGNOSIS_SCHEMA = {
     },
 }
 
+#: steps an agent's alarm must stay off before diagnosis.mcap says its episode cleared
+OFF_DELAY = 10
+
 #: the arrays of a block of diagnosed steps, as :meth:`DiagnosisWriter.write` takes them
 Block = dict[str, NDArray[Any]]
 
@@ -124,6 +127,8 @@ class DiagnosisWriter:
         self.alarm_ch = w.register_channel(TOPIC_ALARMS, "json", log)
         self.mcap = w
         self._alarm_prev = np.zeros(n, dtype=bool)
+        self.off_delay = OFF_DELAY
+        self._clearing: dict[int, tuple[int, int, float, float]] = {}
 
     def write(self, b: Block) -> None:
         """Write one block: a Parquet row group, its MCAP messages and its alarm events."""
@@ -158,25 +163,68 @@ class DiagnosisWriter:
                 "method": np.full(len(rows), self.method),
             }
             self.alarm_pq.write_table(pa.table(ev, schema=self.alarm_schema))
-        # MCAP: one diagnosis message per step, then that step's alarm events
+        # MCAP: one diagnosis message per step, then that step's alarm episode messages
         ks, ts = b["k"].tolist(), b["t_ns"].tolist()
         thr, rdy = b["threshold"].tolist(), b["ready"].tolist()
         res, al, est = b["residual"].tolist(), alarm.tolist(), b["fault_estimate"].tolist()
-        events: dict[int, list[int]] = {}
-        for r, a in zip(rows.tolist(), agents.tolist(), strict=True):
-            events.setdefault(r, []).append(a)
+        logs = self._episodes(rows.tolist(), agents.tolist(), ks, ts, res, al, thr)
         dumps, add, diag = dump_message, self.mcap.add_message, self.diag_ch
         for i in range(m):
             msg = {"k": ks[i], "residual": res[i], "threshold": thr[i], "alarm": al[i],
                    "fault_estimate": est[i], "ready": rdy[i]}  # fmt: skip
             add(diag, ts[i], dumps(msg), ts[i], ks[i])  # sequence = k
-            for a in events.get(i, ()):
-                self._log(ks[i], ts[i], a, al[i][a], res[i][a], thr[i])
+            for log in logs.get(i, ()):
+                self.mcap.add_message(self.alarm_ch, ts[i], dump_message(log), ts[i], ks[i])
 
-    def _log(self, k: int, t_ns: int, agent: int, raised: bool, r: float, thr: float) -> None:
+    def _episodes(
+        self,
+        rows: list[int],
+        agents: list[int],
+        ks: list[int],
+        ts: list[int],
+        res: list[list[float]],
+        al: list[list[bool]],
+        thr: list[float],
+    ) -> dict[int, list[dict[str, Any]]]:
+        """The foxglove.Log messages of a block, by row: one "raised" when an agent's alarm
+        episode opens and one "cleared" once its alarm has stayed off for ``off_delay``
+        steps (ISA-18.2's off-delay), so a flickering alarm is one episode, not a message
+        per threshold crossing (alarms.parquet keeps every crossing)."""
+        out: dict[int, list[dict[str, Any]]] = {}
+        pending = self._clearing  # agent -> (k, t_ns, |r|, threshold) of its last clear
+
+        def expire(upto: int) -> None:  # episodes off for off_delay steps at row ``upto``
+            for a, (k0, t0, r0, th0) in sorted(pending.items()):
+                row = k0 + self.off_delay - 1 - ks[0]  # its off_delay-th step off
+                if row <= upto:
+                    del pending[a]
+                    out.setdefault(max(row, 0), []).append(
+                        self._log(k0, t0, a, False, r0, th0, self.off_delay)
+                    )
+
+        for r, a in zip(rows, agents, strict=True):
+            expire(r - 1 if al[r][a] else r)
+            if al[r][a]:
+                if pending.pop(a, None) is None:  # a new episode (not one flickering back)
+                    out.setdefault(r, []).append(
+                        self._log(ks[r], ts[r], a, True, res[r][a], thr[r])
+                    )
+            else:
+                pending[a] = (ks[r], ts[r], abs(res[r][a]), thr[r])
+        expire(len(ks) - 1)
+        for row in out.values():  # several agents in one row: in agent order
+            row.sort(key=lambda log: int(log["message"].split(":")[0].split()[1]))
+        return out
+
+    def _log(self, k: int, t_ns: int, agent: int, raised: bool, r: float, thr: float,
+             off: int = 0) -> dict[str, Any]:  # fmt: skip
         sec, nsec = divmod(t_ns, 1_000_000_000)
-        text = f"|r|={abs(r):.4g} > {thr:.4g}" if raised else f"|r|={abs(r):.4g} <= {thr:.4g}"
-        log = {
+        text = (
+            f"|r|={abs(r):.4g} > {thr:.4g}"
+            if raised
+            else f"|r|={abs(r):.4g} <= {thr:.4g}, and off for {off} steps since"
+        )
+        return {
             "timestamp": {"sec": sec, "nsec": nsec},
             "level": 3 if raised else 2,  # WARNING, INFO
             "message": f"agent {agent}: alarm {'raised' if raised else 'cleared'} at k={k}, {text}",
@@ -184,7 +232,6 @@ class DiagnosisWriter:
             "file": "",
             "line": 0,
         }
-        self.mcap.add_message(self.alarm_ch, t_ns, dump_message(log), t_ns, k)
 
     def close(self) -> tuple[Path, ...]:
         """Finish every file and give it its final name."""
