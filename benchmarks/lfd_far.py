@@ -5,7 +5,10 @@ fault-free run with ``--far``, then scored on ``--runs`` other seeds (k >= 101).
 on which run was the calibration: the table gives it for each of ``--cal`` calibration
 seeds (500, 501, …) and their median.
 
-    python benchmarks/lfd_far.py [--far 0.001] [--runs 10] [--cal 5]
+    python benchmarks/lfd_far.py [--far 0.001] [--runs 10] [--cal 5] [--system ring10]
+
+``--system paper``: the paper's 3-agent system instead (a check on a system the tail fit's
+shape was not chosen on: docs/methods.md).
 """
 
 from __future__ import annotations
@@ -25,10 +28,11 @@ def main() -> None:
     ap.add_argument("--far", type=float, default=0.001)
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--cal", type=int, default=5)
+    ap.add_argument("--system", choices=("ring10", "paper"), default="ring10")
     args = ap.parse_args()
-    ring = next(s for s in load_suite()[2] if s.base == "ring10").scenario
+    ring = next(s for s in load_suite()[2] if s.base == args.system).scenario
     cal_seeds = range(500, 500 + args.cal)
-    print(f"requested false-alarm rate {args.far:g}; ring of 10; {args.runs} scored runs")
+    print(f"requested false-alarm rate {args.far:g}; {args.system}; {args.runs} scored runs")
     print("| σ | measured false-alarm rate per calibration seed | median | within 2× |")
     print("|---|---|---|---|")
     for sigma in (0.005, 0.02, 0.05):

@@ -1,4 +1,4 @@
-"""Child processes die with their parent.
+"""Child processes die with their parent, and the one way jobs run on workers.
 
 A worker (the replay's background writer, a pool worker of ``datasets generate`` or of
 ``tune``) asks the kernel to kill it when its parent dies, even by ``kill -9`` (Linux
@@ -10,8 +10,11 @@ from __future__ import annotations
 
 import os
 import signal
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from typing import Any
 
-__all__ = ["die_with_parent"]
+__all__ = ["die_with_parent", "run_jobs"]
 
 _PR_SET_PDEATHSIG = 1
 
@@ -27,3 +30,34 @@ def die_with_parent() -> None:
         return
     if os.getppid() != parent:  # the parent died before the request: follow it now
         os._exit(1)
+
+
+def run_jobs(
+    fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], workers: int = 1, client: Any = None
+) -> Iterator[tuple[int, Any]]:
+    """``(i, fn(*jobs[i]))`` as each job finishes: here, one after the other (``workers``
+    <= 1), on a process pool whose workers die with us, or on a Dask ``client``. An error
+    in a job is raised here and cancels the jobs not started."""
+    if client is not None:
+        from distributed import as_completed as dask_completed
+
+        futures = [client.submit(fn, *job, pure=False) for job in jobs]
+        index = {f.key: i for i, f in enumerate(futures)}
+        for fut in dask_completed(futures):
+            yield index[fut.key], fut.result()
+        return
+    if workers <= 1 or len(jobs) < 2:
+        for i, job in enumerate(jobs):
+            yield i, fn(*job)
+        return
+    with ProcessPoolExecutor(min(workers, len(jobs)), initializer=die_with_parent) as pool:
+        pending = {pool.submit(fn, *job): i for i, job in enumerate(jobs)}
+        try:
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    yield pending.pop(fut), fut.result()
+        except BaseException:
+            for fut in pending:
+                fut.cancel()
+            raise

@@ -75,6 +75,7 @@ def run_regress(
     monitor: MonitorParams | None = None,
     params: Params | None = None,
     progress: Callable[[int, int, str], None] | None = None,
+    workers: int = 1,
 ) -> tuple[int, list[Finding], dict[str, Any]]:
     """Run the gate: (exit code, findings, report header). Raises RegressError (exit 3)
     for a baseline or suite that cannot be used; ``update`` rewrites the baseline.
@@ -113,7 +114,7 @@ def run_regress(
     if params is not None:
         scenarios = [dataclasses.replace(s, scenario=params.apply(s.scenario)) for s in scenarios]
         monitor = monitor or params.monitor
-    current = collect(scenarios, score_from, out, monitor, progress)
+    current = collect(scenarios, score_from, out, monitor, progress, workers)
     header = {"mfdiag_version": __version__, "suite": name, "suite_hash": digest,
               "baseline": str(baseline_path)}  # fmt: skip
     if update:
@@ -186,13 +187,14 @@ def collect(
     out: Path,
     monitor: MonitorParams | None,
     progress: Callable[[int, int, str], None] | None = None,
+    workers: int = 1,
 ) -> dict[str, dict[str, dict[str, Any]]]:
     """values[scenario][method][metric] of the suite and of the Table I setup: a scenario
     run over several seeds gives the mean over them and, as ``METRIC_ci``, the half-width
     of its 95 % t-interval (which widens that metric's tolerance, :func:`compare`)."""
     from mfdiag.reproduce import reproduce
 
-    card = score(scenarios, out, score_from, monitor=monitor, progress=progress)
+    card = score(scenarios, out, score_from, monitor=monitor, progress=progress, workers=workers)
     runs: dict[str, dict[str, dict[str, list[float]]]] = {}
     for r in card["scenarios"]:
         per = runs.setdefault(r["scenario"], {}).setdefault(r["method"], {})

@@ -162,60 +162,23 @@ def score(
     score_from: int = 0,
     progress: Callable[[int, int, str], None] | None = None,
     monitor: MonitorParams | None = None,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Simulate and replay every scenario; the scorecard as a dict (docs/score.md).
 
     ``monitor`` is the one parameter set of every method (default: ``MonitorParams()``).
+    ``workers`` processes run the scenarios (and first the calibrations); the scorecard
+    does not depend on how many (a test).
     """
-    from mfdiag.logs import LogWriter, open_log
-    from mfdiag.replay.engine import ReplayOptions, replay
-
-    rows: list[dict[str, Any]] = []
     base_monitor = monitor or MonitorParams()
-    calibrations: dict[tuple[str, float], MonitorParams] = {}
-    for i, s in enumerate(scenarios):
-        if progress is not None:  # (runs done, runs, the run starting)
-            progress(i, len(scenarios), s.label)
-        logdir = out / "logs" / s.label
-        w = LogWriter(logdir, s.scenario.log_meta("mf-dsmc"))
-        for step in closed_loop(s.scenario):
-            w.write(step)
-        w.close()
-        figures: dict[str, dict[str, Any]] = {}
-        key = (s.base, s.noise_std)
-        if key not in calibrations:
-            calibrations[key] = calibrated(s, base_monitor)
-        for det, est in RUNS:
-            rep_dir = out / "replays" / s.label / f"{det}+{est}"
-            opts = ReplayOptions(
-                detector=det,
-                estimator=est,
-                score_from=score_from,
-                background_writer=False,
-                monitor=calibrations[key],
-            )
-            res = replay(open_log(logdir / "log.mcap"), rep_dir, opts)
-            if res.interrupted:  # a cut-short replay's metrics must never reach a scorecard
-                raise KeyboardInterrupt
-            if res.error is not None:
-                raise ValueError(f"{s.name}: {res.error}")
-            m = res.metrics["methods"]
-            if det not in figures:
-                d = m[det]
-                figures[det] = {k: d.get(k) for k in DETECTION if k != "isolation"}
-                figures[det]["isolation"] = _isolation(
-                    rep_dir / "estimates.parquet", logdir / "log.parquet", s.scenario, score_from
-                )
-            # an actuator fault is not in output units: no estimator is scored against it
-            actuator = s.scenario.fault is not None and s.scenario.fault.entry == "actuator"
-            rmse, rms = m[est]["estimation_rmse"], m[est]["fault_rms"]
-            figures.setdefault(est, {}).update(
-                estimation_rmse=None if actuator else rmse,
-                relative_rmse=None if actuator or not rms else round(rmse / rms, 4),
-            )
-        info = {"scenario": s.name, "seed": s.seed, "fault": s.fault, "base": s.base,
-                "noise_std": s.noise_std}  # fmt: skip
-        rows += [{**info, "method": method, **figures[method]} for method in METHODS]
+    first: dict[tuple[str, float], SuiteScenario] = {}
+    for s in scenarios:
+        first.setdefault((s.base, s.noise_std), s)
+    jobs = [(s, base_monitor) for s in first.values()]
+    calibrations = dict(zip(first, _ordered(calibrated, jobs, workers), strict=True))
+    tasks = [(s, out, score_from, calibrations[(s.base, s.noise_std)]) for s in scenarios]
+    labels = [s.label for s in scenarios]
+    rows = [r for rs in _ordered(_score_one, tasks, workers, progress, labels) for r in rs]
     return {
         "mfdiag_version": __version__,
         "score_from": score_from,
@@ -225,6 +188,66 @@ def score(
         "table": _aggregate(rows, [s.fault for s in scenarios]),
         "scenarios": rows,
     }
+
+
+def _ordered(
+    fn: Callable[..., Any],
+    jobs: list[tuple[Any, ...]],
+    workers: int,
+    progress: Callable[[int, int, str], None] | None = None,
+    labels: list[str] | None = None,
+) -> list[Any]:
+    """``fn(*job)`` of every job in order (:func:`mfdiag._proc.run_jobs`); ``progress``
+    as each finishes: (jobs done - 1, jobs, its label)."""
+    from mfdiag._proc import run_jobs
+
+    out: list[Any] = [None] * len(jobs)
+    for done, (i, result) in enumerate(run_jobs(fn, jobs, workers)):
+        out[i] = result
+        if progress is not None:
+            progress(done, len(jobs), labels[i] if labels else "")
+    return out
+
+
+def _score_one(
+    s: SuiteScenario, out: Path, score_from: int, monitor: MonitorParams
+) -> list[dict[str, Any]]:
+    """One scenario: its log, every pair's replay, its rows of the scorecard."""
+    from mfdiag.logs import LogWriter, open_log
+    from mfdiag.replay.engine import ReplayOptions, replay
+
+    logdir = out / "logs" / s.label
+    w = LogWriter(logdir, s.scenario.log_meta("mf-dsmc"))
+    for step in closed_loop(s.scenario):
+        w.write(step)
+    w.close()
+    figures: dict[str, dict[str, Any]] = {}
+    for det, est in RUNS:
+        rep_dir = out / "replays" / s.label / f"{det}+{est}"
+        opts = ReplayOptions(detector=det, estimator=est, score_from=score_from,
+                             background_writer=False, monitor=monitor)  # fmt: skip
+        res = replay(open_log(logdir / "log.mcap"), rep_dir, opts)
+        if res.interrupted:  # a cut-short replay's metrics must never reach a scorecard
+            raise KeyboardInterrupt
+        if res.error is not None:
+            raise ValueError(f"{s.name}: {res.error}")
+        m = res.metrics["methods"]
+        if det not in figures:
+            d = m[det]
+            figures[det] = {k: d.get(k) for k in DETECTION if k != "isolation"}
+            figures[det]["isolation"] = _isolation(
+                rep_dir / "estimates.parquet", logdir / "log.parquet", s.scenario, score_from
+            )
+        # an actuator fault is not in output units: no estimator is scored against it
+        actuator = s.scenario.fault is not None and s.scenario.fault.entry == "actuator"
+        rmse, rms = m[est]["estimation_rmse"], m[est]["fault_rms"]
+        figures.setdefault(est, {}).update(
+            estimation_rmse=None if actuator else rmse,
+            relative_rmse=None if actuator or not rms else round(rmse / rms, 4),
+        )
+    info = {"scenario": s.name, "seed": s.seed, "fault": s.fault, "base": s.base,
+            "noise_std": s.noise_std}  # fmt: skip
+    return [{**info, "method": method, **figures[method]} for method in METHODS]
 
 
 def calibrated(s: SuiteScenario, monitor: MonitorParams) -> MonitorParams:

@@ -174,3 +174,16 @@ def test_every_interval_covers_its_mean(tmp_path: Path) -> None:
                 checked += 1
     assert checked > 10
     assert "[" in format_markdown(card)  # intervals beside the means
+
+
+def test_scorecard_does_not_depend_on_workers(card: dict, tmp_path: Path) -> None:
+    """The scenarios (and their calibrations) run on two processes: the same scorecard."""
+    (tmp_path / "small.toml").write_text(SMALL)
+    _, start, scenarios = load_suite(tmp_path / "small.toml")
+    ticks: list[tuple[int, int, str]] = []
+    pooled = score(scenarios, tmp_path / "out", start, workers=2,
+                   progress=lambda i, n, label: ticks.append((i, n, label)))  # fmt: skip
+    assert pooled == card
+    assert sorted(t[0] for t in ticks) == [0, 1] and {t[2] for t in ticks} == {
+        s.label for s in scenarios
+    }

@@ -53,8 +53,8 @@ metric regressions. `mfdiag COMMAND --help` for each; `mfdiag methods` lists the
 
 Exit codes: 0 success; 1 a metric regressed (regress); 2 usage error; 3 an input that
 cannot be used at all; 4 a log damaged part-way (the outputs hold every step before the
-damage) or a dataset that fails validate; 130 interrupted (Ctrl-C, SIGTERM, SIGHUP; the
-outputs are valid)."""
+damage) or a dataset file that fails its checksum (datasets validate, diagnose); 130
+interrupted (Ctrl-C, SIGTERM, SIGHUP; the outputs are valid)."""
 
 # plain help (no rich markup: it ate "[rl]" in "mfdiag[rl]"); commands live in run, study, data
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=HELP, rich_markup_mode=None)
@@ -91,6 +91,9 @@ PinnedOption = Annotated[
                  help="With a CSV --topology: an agent that hears the reference, by index or "
                  "label (repeat it; default 0)."),
 ]  # fmt: skip
+WorkersOption = Annotated[
+    int, typer.Option("--workers", help="Worker processes (default 0: all cores; 1: serial).")
+]
 TimeColOption = Annotated[str | None, typer.Option("--time-col", help="Parquet/CSV time column.")]
 TimeUnitOption = Annotated[
     TimeUnit | None,

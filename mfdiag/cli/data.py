@@ -10,10 +10,18 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from mfdiag.cli._app import (
+    DETECTOR_HELP,
+    ESTIMATOR_HELP,
+    Detector,
+    Estimator,
+    ParamsOption,
+    WorkersOption,
     _fail,
+    _params,
+    _runs_progress,
     app,
 )
-from mfdiag.exits import EXIT_DAMAGED_LOG, EXIT_INTERRUPTED
+from mfdiag.exits import EXIT_DAMAGED_LOG, EXIT_INTERRUPTED, EXIT_USAGE
 
 if TYPE_CHECKING:
     pass
@@ -29,9 +37,7 @@ app.add_typer(datasets_app, name="datasets")
 def datasets_generate(
     spec: Annotated[Path, typer.Argument(help="A grid spec TOML (docs/datasets.md).")],
     out: Annotated[Path, typer.Option(help="Dataset directory (rerun the same to resume).")],
-    workers: Annotated[
-        int, typer.Option(help="Worker processes (default: all cores; 1: serial).")
-    ] = 0,
+    workers: WorkersOption = 0,
     scheduler: Annotated[
         str | None, typer.Option(help="Dask scheduler address (needs mfdiag[dask]).")
     ] = None,
@@ -49,22 +55,7 @@ def datasets_generate(
         grid = load_spec(spec, memory_mb)
     except ConfigError as exc:
         raise _fail("datasets generate", str(exc)) from None
-    client = None
-    if scheduler is not None:
-        try:
-            from distributed import Client
-        except ImportError:
-            raise _fail(
-                "datasets generate", "--scheduler needs the dask extra: pip install 'mfdiag[dask]'"
-            ) from None
-        try:
-            client = Client(scheduler, timeout=10)
-        except (OSError, ValueError, TypeError) as exc:  # unreachable, or not an address
-            raise _fail(
-                "datasets generate",
-                f"cannot reach the Dask scheduler {scheduler!r}: {exc} (give HOST:PORT, "
-                "e.g. tcp://127.0.0.1:8786)",
-            ) from None
+    client = _client("datasets generate", scheduler)
     n_workers = workers or os.cpu_count() or 1
     total = sum(len(t.params) for t in tasks(grid))
     show = not quiet and sys.stderr.isatty()
@@ -112,6 +103,82 @@ def datasets_generate(
     typer.echo(
         f"{manifest['scenarios']} scenarios ({manifest['diverged']} diverged), "
         f"{manifest['rows']:,} rows in {len(manifest['files'])} files under {out}",
+        err=True,
+    )
+
+
+def _client(command: str, scheduler: str | None) -> Any:
+    """A Dask client of ``--scheduler``, or None."""
+    if scheduler is None:
+        return None
+    try:
+        from distributed import Client
+    except ImportError:
+        raise _fail(
+            command, "--scheduler needs the dask extra: pip install 'mfdiag[dask]'"
+        ) from None
+    try:
+        return Client(scheduler, timeout=10)
+    except (OSError, ValueError, TypeError) as exc:  # unreachable, or not an address
+        raise _fail(
+            command,
+            f"cannot reach the Dask scheduler {scheduler!r}: {exc} (give HOST:PORT, "
+            "e.g. tcp://127.0.0.1:8786)",
+        ) from None
+
+
+@datasets_app.command("diagnose")
+def datasets_diagnose(
+    dataset: Annotated[Path, typer.Argument(help="A dataset of 'mfdiag datasets generate'.")],
+    out: Annotated[Path, typer.Option(help="Output directory (rerun the same to resume).")],
+    detector: Annotated[Detector, typer.Option(help=DETECTOR_HELP)] = "lfd",
+    estimator: Annotated[Estimator, typer.Option(help=ESTIMATOR_HELP)] = "lfd",
+    params: ParamsOption = None,
+    score_from: Annotated[
+        int, typer.Option(help="Metrics count steps k >= this (every step is diagnosed).")
+    ] = 0,
+    workers: WorkersOption = 0,
+    scheduler: Annotated[
+        str | None, typer.Option(help="Dask scheduler address (needs mfdiag[dask]).")
+    ] = None,
+    quiet: Annotated[bool, typer.Option(help="No progress on stderr.")] = False,
+) -> None:
+    """Diagnose every scenario of a dataset, as 'mfdiag replay' would its log: estimates,
+    per-scenario metrics and a scorecard over the dataset's axes."""
+    import os
+
+    from mfdiag._config import ConfigError
+    from mfdiag.batch_diagnose import DamagedDataset, diagnose_dataset
+    from mfdiag.replay.engine import ReplayOptions
+
+    command = "datasets diagnose"
+    try:
+        opts = ReplayOptions(detector=detector, estimator=estimator, score_from=score_from,
+                             monitor=_params(command, params).monitor)  # fmt: skip
+    except ValueError as exc:
+        raise _fail(command, str(exc), EXIT_USAGE) from None
+    client = _client(command, scheduler)
+    try:
+        with _runs_progress("diagnose", quiet) as tick:
+            card = diagnose_dataset(
+                dataset, out, opts, workers=workers or os.cpu_count() or 1, client=client,
+                on_task=None if tick is None else lambda i, n: tick(i - 1, n, "data files"),
+            )  # fmt: skip
+    except DamagedDataset as exc:
+        raise _fail(command, str(exc), EXIT_DAMAGED_LOG) from None
+    except ConfigError as exc:
+        raise _fail(command, str(exc)) from None
+    except KeyboardInterrupt:
+        raise _fail(command, f"interrupted; rerun the same command to resume {out}",
+                    EXIT_INTERRUPTED) from None  # fmt: skip
+    except OSError as exc:
+        raise _fail(command, f"cannot write to {out}: {exc.strerror or exc}") from None
+    finally:
+        if client is not None:
+            client.close()
+    typer.echo(
+        f"diagnosed {card['complete']}/{card['scenarios']} scenarios completely; "
+        f"metrics.parquet and scorecard.json in {out}",
         err=True,
     )
 

@@ -302,7 +302,7 @@ def calibrate(
                     time_field=time_field)  # fmt: skip
     mp = _mapping("calibrate", mapping, u, y, None, agents, (topology, pinned), cols)
     try:
-        with _runs_progress("calibrate", quiet or as_json) as tick:
+        with _runs_progress("calibrate", quiet or as_json or len(logs) < 2) as tick:
             settings = dataclasses.replace(base.monitor, lfd=lfd)
             cal, summary = calibrate_logs(logs, mp, settings, tick)
     except CalibrationError as exc:

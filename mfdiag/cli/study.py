@@ -14,6 +14,7 @@ from mfdiag.cli._app import (
     ParamsOption,
     Target,
     Tuner,
+    WorkersOption,
     _fail,
     _params,
     _runs_progress,
@@ -212,9 +213,11 @@ def score(
     ] = False,
     params: ParamsOption = None,
     quiet: Annotated[bool, typer.Option(help="No progress on stderr.")] = False,
+    workers: WorkersOption = 0,
 ) -> None:
     """Run every detector and estimator on every scenario of a suite: one scorecard."""
     import dataclasses
+    import os
 
     from mfdiag._config import ConfigError
     from mfdiag.score import format_markdown, load_suite, write_card
@@ -228,7 +231,8 @@ def score(
         p = _params("score", params)
         scenarios = [dataclasses.replace(s, scenario=p.apply(s.scenario)) for s in scenarios]
         with _runs_progress("score", quiet or as_json) as tick:
-            card = run_score(scenarios, out, score_from, progress=tick, monitor=p.monitor)
+            card = run_score(scenarios, out, score_from, progress=tick, monitor=p.monitor,
+                             workers=workers or os.cpu_count() or 1)  # fmt: skip
         card["suite"] = name
         paths = write_card(card, out)
     except KeyboardInterrupt:
@@ -263,20 +267,23 @@ def regress(
     as_json: Annotated[bool, typer.Option("--json", help="Print report.json on stdout.")] = False,
     quiet: Annotated[bool, typer.Option(help="No progress on stderr.")] = False,
     params: ParamsOption = None,
+    workers: WorkersOption = 0,
 ) -> None:
     """Gate on the diagnosis metrics: exit 1 if any moved towards worse beyond tolerance.
 
     Exit codes: 0 all within tolerance; 1 a regression; 2 usage error; 3 a baseline or suite
     that cannot be read or does not match (a metric missing on either side, a changed suite).
     """
+    import os
+
     from mfdiag.regress import RegressError, run_regress
 
     try:
         p = _params("regress", params)
         with _runs_progress("regress", quiet or as_json) as tick:
-            code, findings, _ = run_regress(
-                suite, baseline, out, update_baseline, params=p, progress=tick
-            )
+            n = workers or os.cpu_count() or 1
+            code, findings, _ = run_regress(suite, baseline, out, update_baseline, params=p,
+                                            progress=tick, workers=n)  # fmt: skip
     except KeyboardInterrupt:
         raise _fail(
             "regress", "interrupted; no report and no baseline written", EXIT_INTERRUPTED

@@ -18,7 +18,6 @@ import hashlib
 import itertools
 import json
 from collections.abc import Callable, Iterable
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,7 +27,7 @@ import numpy as np
 from mfdiag import __version__
 from mfdiag._config import ConfigError, check_keys, load_toml
 from mfdiag._io import atomic, write_text
-from mfdiag._proc import die_with_parent
+from mfdiag._proc import run_jobs
 from mfdiag.datasets.faults import FAULT_KINDS, Fault, FaultEntry
 from mfdiag.datasets.plant import PlantParams
 from mfdiag.datasets.scenario import CONTROLLERS, BatchLoop, Scenario
@@ -314,7 +313,7 @@ def run_task(spec_dict: dict[str, Any], task: Task, out: Path, mcap: bool) -> di
         with atomic(out / name) as tmp:
             pq.write_table(table, tmp, compression="zstd", use_dictionary=["scenario_id"],
                            write_page_checksum=True)  # fmt: skip
-        files.append({"path": str(name), "rows": table.num_rows, "sha256": _sha256(out / name)})
+        files.append({"path": str(name), "rows": table.num_rows, "sha256": sha256_of(out / name)})
         for i in idx:
             rows[i]["file"] = str(name)
     if mcap:
@@ -340,7 +339,7 @@ def _write_mcap(out: Path, scs: list[Scenario], task: Task, arr: dict[str, Any],
         w.close()
 
 
-def _sha256(path: Path) -> str:
+def sha256_of(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -366,7 +365,7 @@ def generate(
     out.mkdir(parents=True, exist_ok=True)
     spec_file = out / "spec.json"
     if spec_file.exists():
-        old = _read_json(spec_file, "the run's spec")
+        old = read_json(spec_file, "the run's spec")
         if old.get("spec_hash") != spec.digest:
             raise ConfigError(
                 f"{out}: holds a run of another spec (hash {str(old.get('spec_hash'))[:12]}, this "
@@ -387,31 +386,12 @@ def generate(
 def _execute(todo: list[Task], sd: dict[str, Any], out: Path, mcap: bool, workers: int,
              client: Any) -> Iterable[int]:  # fmt: skip
     """Run the tasks; yields the number of scenarios of each task as it completes."""
-    if client is not None:
-        from distributed import as_completed
-
-        futures = [client.submit(run_task, sd, t, out, mcap, pure=False) for t in todo]
-        for fut in as_completed(futures):
-            yield len(fut.result()["scenarios"])
-    elif workers <= 1:
-        for t in todo:
-            yield len(run_task(sd, t, out, mcap)["scenarios"])
-    else:
-        # a worker dies with the run, even by kill -9 (it would go on writing files)
-        with ProcessPoolExecutor(max_workers=workers, initializer=die_with_parent) as pool:
-            pending = {pool.submit(run_task, sd, t, out, mcap) for t in todo}
-            try:
-                while pending:
-                    done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for fut in done:
-                        yield len(fut.result()["scenarios"])
-            except BaseException:
-                for fut in pending:
-                    fut.cancel()
-                raise
+    jobs = [(sd, t, out, mcap) for t in todo]
+    for _, marker in run_jobs(run_task, jobs, workers, client):
+        yield len(marker["scenarios"])
 
 
-def _read_json(path: Path, what: str) -> dict[str, Any]:
+def read_json(path: Path, what: str) -> dict[str, Any]:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -434,7 +414,7 @@ def _done(out: Path, task: Task) -> bool:
     try:
         data = json.loads(marker.read_text(encoding="utf-8"))
         ok = data["task"] == task.id and all(
-            (out / f["path"]).is_file() and _sha256(out / f["path"]) == f["sha256"]
+            (out / f["path"]).is_file() and sha256_of(out / f["path"]) == f["sha256"]
             for f in data["files"]
         )
     except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError):
@@ -448,7 +428,7 @@ def _finish(spec: GridSpec, out: Path) -> dict[str, Any]:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    markers = [_read_json(out / "tasks" / f"{t.id}.json", "a task marker") for t in tasks(spec)]
+    markers = [read_json(out / "tasks" / f"{t.id}.json", "a task marker") for t in tasks(spec)]
     scenarios = sorted((s for m in markers for s in m["scenarios"]), key=lambda s: s["id"])
     files = sorted((f for m in markers for f in m["files"]), key=lambda f: f["path"])
     manifest = {
@@ -511,7 +491,7 @@ def validate(out: Path) -> list[str]:
         if not p.exists():
             problems.append(f"{p}: missing")
             continue
-        if _sha256(p) != f["sha256"]:
+        if sha256_of(p) != f["sha256"]:
             problems.append(f"{p}: checksum differs from the manifest")
         elif pq.ParquetFile(p).metadata.num_rows != f["rows"]:
             problems.append(
@@ -526,7 +506,7 @@ def validate(out: Path) -> list[str]:
     if pq.ParquetFile(out / "scenarios.parquet").metadata.num_rows != manifest["scenarios"]:
         problems.append(f"{out / 'scenarios.parquet'}: scenario count differs from the manifest")
     try:
-        spec_hash = _read_json(out / "spec.json", "the run's spec").get("spec_hash")
+        spec_hash = read_json(out / "spec.json", "the run's spec").get("spec_hash")
     except ConfigError as exc:
         problems.append(str(exc))
     else:
@@ -543,7 +523,7 @@ _MANIFEST = {"mfdiag_version": str, "spec_hash": str, "spec": dict, "scenarios":
 def _manifest(out: Path) -> dict[str, Any]:
     if not (out / "manifest.json").exists():
         raise ConfigError(f"{out}: no manifest.json; the run is unfinished (rerun it to resume)")
-    manifest = _read_json(out / "manifest.json", "the manifest")
+    manifest = read_json(out / "manifest.json", "the manifest")
     for key, kind in _MANIFEST.items():
         if not isinstance(manifest.get(key), kind):
             raise ConfigError(

@@ -1,6 +1,7 @@
 """Thresholds for a requested exceedance rate: the empirical quantile where the data
-resolve the rate, the peaks-over-threshold tail fit of SPOT (Siffer et al., KDD 2017,
-§3.2) where they do not. LFD's threshold h and the calibrated Kalman gate use it.
+resolve the rate, a peaks-over-threshold tail fit (SPOT, Siffer et al., KDD 2017, §3.2,
+with the shape γ held at 0) where they do not. LFD's threshold h and the calibrated Kalman
+gate use it.
 """
 
 from __future__ import annotations
@@ -19,18 +20,26 @@ def threshold_for(values: Array, rate: float) -> float:
     """The level exceeded by ``values`` with probability ``rate``.
 
     The empirical (1 - rate) quantile where at least 10 samples lie above it; else the
-    peaks-over-threshold fit of SPOT (Siffer et al. 2017, §3.2): a generalised Pareto
-    distribution (shape γ, scale σ) fitted by maximum likelihood to the N_t excesses over
-    the initial threshold t (the 98 % quantile, or the 90 % one for short logs), and
+    peaks-over-threshold extrapolation of SPOT (Siffer et al. 2017, §3.2): the N_t excesses
+    over the initial threshold t (the 98 % quantile, or the 90 % one for short logs) follow
+    a generalised Pareto distribution, here with shape γ = 0 (the exponential excesses of
+    the Gumbel domain, which holds the light-tailed statistics calibrated with it: LFD's
+    normalised deviations and the Kalman filter's χ² innovations), scale σ the mean
+    excess (its maximum-likelihood estimate), and
 
-        z_q = t + (σ / γ) ((q n / N_t)^(-γ) - 1)     (γ → 0: t - σ ln(q n / N_t))
+        z_q = t - σ ln(q n / N_t)                     (SPOT's z_q at γ → 0)
+
+    SPOT fits γ too. From the ~60 excesses of a 400-step calibration log its estimate has
+    a standard error near 0.15, which the extrapolation by a factor 20-60 in rate turns
+    into rates off by several times; with γ = 0 the measured false-alarm rate of LFD
+    came closer to the requested one (docs/methods.md, "Calibration").
 
     Examples
     --------
     >>> rng = np.random.default_rng(0)
     >>> x = rng.exponential(1.0, 20000)
-    >>> round(threshold_for(x, 0.01), 1), round(threshold_for(x, 1e-5), 0)
-    (4.5, 12.0)
+    >>> round(threshold_for(x, 0.01), 1), round(threshold_for(x, 1e-5), 1)
+    (4.5, 11.5)
     """
     v = np.sort(np.asarray(values, dtype=np.float64))
     n = len(v)
@@ -43,26 +52,4 @@ def threshold_for(values: Array, rate: float) -> float:
     n_t = len(exc)
     if n_t < 5 or float(exc.max()) <= 0:
         return float(v[-1])
-    ratio = rate * n / n_t
-    gamma, sigma = _gpd_fit(exc)
-    if abs(gamma) < 1e-6:
-        return t - sigma * math.log(ratio)
-    return t + sigma / gamma * (ratio ** (-gamma) - 1.0)
-
-
-def _gpd_fit(exc: Array) -> tuple[float, float]:
-    """(γ, σ) of a generalised Pareto fit to the excesses, by maximum likelihood; the
-    exponential tail (γ = 0, σ = mean excess) where the fit fails or leaves (-0.5, 1)."""
-    import warnings
-
-    from scipy.stats import genpareto
-
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            gamma, _, sigma = genpareto.fit(exc, floc=0.0)
-    except (ValueError, RuntimeError, FloatingPointError):
-        return 0.0, float(exc.mean())
-    if not (math.isfinite(gamma) and math.isfinite(sigma) and -0.5 < gamma < 1 and sigma > 0):
-        return 0.0, float(exc.mean())
-    return float(gamma), float(sigma)
+    return t - float(exc.mean()) * math.log(rate * n / n_t)

@@ -16,7 +16,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -35,7 +35,7 @@ from mfdiag.pipeline.monitor import (
 from mfdiag.replay.metrics import StreamScore
 from mfdiag.replay.outputs import BackgroundWriter, Block, DiagnosisWriter
 
-__all__ = ["ReplayOptions", "ReplayResult", "replay"]
+__all__ = ["ReplayOptions", "ReplayResult", "Sink", "replay", "replay_into"]
 
 #: rows (steps × agents) per output block
 FLUSH_ROWS = 65536
@@ -164,6 +164,14 @@ class _Pacer:
             time.sleep(delay)
 
 
+class Sink(Protocol):
+    """Where a replay's blocks go (:class:`DiagnosisWriter`, or a dataset's collector)."""
+
+    def write(self, b: Block) -> None: ...
+
+    def close(self) -> tuple[Path, ...]: ...
+
+
 def replay(
     source: Source,
     out: Path,
@@ -176,8 +184,6 @@ def replay(
     metrics then cover every step before it, and the result says why it stopped.
     """
     opts = options or ReplayOptions()
-    n = source.n_agents
-    monitor = Monitor(opts.monitor_params, source.topology)
     meta = {
         "mfdiag_version": __version__,
         "log": str(source.path),
@@ -186,7 +192,25 @@ def replay(
         "monitor": json.dumps(to_dict(opts.monitor)),
     }
     background = opts.background_writer and BackgroundWriter.available()
-    outputs = (BackgroundWriter if background else DiagnosisWriter)(out, n, opts.detector, meta)
+    writer = BackgroundWriter if background else DiagnosisWriter
+    result = replay_into(
+        source, writer(out, source.n_agents, opts.detector, meta), opts, on_progress
+    )
+    path = out / "metrics.json"
+    write_text(path, json.dumps(result.metrics, indent=2, allow_nan=False) + "\n")
+    return dataclasses.replace(result, files=(*result.files, path))
+
+
+def replay_into(
+    source: Source,
+    outputs: Sink,
+    options: ReplayOptions | None = None,
+    on_progress: Callable[[int], None] | None = None,
+) -> ReplayResult:
+    """:func:`replay` with the blocks going to ``outputs`` and no metrics.json."""
+    opts = options or ReplayOptions()
+    n = source.n_agents
+    monitor = Monitor(opts.monitor_params, source.topology)
     score = StreamScore(n)
     block = _Block(max(1, FLUSH_ROWS // n), n)
 
@@ -272,9 +296,7 @@ def replay(
         ),
         "tracking_rmse": _round(score.tracking_rmse()),
     }
-    path = out / "metrics.json"
-    write_text(path, json.dumps(metrics, indent=2, allow_nan=False) + "\n")
-    return ReplayResult(metrics, done, error, interrupted, (*files, path))
+    return ReplayResult(metrics, done, error, interrupted, files)
 
 
 def _merge(*per_method: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:

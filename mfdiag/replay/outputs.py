@@ -67,6 +67,21 @@ OFF_DELAY = 10
 Block = dict[str, NDArray[Any]]
 
 
+def estimate_columns(b: Block, n: int) -> dict[str, NDArray[Any]]:
+    """The columns of estimates.parquet for a block: one row per step and agent."""
+    m = len(b["k"])
+    return {
+        "k": np.repeat(b["k"], n),
+        "t_ns": np.repeat(b["t_ns"], n),
+        "agent": np.tile(np.arange(n, dtype=np.int32), m),
+        "residual": b["residual"].ravel(),
+        "threshold": np.repeat(b["threshold"], n),
+        "alarm": b["alarm"].ravel(),
+        "fault_estimate": b["fault_estimate"].ravel(),
+        "ready": np.repeat(b["ready"], n),
+    }
+
+
 class DiagnosisWriter:
     """``estimates.parquet``, ``alarms.parquet`` and ``diagnosis.mcap``, block by block.
 
@@ -134,20 +149,10 @@ class DiagnosisWriter:
         """Write one block: a Parquet row group, its MCAP messages and its alarm events."""
         import pyarrow as pa
 
-        n, m = self.n, len(b["k"])
+        m = len(b["k"])
         if not m:
             return
-        cols = {
-            "k": np.repeat(b["k"], n),
-            "t_ns": np.repeat(b["t_ns"], n),
-            "agent": np.tile(np.arange(n, dtype=np.int32), m),
-            "residual": b["residual"].ravel(),
-            "threshold": np.repeat(b["threshold"], n),
-            "alarm": b["alarm"].ravel(),
-            "fault_estimate": b["fault_estimate"].ravel(),
-            "ready": np.repeat(b["ready"], n),
-        }
-        self.est_pq.write_table(pa.table(cols, schema=self.est_schema))
+        self.est_pq.write_table(pa.table(estimate_columns(b, self.n), schema=self.est_schema))
         # an event wherever an agent's alarm flag changes
         alarm = b["alarm"]
         rows, agents = np.nonzero(alarm != np.vstack([self._alarm_prev, alarm[:-1]]))

@@ -1,0 +1,279 @@
+"""``mfdiag datasets diagnose``: every scenario of a dataset through the replay engine.
+
+A task is one data file of the dataset (``data/…/part-TASK.parquet``): its checksum is
+checked against the manifest, each of its scenarios is replayed from its rows by
+:func:`mfdiag.replay.engine.replay_into` (the code of ``mfdiag replay``, so a scenario's
+diagnoses equal the replay of its MCAP log bit for bit), and the task writes
+``estimates/…/part-TASK.parquet`` and a done-marker holding its scenarios' metrics. A rerun
+resumes: a task whose marker and files check out is not run again. Tasks run serially, on
+a process pool, or on a Dask cluster, with the same bytes out (docs/datasets.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mfdiag import __version__
+from mfdiag._config import ConfigError, to_dict
+from mfdiag._io import atomic, write_text
+from mfdiag._proc import run_jobs
+from mfdiag.datasets.generate import GridSpec, read_json, scenario_of, sha256_of
+from mfdiag.logs import LogStep, Source
+from mfdiag.replay.engine import ReplayOptions, replay_into
+from mfdiag.replay.outputs import Block, estimate_columns
+
+__all__ = ["DamagedDataset", "diagnose_dataset"]
+
+#: the dataset's columns a replay reads
+COLUMNS = ("scenario_id", "k", "agent", "u", "y", "reference", "true_fault", "faulty",
+           "true_output")  # fmt: skip
+#: the metrics of metrics.parquet and scorecard.json, per method
+DETECTION = ("false_alarm_rate", "missed_detection_rate", "detection_delay_steps")
+ESTIMATION = ("estimation_rmse", "fault_rms")
+
+
+class DamagedDataset(ConfigError):
+    """A data file whose bytes are not the manifest's (exit 4, as ``validate``)."""
+
+
+class _Collect:
+    """A replay sink that keeps the blocks (one scenario's, a few MB at most)."""
+
+    def __init__(self) -> None:
+        self.blocks: list[Block] = []
+
+    def write(self, b: Block) -> None:
+        self.blocks.append(b)
+
+    def close(self) -> tuple[Path, ...]:
+        return ()
+
+
+def run_file(
+    dataset: Path, entry: dict[str, Any], spec_dict: dict[str, Any],
+    params: dict[str, dict[str, Any]], opts: ReplayOptions, out: Path,
+) -> dict[str, Any]:  # fmt: skip
+    """Diagnose every scenario of one data file; writes its estimates and its marker."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = dataset / entry["path"]
+    if sha256_of(path) != entry["sha256"]:
+        raise DamagedDataset(
+            f"{path}: its SHA-256 is not the manifest's: the file is damaged; regenerate it "
+            "(mfdiag datasets generate resumes and rewrites it); tasks done so far are kept"
+        )
+    spec = GridSpec(**{**spec_dict, "partition_by": tuple(spec_dict["partition_by"])})
+    table = pq.read_table(path, columns=list(COLUMNS)).combine_chunks()
+    ids = table["scenario_id"].chunk(0)
+    codes = ids.indices.to_numpy()
+    names = ids.dictionary.to_pylist()
+    cols = {c: table[c].to_numpy() for c in COLUMNS[1:]}
+    starts = np.flatnonzero(np.r_[True, codes[1:] != codes[:-1]])
+    ends = np.r_[starts[1:], len(codes)]
+    est: list[pa.Table] = []
+    rows: list[dict[str, Any]] = []
+    for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
+        sid = names[codes[a]]
+        sc = scenario_of(spec, params[sid])
+        n = sc.topology.n_agents
+        part = {c: v[a:b].reshape(-1, n) for c, v in cols.items()}
+        source = Source(path=path, kind="parquet", n_agents=n, topology=sc.topology,
+                        metadata={}, steps=_steps(part, sc.period_ns),
+                        progress=lambda: (0, 0), has_truth=True)  # fmt: skip
+        sink = _Collect()
+        res = replay_into(source, sink, opts)
+        blocks = {key: np.concatenate([blk[key] for blk in sink.blocks]) for key in
+                  sink.blocks[0]} if sink.blocks else None  # fmt: skip
+        if blocks is not None:
+            c = estimate_columns(blocks, n)
+            c["scenario_id"] = np.full(len(c["k"]), sid)
+            est.append(pa.table(c))
+        rows.append({"scenario_id": sid, **_flat(res.metrics)})
+    rel = Path(entry["path"]).parent.relative_to("data")
+    name = Path("estimates", rel, Path(entry["path"]).name)
+    files = []
+    if est:
+        t = pa.concat_tables(est)
+        order = ["scenario_id", *[f for f in t.column_names if f != "scenario_id"]]
+        t = t.select(order)
+        t = t.set_column(0, "scenario_id", t["scenario_id"].dictionary_encode())
+        (out / name).parent.mkdir(parents=True, exist_ok=True)
+        with atomic(out / name) as tmp:
+            pq.write_table(t, tmp, compression="zstd", use_dictionary=["scenario_id"],
+                           write_page_checksum=True)  # fmt: skip
+        files.append({"path": str(name), "rows": t.num_rows, "sha256": sha256_of(out / name)})
+    marker = {"task": _task(entry), "files": files, "metrics": rows}
+    (out / "tasks").mkdir(parents=True, exist_ok=True)
+    write_text(out / "tasks" / f"{_task(entry)}.json", json.dumps(marker, sort_keys=True) + "\n")
+    return marker
+
+
+def _steps(part: dict[str, Any], period_ns: int) -> Iterator[LogStep]:
+    """The steps of one scenario's rows (sorted by step, then agent), as its MCAP log's
+    reader gives them."""
+    for k in range(len(part["u"])):
+        step = LogStep(k, k * period_ns, part["u"][k], part["y"][k],
+                       float(part["reference"][k, 0]))  # fmt: skip
+        step.fault, step.faulty, step.output = (
+            part["true_fault"][k], part["faulty"][k], part["true_output"][k]
+        )  # fmt: skip
+        yield step
+
+
+def _flat(metrics: dict[str, Any]) -> dict[str, Any]:
+    """metrics.json as one row: ``METHOD.METRIC`` for the methods' figures; lists of
+    agents (first alarms, delays per agent) as JSON text."""
+    row: dict[str, Any] = {}
+    for key, value in metrics.items():
+        if key == "methods":
+            for method, figures in value.items():
+                for metric, v in figures.items():
+                    row[f"{method}.{metric}"] = json.dumps(v) if isinstance(v, list) else v
+        elif key not in ("log", "mfdiag_version"):
+            row[key] = json.dumps(value) if isinstance(value, list | dict) else value
+    return row
+
+
+def _task(entry: dict[str, Any]) -> str:
+    return hashlib.sha256(entry["path"].encode()).hexdigest()[:16]
+
+
+def diagnose_dataset(
+    dataset: Path,
+    out: Path,
+    options: ReplayOptions | None = None,
+    *,
+    workers: int = 1,
+    client: Any = None,
+    on_task: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Diagnose every scenario of ``dataset`` (written by ``datasets generate``) into
+    ``out``: ``estimates/`` (hive Parquet), ``metrics.parquet`` and ``scorecard.json``;
+    returns the scorecard. ``on_task(done, tasks)`` after each task. Raises ConfigError
+    for a dataset that is not complete or whose files fail their checksum, and for an
+    ``out`` holding a run of another dataset or other options."""
+    opts = dataclasses.replace(options or ReplayOptions(), background_writer=False)
+    dataset, out = dataset.resolve(), out.resolve()  # Dask workers resolve nothing of ours
+    manifest = read_json(dataset / "manifest.json", "the dataset's manifest")
+    try:
+        spec_dict, files = manifest["spec"], manifest["files"]
+        scenarios = _scenario_params(dataset, spec_dict)
+    except (KeyError, TypeError) as exc:
+        raise ConfigError(f"{dataset}: not a dataset of mfdiag datasets generate ({exc})") from None
+    opts_dict = {"detector": opts.detector, "estimator": opts.estimator,
+                 "score_from": opts.score_from, "monitor": to_dict(opts.monitor)}  # fmt: skip
+    run = {"dataset_spec_hash": manifest["spec_hash"], "options": opts_dict}
+    digest = hashlib.sha256(json.dumps(run, sort_keys=True).encode()).hexdigest()
+    out.mkdir(parents=True, exist_ok=True)
+    run_file_path = out / "run.json"
+    if run_file_path.exists():
+        old = read_json(run_file_path, "the run's options")
+        if old.get("digest") != digest:
+            raise ConfigError(
+                f"{out}: holds a diagnosis of another dataset or with other options; "
+                "resume it with its own, or choose a new --out"
+            )
+    else:
+        write_text(run_file_path, json.dumps({**run, "digest": digest}, indent=2) + "\n")
+    for tmp in out.rglob("*.tmp"):  # leftovers of an interrupted run
+        tmp.unlink()
+    todo = [f for f in files if not _done(out, f)]
+    done = len(files) - len(todo)
+    jobs = [(dataset, f, spec_dict, scenarios, opts, out) for f in todo]
+    for _ in run_jobs(run_file, jobs, workers, client):
+        done += 1
+        if on_task is not None:
+            on_task(done, len(files))
+    return _finish(out, files, scenarios, opts, manifest)
+
+
+def _scenario_params(dataset: Path, spec_dict: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Each scenario's grid point by id, as the spec's tasks hold it."""
+    from mfdiag.datasets.generate import tasks
+
+    spec = GridSpec(**{**spec_dict, "partition_by": tuple(spec_dict["partition_by"])})
+    return {p["id"]: p for t in tasks(spec) for p in t.params}
+
+
+def _done(out: Path, entry: dict[str, Any]) -> bool:
+    """Whether the task of ``entry`` is done: its marker reads and its files check out; a
+    damaged one is removed (the task is run again and writes the same bytes)."""
+    marker = out / "tasks" / f"{_task(entry)}.json"
+    if not marker.exists():
+        return False
+    try:
+        data = json.loads(marker.read_text(encoding="utf-8"))
+        ok = all(
+            (out / f["path"]).is_file() and sha256_of(out / f["path"]) == f["sha256"]
+            for f in data["files"]
+        ) and isinstance(data["metrics"], list)
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError):
+        ok = False
+    if not ok:
+        marker.unlink()
+    return ok
+
+
+def _finish(
+    out: Path,
+    files: list[dict[str, Any]],
+    scenarios: dict[str, dict[str, Any]],
+    opts: ReplayOptions,
+    manifest: dict[str, Any],
+) -> dict[str, Any]:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    rows = sorted(
+        (r for f in files for r in read_json(out / "tasks" / f"{_task(f)}.json",
+                                              "a task marker")["metrics"]),
+        key=lambda r: r["scenario_id"],
+    )  # fmt: skip
+    axes = sorted(manifest["spec"]["axes"])
+    table = [{**{a: _axis(a, scenarios[r["scenario_id"]][a]) for a in (*axes, "seed")}, **r}
+             for r in rows]  # fmt: skip
+    with atomic(out / "metrics.parquet") as tmp:
+        pq.write_table(pa.Table.from_pylist(table), tmp, write_page_checksum=True)
+    card = {
+        "mfdiag_version": __version__,
+        "dataset_spec_hash": manifest["spec_hash"],
+        "detector": opts.detector,
+        "estimator": opts.estimator,
+        "score_from": opts.score_from,
+        "scenarios": len(rows),
+        "complete": sum(bool(r["complete"]) for r in rows),
+        "overall": _means(table, opts),
+        "by_axis": {
+            a: {v: _means([r for r in table if r[a] == v], opts)
+                for v in sorted({r[a] for r in table})}
+            for a in axes if len({r[a] for r in table}) > 1
+        },
+    }  # fmt: skip
+    write_text(out / "scorecard.json", json.dumps(card, indent=2, sort_keys=True) + "\n")
+    return card
+
+
+def _axis(name: str, v: Any) -> Any:
+    """An axis value as a column of one type (fault_agent: an index or "all", as text)."""
+    return str(v) if name == "fault_agent" else v
+
+
+def _means(rows: list[dict[str, Any]], opts: ReplayOptions) -> dict[str, Any]:
+    """Each method's mean of each metric over the rows where it is defined, and the count
+    of rows it is defined on."""
+    out: dict[str, Any] = {}
+    for method, metrics in ((opts.detector, DETECTION), (opts.estimator, ESTIMATION)):
+        for m in metrics:
+            vals = [r.get(f"{method}.{m}") for r in rows]
+            got = [float(v) for v in vals if v is not None]
+            out.setdefault(method, {})[m] = round(float(np.mean(got)), 6) if got else None
+            out[method][f"{m}_n"] = len(got)
+    return out

@@ -1,0 +1,117 @@
+"""`mfdiag datasets diagnose`: each scenario's diagnoses equal `mfdiag replay` of its MCAP
+log bit for bit; serial, pool and Dask give the same bytes; resume; damage is exit 4."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from mfdiag.batch_diagnose import DamagedDataset, diagnose_dataset
+from mfdiag.cli import app
+from mfdiag.datasets.generate import generate, load_spec
+from mfdiag.logs import open_log
+from mfdiag.replay.engine import ReplayOptions, replay
+
+GRID = """
+name = "d"
+n_steps = 250
+seeds = 2
+partition_by = ["fault_kind"]
+batch_size = 4
+[axes]
+fault_kind = ["bias", "intermittent"]
+onset = [151]
+fault_agent = [0, "all"]
+noise_std = [0.0, 0.02]
+"""
+PAIRS = [ReplayOptions(), ReplayOptions(detector="mf-dsmo", estimator="mf-dfosme", score_from=101)]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    d = tmp_path_factory.mktemp("ds")
+    (d / "grid.toml").write_text(GRID)
+    generate(load_spec(d / "grid.toml"), d / "ds", workers=1, mcap=True)
+    return d / "ds"
+
+
+def _tree(d: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("opts", PAIRS, ids=["lfd", "paper"])
+def test_each_scenario_equals_its_replay(
+    dataset: Path, tmp_path: Path, opts: ReplayOptions
+) -> None:
+    card = diagnose_dataset(dataset, tmp_path / "diag", opts)
+    assert card["scenarios"] == card["complete"] == 16
+    est = pd.read_parquet(tmp_path / "diag" / "estimates")
+    metrics = pd.read_parquet(tmp_path / "diag" / "metrics.parquet").set_index("scenario_id")
+    assert len(metrics) == 16 and set(est["scenario_id"].astype(str)) == set(metrics.index)
+    for log in sorted((dataset / "mcap").glob("*/log.mcap")):
+        sid = log.parent.name
+        res = replay(open_log(log), tmp_path / "r" / sid, opts)
+        want = pd.read_parquet(tmp_path / "r" / sid / "estimates.parquet")
+        got = est[est["scenario_id"] == sid].drop(columns=["scenario_id", "fault_kind_part"])
+        pd.testing.assert_frame_equal(got.reset_index(drop=True), want, check_exact=True)
+        for method, figures in res.metrics["methods"].items():
+            for name, value in figures.items():
+                cell = metrics.loc[sid, f"{method}.{name}"]
+                assert (json.loads(cell) if isinstance(value, list) else cell) == value or (
+                    value is None and pd.isna(cell)
+                )
+    # the scorecard's means are those of the rows
+    det = opts.detector
+    far = metrics[f"{det}.false_alarm_rate"].dropna().mean()
+    assert card["overall"][det]["false_alarm_rate"] == pytest.approx(far, abs=1e-6)
+    bias = metrics.loc[metrics["fault_kind"] == "bias", f"{det}.missed_detection_rate"]
+    assert card["by_axis"]["fault_kind"]["bias"][det]["missed_detection_rate"] == (
+        pytest.approx(bias.mean(), abs=1e-6)
+    )
+
+
+def test_pool_and_dask_write_the_same_bytes_and_resume(dataset: Path, tmp_path: Path) -> None:
+    diagnose_dataset(dataset, tmp_path / "serial", workers=1)
+    diagnose_dataset(dataset, tmp_path / "pool", workers=2)
+    assert _tree(tmp_path / "serial") == _tree(tmp_path / "pool")
+    # resume: a lost estimates file and a lost marker are redone, the rest is kept
+    victim = next((tmp_path / "pool" / "estimates").rglob("*.parquet"))
+    victim.unlink()
+    marker = sorted((tmp_path / "pool" / "tasks").glob("*.json"))[-1]
+    marker.unlink()
+    diagnose_dataset(dataset, tmp_path / "pool", workers=1)
+    assert _tree(tmp_path / "serial") == _tree(tmp_path / "pool")
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster:  # fmt: skip
+        with distributed.Client(cluster) as client:
+            diagnose_dataset(dataset, tmp_path / "dask", client=client)
+    assert _tree(tmp_path / "serial") == _tree(tmp_path / "dask")
+
+
+def test_damage_and_other_options_are_refused(dataset: Path, tmp_path: Path) -> None:
+    bad = tmp_path / "bad"
+    shutil.copytree(dataset, bad)
+    victim = next((bad / "data").rglob("*.parquet"))
+    victim.write_bytes(victim.read_bytes()[:-10] + b"0123456789")
+    with pytest.raises(DamagedDataset, match="SHA-256 is not the manifest's"):
+        diagnose_dataset(bad, tmp_path / "o", workers=1)
+    res = CliRunner().invoke(app, ["datasets", "diagnose", str(bad), "--out", str(tmp_path / "c"),
+                                   "--workers", "1", "--quiet"])  # fmt: skip
+    assert res.exit_code == 4 and victim.name in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+    diagnose_dataset(dataset, tmp_path / "d", workers=1)
+    res = CliRunner().invoke(app, ["datasets", "diagnose", str(dataset), "--out",
+                                   str(tmp_path / "d"), "--detector", "kf", "--quiet"])  # fmt: skip
+    assert res.exit_code == 3 and "other options" in res.stderr
+    # the table has the rows' types: one per axis, and the metrics
+    t = pq.read_table(tmp_path / "d" / "metrics.parquet")
+    assert t.schema.field("fault_agent").type == "string"
+    assert np.issubdtype(t.schema.field("noise_std").type.to_pandas_dtype(), np.floating)
