@@ -7,7 +7,7 @@ seeds (500, 501, …) and their median.
 
     python benchmarks/lfd_far.py [--far 0.001] [--runs 10] [--cal 5] [--system ring10]
 
-``--system paper``: the paper's 3-agent system instead (a check on a system the tail fit's
+``--system paper`` or ``random20``: another system of the suite (a check on a system the tail fit's
 shape was not chosen on: docs/methods.md).
 """
 
@@ -28,7 +28,7 @@ def main() -> None:
     ap.add_argument("--far", type=float, default=0.001)
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--cal", type=int, default=5)
-    ap.add_argument("--system", choices=("ring10", "paper"), default="ring10")
+    ap.add_argument("--system", choices=("ring10", "paper", "random20"), default="ring10")
     args = ap.parse_args()
     ring = next(s for s in load_suite()[2] if s.base == args.system).scenario
     cal_seeds = range(500, 500 + args.cal)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -143,7 +144,8 @@ def test_cli_exit_codes(small: tuple[Path, Path], tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_committed_baseline_passes(tmp_path: Path) -> None:
-    code, findings, _ = run_regress(None, ROOT / "baselines" / "metrics.json", tmp_path)
+    code, findings, _ = run_regress(None, ROOT / "baselines" / "metrics.json", tmp_path,
+                                    workers=os.cpu_count() or 1)  # fmt: skip
     assert code == 0, [f for f in findings if f.status != "ok"][:5]
 
 

@@ -36,14 +36,14 @@ def card(tmp_path_factory: pytest.TempPathFactory) -> dict:
 
 def test_standard_suite_expands() -> None:
     _, start, scenarios = load_suite()
-    assert start == 101 and len({s.name for s in scenarios}) == 7 * 2 * 2
-    # 14 noisy scenarios and the 2 noise-free noise bursts run over seeds 1-5
-    assert len(scenarios) == 12 + 16 * 5 and {s.seed for s in scenarios} == {1, 2, 3, 4, 5}
+    assert start == 101 and len({s.name for s in scenarios}) == 7 * 3 * 3
+    # 42 noisy scenarios and the 3 noise-free noise bursts run over seeds 1-5
+    assert len(scenarios) == 18 + 45 * 5 and {s.seed for s in scenarios} == {1, 2, 3, 4, 5}
     kinds = {s.fault for s in scenarios}
     assert kinds == {"paper", "bias", "drift", "intermittent", "noise_burst", "stuck",
                      "actuator_loss"}  # fmt: skip
-    assert {s.scenario.topology.n_agents for s in scenarios} == {3, 10}
-    assert {s.noise_std for s in scenarios} == {0.0, 0.01}
+    assert {s.scenario.topology.n_agents for s in scenarios} == {3, 10, 20}
+    assert {s.noise_std for s in scenarios} == {0.0, 0.01, 0.05}
 
 
 def test_small_suite_scorecard_pinned(card: dict) -> None:
