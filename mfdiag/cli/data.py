@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -55,11 +57,10 @@ def datasets_generate(
         grid = load_spec(spec, memory_mb)
     except ConfigError as exc:
         raise _fail("datasets generate", str(exc)) from None
-    client = _client("datasets generate", scheduler)
     n_workers = workers or os.cpu_count() or 1
     total = sum(len(t.params) for t in tasks(grid))
     show = not quiet and sys.stderr.isatty()
-    try:
+    with _dataset_job("datasets generate", out, scheduler) as client:
         if show:
             from rich.console import Console
             from rich.progress import (
@@ -87,24 +88,36 @@ def datasets_generate(
                                     on_task=lambda k: bar.advance(job, k))  # fmt: skip
         else:
             manifest = generate(grid, out, workers=n_workers, client=client, mcap=mcap)
-    except ConfigError as exc:
-        raise _fail("datasets generate", str(exc)) from None
-    except KeyboardInterrupt:
-        raise _fail(
-            "datasets generate",
-            f"interrupted; rerun the same command to resume {out}",
-            EXIT_INTERRUPTED,
-        ) from None
-    except OSError as exc:
-        raise _fail("datasets generate", f"cannot write to {out}: {exc.strerror or exc}") from None
-    finally:
-        if client is not None:
-            client.close()
     typer.echo(
         f"{manifest['scenarios']} scenarios ({manifest['diverged']} diverged), "
         f"{manifest['rows']:,} rows in {len(manifest['files'])} files under {out}",
         err=True,
     )
+
+
+@contextmanager
+def _dataset_job(command: str, out: Path, scheduler: str | None) -> Iterator[Any]:
+    """A dataset command's run: the Dask client of ``--scheduler`` (or None), and its
+    errors as one line and an exit code (a damaged file 4, other bad input 3, Ctrl-C 130:
+    rerun to resume)."""
+    from mfdiag._config import ConfigError
+    from mfdiag.batch_diagnose import DamagedDataset
+
+    client = _client(command, scheduler)
+    try:
+        yield client
+    except DamagedDataset as exc:
+        raise _fail(command, str(exc), EXIT_DAMAGED_LOG) from None
+    except ConfigError as exc:
+        raise _fail(command, str(exc)) from None
+    except KeyboardInterrupt:
+        raise _fail(command, f"interrupted; rerun the same command to resume {out}",
+                    EXIT_INTERRUPTED) from None  # fmt: skip
+    except OSError as exc:
+        raise _fail(command, f"cannot write to {out}: {exc.strerror or exc}") from None
+    finally:
+        if client is not None:
+            client.close()
 
 
 def _client(command: str, scheduler: str | None) -> Any:
@@ -147,8 +160,7 @@ def datasets_diagnose(
     per-scenario metrics and a scorecard over the dataset's axes."""
     import os
 
-    from mfdiag._config import ConfigError
-    from mfdiag.batch_diagnose import DamagedDataset, diagnose_dataset
+    from mfdiag.batch_diagnose import diagnose_dataset
     from mfdiag.replay.engine import ReplayOptions
 
     command = "datasets diagnose"
@@ -157,25 +169,12 @@ def datasets_diagnose(
                              monitor=_params(command, params).monitor)  # fmt: skip
     except ValueError as exc:
         raise _fail(command, str(exc), EXIT_USAGE) from None
-    client = _client(command, scheduler)
-    try:
+    with _dataset_job(command, out, scheduler) as client:
         with _runs_progress("diagnose", quiet) as tick:
             card = diagnose_dataset(
                 dataset, out, opts, workers=workers or os.cpu_count() or 1, client=client,
                 on_task=None if tick is None else lambda i, n: tick(i - 1, n, "data files"),
             )  # fmt: skip
-    except DamagedDataset as exc:
-        raise _fail(command, str(exc), EXIT_DAMAGED_LOG) from None
-    except ConfigError as exc:
-        raise _fail(command, str(exc)) from None
-    except KeyboardInterrupt:
-        raise _fail(command, f"interrupted; rerun the same command to resume {out}",
-                    EXIT_INTERRUPTED) from None  # fmt: skip
-    except OSError as exc:
-        raise _fail(command, f"cannot write to {out}: {exc.strerror or exc}") from None
-    finally:
-        if client is not None:
-            client.close()
     typer.echo(
         f"diagnosed {card['complete']}/{card['scenarios']} scenarios completely; "
         f"metrics.parquet and scorecard.json in {out}",
