@@ -90,6 +90,8 @@ def run_file(
                         progress=lambda: (0, 0), has_truth=True)  # fmt: skip
         sink = _Collect()
         res = replay_into(source, sink, opts)
+        if res.interrupted:  # never a marker for a task cut short: a rerun redoes it
+            raise KeyboardInterrupt
         blocks = {key: np.concatenate([blk[key] for blk in sink.blocks]) for key in
                   sink.blocks[0]} if sink.blocks else None  # fmt: skip
         if blocks is not None:

@@ -205,30 +205,43 @@ def reproduce_tuned(
     method: str = "cmaes", budget: int = 200, seed: int = 0, workers: int = 1
 ) -> tuple[dict[str, Any], Any, dict[str, Any]]:
     """Equal tuning: every method, baselines included, tuned by ``method`` with ``budget``
-    evaluations on the Section 6 setup; Table I with the paper's and the tuned parameters.
+    evaluations; Table I with the paper's and the tuned parameters.
 
-    The controllers (MF-DSMC with its PPD, MFAC's ξ with its PPD) are tuned on tracking; the
-    estimators (MF-DFOSME, [28], the Kalman filter's Q and R) on the run of the tuned
-    MF-DSMC. Returns (comparison, tuned Params, per-target tuning summaries).
+    Out of sample: the tuning runs are the Section 6 system with sensor noise σ =
+    :data:`mfdiag.fair.TRAIN_NOISE` and seeds :data:`mfdiag.fair.TRAIN_SEEDS` (CMA-ES: the
+    objective summed over them; DDPG, which tunes on one run: the first), never the scored
+    noise-free Section 6 run. The controllers (MF-DSMC with its PPD, MFAC's ξ with its PPD)
+    are tuned on tracking; the estimators (MF-DFOSME, [28], the Kalman filter's Q and R) on
+    the training runs of the tuned MF-DSMC, and scored on its Section 6 run. Returns
+    (comparison, tuned Params, per-target tuning summaries).
     """
+    from mfdiag.fair import TRAIN_NOISE, TRAIN_SEEDS
     from mfdiag.params import Params
     from mfdiag.tune import tune
 
     sc = Scenario.paper()
+    train = [dataclasses.replace(sc, noise_std=TRAIN_NOISE, seed=s) for s in TRAIN_SEEDS]
     runs: dict[str, Any] = {}
     params = Params()
+
+    def tune_on(target: str, m: str, data: list[SimResult | None]) -> Any:
+        if m == "cmaes":
+            return tune(target, sc, base=params, budget=budget, seed=seed, workers=workers,
+                        train=list(zip(train, data, strict=True)))  # fmt: skip
+        return tune(target, train[0], base=params, budget=budget, seed=seed, method=m,
+                    data=data[0])  # fmt: skip
+
     for target in ("mf-dsmc", "mfac"):
-        runs[target] = tune(target, sc, base=params, budget=budget, seed=seed, workers=workers,
-                            method=method)  # fmt: skip
+        runs[target] = tune_on(target, method, [None] * len(train))
         params = dataclasses.replace(
             params,
             **{target.replace("-", "_"): getattr(runs[target].params, target.replace("-", "_"))},
         )
+    train_data: list[SimResult | None] = [simulate(params.apply(t), "mf-dsmc") for t in train]
     data = simulate(params.apply(sc), "mf-dsmc")
     for target in ("mf-dfosme", "ref28", "kf"):
         m = "cmaes" if target == "kf" else method  # DDPG cannot tune once-per-run Q, R
-        runs[target] = tune(target, sc, base=params, budget=budget, seed=seed, workers=workers,
-                            method=m, data=data)  # fmt: skip
+        runs[target] = tune_on(target, m, train_data)
         params = dataclasses.replace(params, monitor=runs[target].params.monitor)
     paper, tuned = reproduce().table, reproduce(params.apply(sc), params.monitor).table
     kf = {
@@ -245,6 +258,11 @@ def reproduce_tuned(
         "method": method,
         "budget": budget,
         "seed": seed,
+        "train": {
+            "noise_std": TRAIN_NOISE,
+            "seeds": list(TRAIN_SEEDS) if method == "cmaes" else [TRAIN_SEEDS[0]],
+        },
+        "test": "the noise-free Section 6 run (scenario 'paper'), not tuned on",
         "tracking_rmse": {k: both("tracking_rmse", k) for k in ("mf_dsmc", "mfac")},
         "estimation_rmse": {
             **{k: both("estimation_rmse", k) for k in ("mf_dfosme", "ref28")},

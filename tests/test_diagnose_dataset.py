@@ -115,3 +115,30 @@ def test_damage_and_other_options_are_refused(dataset: Path, tmp_path: Path) -> 
     t = pq.read_table(tmp_path / "d" / "metrics.parquet")
     assert t.schema.field("fault_agent").type == "string"
     assert np.issubdtype(t.schema.field("noise_std").type.to_pandas_dtype(), np.floating)
+
+
+def test_an_interrupted_run_resumes_to_the_same_bytes(
+    dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Ctrl-C inside a scenario's replay: the task writes no marker, and a rerun gives the
+    bytes of an uninterrupted run."""
+    import dataclasses
+
+    import mfdiag.batch_diagnose as bd
+
+    real, calls = bd.replay_into, []
+
+    def cut(*args: object, **kw: object) -> object:
+        res = real(*args, **kw)  # type: ignore[arg-type]
+        calls.append(1)
+        return dataclasses.replace(res, interrupted=True) if len(calls) == 6 else res
+
+    monkeypatch.setattr(bd, "replay_into", cut)
+    with pytest.raises(KeyboardInterrupt):
+        diagnose_dataset(dataset, tmp_path / "cut", workers=1)
+    monkeypatch.undo()
+    done = len(list((tmp_path / "cut" / "tasks").glob("*.json")))
+    assert done < len(json.loads((dataset / "manifest.json").read_text())["files"])
+    diagnose_dataset(dataset, tmp_path / "cut", workers=1)
+    diagnose_dataset(dataset, tmp_path / "whole", workers=1)
+    assert _tree(tmp_path / "cut") == _tree(tmp_path / "whole")

@@ -165,3 +165,27 @@ def test_ddpg_environment_swaps_observer_params() -> None:
         obs, *_ = env.step(action)
         r = fresh.step(k, data.u[k], data.y[k]).residual
         np.testing.assert_array_equal(obs[: len(r)], r.astype(np.float32))
+
+
+def test_reproduce_tuned_never_tunes_on_the_scored_run(monkeypatch: pytest.MonkeyPatch) -> None:
+    """`reproduce --tuned`: every target is tuned on the noisy training runs of
+    mfdiag.fair (CMA-ES on all of them), never on the noise-free Section 6 run it scores."""
+    import mfdiag.tune
+    from mfdiag.fair import TRAIN_NOISE, TRAIN_SEEDS
+    from mfdiag.reproduce import reproduce_tuned
+
+    seen: list[tuple[str, list[tuple[float, int]]]] = []
+    real = mfdiag.tune.tune
+
+    def spy(target: str, scenario: Scenario, **kw: object) -> object:
+        train = kw.get("train")
+        assert train is not None  # CMA-ES: the training set, not --scenario
+        seen.append((target, [(sc.noise_std, sc.seed) for sc, _ in train]))  # type: ignore[attr-defined]
+        return real(target, scenario, **kw)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(mfdiag.tune, "tune", spy)
+    comparison, _, _ = reproduce_tuned("cmaes", budget=2)
+    assert [t for t, _ in seen] == ["mf-dsmc", "mfac", "mf-dfosme", "ref28", "kf"]
+    assert all(runs == [(TRAIN_NOISE, s) for s in TRAIN_SEEDS] for _, runs in seen)
+    assert comparison["train"] == {"noise_std": TRAIN_NOISE, "seeds": list(TRAIN_SEEDS)}
+    assert Scenario.paper().noise_std == 0.0 and TRAIN_NOISE > 0

@@ -35,7 +35,11 @@ def reproduce(
     as_json: Annotated[bool, typer.Option("--json", help="Print table1.json on stdout.")] = False,
     params: ParamsOption = None,
     tuned: Annotated[
-        bool, typer.Option(help="Tune every method with the same tuner and budget first.")
+        bool,
+        typer.Option(
+            help="Tune every method with the same tuner and budget first, on noisy "
+            "training runs (out of sample: the scored run is not tuned on)."
+        ),
     ] = False,
     method: Annotated[Tuner, typer.Option(help="With --tuned: the tuner.")] = "cmaes",
     budget: Annotated[
@@ -86,6 +90,9 @@ def reproduce(
         if as_json:
             sys.stdout.write(json.dumps(result, indent=2) + "\n")
         else:
+            tr = comparison["train"]
+            typer.echo(f"tuned on σ = {tr['noise_std']} runs of seeds {tr['seeds']}; scored on "
+                       f"{comparison['test']}")  # fmt: skip
             for table in ("tracking_rmse", "estimation_rmse"):
                 for name, v in comparison[table].items():
                     pair = f"paper params {v['paper_params']:.5f}  tuned {v['tuned']:.5f}"
