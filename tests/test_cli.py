@@ -97,7 +97,9 @@ def test_bad_input_is_one_line_and_an_exit_code(
     bad_key = tmp_path / "key.toml"
     bad_key.write_text("o0 = [0, 0, 0]\n[mf_dsmc]\nlam9 = 1\n")
     diverging = tmp_path / "div.toml"
-    diverging.write_text((EXAMPLES / "ring10.toml").read_text().replace("reach = 0.7", ""))
+    diverging.write_text(  # a ring at q = 1: its bipartite mode diverges (D14)
+        (EXAMPLES / "ring10.toml").read_text().replace("reach = 0.7", "reach = 1.0")
+    )
     cut = tmp_path / "cut.mcap"
     cut.write_bytes((sim / "log.mcap").read_bytes()[:30000])
     subs = {

@@ -96,6 +96,7 @@ def test_log_holds_the_simulation(logdir: Path) -> None:
     for path in (logdir / "log.mcap", logdir / "log.parquet"):
         src = open_log(path)
         assert src.metadata["scenario"] == Scenario.paper().to_dict()
+        assert src.metadata["reach"] == "1.0"  # the default reach, resolved (D14)
         got = list(src.steps)
         assert len(got) == 400
         for g, s in zip(got, steps, strict=True):

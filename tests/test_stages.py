@@ -144,7 +144,7 @@ def test_observer_follows_params_swapped_while_running():
         (FDTParams, {"gamma": 1.0}, "gamma"),
         (FDTParams, {"delta0": float("nan")}, "delta0"),
         (MFDSMCParams, {"lam1": 0.0}, "lam1"),
-        (MFDSMCParams, {"reach": 0.0}, "reach"),
+        (MFDSMCParams, {"reach": -0.1}, "reach"),  # 0: the graph's own (D14)
         (MFDSMOParams, {"lam4": 1.0}, "lam4"),
         (MFDSMOParams, {"lam6": -1.0}, "lam6"),
         (MFDFOSMEParams, {"alpha": 1.5}, "alpha"),

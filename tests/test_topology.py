@@ -118,3 +118,49 @@ def test_sizes_are_checked_before_allocating() -> None:
                   {"preset": "random", "n": 200_000}):  # fmt: skip
         with pytest.raises(ConfigError, match="agents"):
             Topology.from_dict(table)
+
+
+def test_pinned_radius_dense_and_sparse_agree() -> None:
+    """ρ(D⁻¹ L_B) of D14: the dense path (≤ 400 agents) and ARPACK's (symmetric and
+    directed) give the same value; at most 2, near 2 on a bipartite graph."""
+    import scipy.sparse as sp
+
+    from mfdiag.pipeline import topology as tp
+
+    for t in (Topology.ring(600), Topology.line(500), Topology.random(450, 0.02, 3)):
+        sparse = t.pinned_radius
+        dense = float(np.abs(np.linalg.eigvals(t.laplacian_pinned.toarray()
+                                               / t.diagonal_pinned[:, None])).max())  # fmt: skip
+        assert sparse == pytest.approx(dense, rel=1e-6) and sparse <= 2.0 + 1e-12
+    rng = np.random.default_rng(0)  # a directed ring (i hears i-1) with random chords
+    a = np.roll(np.eye(450), -1, axis=1) + (rng.random((450, 450)) < 0.01)
+    np.fill_diagonal(a, 0.0)
+    directed = Topology(sp.csr_array(a), np.eye(450)[0])
+    ref = np.abs(np.linalg.eigvals(directed.laplacian_pinned.toarray()
+                                   / directed.diagonal_pinned[:, None])).max()  # fmt: skip
+    assert tp._pinned_radius(directed) == pytest.approx(ref, rel=1e-6)
+    assert Topology.ring(10).pinned_radius > 1.97 and Topology.paper().pinned_radius == (
+        pytest.approx(1.5)
+    )
+
+
+@pytest.mark.parametrize("name", ["ring", "line", "star", "random"])
+@pytest.mark.parametrize("n", [10, 100])
+def test_default_reach_keeps_mf_dsmc_bounded(name: str, n: int) -> None:
+    """D14: at its default reach MF-DSMC stays bounded on every preset graph; at q = 1 the
+    bipartite ones diverge (rings of even length, lines, stars)."""
+    import dataclasses
+
+    from mfdiag.datasets.scenario import Scenario, simulate
+    from mfdiag.pipeline.dsmc import MFDSMCParams, auto_reach
+
+    table = {"o0": [0.1 * ((i % 7) - 3) for i in range(n)], "fault": {"onset": False},
+             "topology": {"preset": name, "n": n, "p": min(0.2, 8 / n)}}  # fmt: skip
+    sc = Scenario.from_dict(table)
+    q = auto_reach(sc.topology)
+    assert q * sc.topology.pinned_radius <= 1.5 + 1e-12
+    run = simulate(sc)  # raises ValueError if the loop diverges
+    assert np.isfinite(run.o).all() and np.abs(run.o).max() < 10
+    if name != "random":
+        with pytest.raises(ValueError, match="diverged"):
+            simulate(dataclasses.replace(sc, mf_dsmc=MFDSMCParams(reach=1.0)))

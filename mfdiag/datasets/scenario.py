@@ -19,7 +19,7 @@ from mfdiag.datasets.faults import ENTRIES, Fault
 from mfdiag.datasets.plant import PlantParams, paper_reference, plant_step
 from mfdiag.logs import LogMeta
 from mfdiag.pipeline.controller import Controller
-from mfdiag.pipeline.dsmc import MFDSMCParams
+from mfdiag.pipeline.dsmc import MFDSMCParams, effective_reach
 from mfdiag.pipeline.mfac import MFACParams
 from mfdiag.pipeline.registry import get, names
 from mfdiag.pipeline.topology import Topology
@@ -104,7 +104,8 @@ class Scenario:
     def log_meta(self, controller: str) -> LogMeta:
         """What a log of this scenario's run under ``controller`` says of it."""
         n = self.topology.n_agents
-        return LogMeta(self.to_dict(), controller, self.seed, self.period_ns, n)
+        reach = effective_reach(self.mf_dsmc, self.topology) if controller == "mf-dsmc" else None
+        return LogMeta(self.to_dict(), controller, self.seed, self.period_ns, n, reach)
 
     def to_dict(self) -> dict[str, Any]:
         """The scenario as a plain dict, the inverse of :meth:`from_dict`."""

@@ -42,6 +42,8 @@ class LogMeta:
     seed: int
     period_ns: int
     n_agents: int
+    reach: float | None = None
+    """The reaching rate MF-DSMC ran with (its default resolved for the graph, D14)."""
 
 
 class RunStep(Protocol):
@@ -113,6 +115,7 @@ class LogWriter:
             "seed": str(meta.seed),
             "period_ns": str(meta.period_ns),
             "n_agents": str(meta.n_agents),
+            **({} if meta.reach is None else {"reach": repr(meta.reach)}),
         }
         # MCAP metadata records carry no CRC: the digest covers scenario and topology
         self.metadata["digest"] = metadata_digest(self.metadata)

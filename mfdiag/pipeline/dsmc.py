@@ -21,7 +21,7 @@ from mfdiag.pipeline.ppd import PPDParams
 from mfdiag.pipeline.registry import Knob, Method
 from mfdiag.pipeline.topology import Topology
 
-__all__ = ["METHODS", "MFDSMC", "MFDSMCParams", "dsmc_law"]
+__all__ = ["METHODS", "MFDSMC", "MFDSMCParams", "auto_reach", "dsmc_law", "effective_reach"]
 
 Array = NDArray[np.float64]
 
@@ -38,7 +38,8 @@ class MFDSMCParams:
         Switching gain (24) >= 0, in output units.
     reach
         Reaching rate q in (0, 1] of σ(k+1) = (1 - q) σ(k) (D3); 1 drives the surface to
-        zero in one step. q = 0 would be the paper's (21) and holds σ where it is.
+        zero in one step. 0 (the default): the graph's own, :func:`auto_reach` (D14). (The
+        paper's (21), σ(k+1) = σ(k), is no rate here: it holds σ where it is.)
     u0
         The input applied at k = 0, before any data (Section 6: 0).
     ppd
@@ -48,7 +49,7 @@ class MFDSMCParams:
     lam1: float = 1.0
     lam2: float = 0.13
     lam3: float = 0.002
-    reach: float = 1.0
+    reach: float = 0.0
     u0: float = 0.0
     ppd: PPDParams = field(default_factory=PPDParams)
 
@@ -56,20 +57,45 @@ class MFDSMCParams:
         check_positive("lam1", self.lam1)
         check_positive("lam2", self.lam2)
         check_positive("lam3", self.lam3, allow_zero=True)
-        check_range("reach", self.reach, 0.0, 1.0, open_low=True)
+        check_range("reach", self.reach, 0.0, 1.0, open_low=False)
         if not np.isfinite(self.u0):
             raise ValueError(f"u0 must be finite, got {self.u0!r}")
 
 
+#: the default reach keeps q ρ(D⁻¹ L_B) at or below this (D14): a gain margin of 2 / 1.5,
+#: so the loop's fastest mode stays stable while θ̂ underestimates θ by up to a quarter
+REACH_MARGIN = 1.5
+
+
+def auto_reach(topology: Topology) -> float:
+    """The default reach of MF-DSMC on ``topology`` (D14): q = min(1, 1.5 / ρ(D⁻¹ L_B)).
+
+    Each agent sets its own E_i(k+1) to (1 - q) σ-worth of zero holding its neighbours
+    still; all of them moving at once give E(k+1) ≈ (I - q L_B D⁻¹ Θ Θ̂⁻¹) E(k), which is
+    stable only while q ρ(D⁻¹ L_B) θ/θ̂ < 2. On the paper's graph ρ = 1.5 and q = 1 (the
+    paper's law); on bipartite graphs ρ → 2 and q → 0.75.
+
+    >>> auto_reach(Topology.paper()), round(auto_reach(Topology.ring(10)), 3)
+    (1.0, 0.76)
+    """
+    return min(1.0, REACH_MARGIN / topology.pinned_radius)
+
+
+def effective_reach(p: MFDSMCParams, topology: Topology) -> float:
+    """The reach MF-DSMC runs with: ``p.reach``, or :func:`auto_reach` for 0."""
+    return p.reach if p.reach > 0.0 else auto_reach(topology)
+
+
 def dsmc_law(p: MFDSMCParams, s: LoopState, e: Array, theta: Array, d_ref: float) -> Array:
     """Δu(k) of MF-DSMC from E(k), θ̂(k) and ΔO_d(k+1)."""
+    q = p.reach if p.reach > 0.0 else auto_reach(s.topology)
     # (19): σ(k) = λ1 E(k) + λ2 ΔE(k-1)
     sigma = p.lam1 * e + p.lam2 * (s.e1 - s.e2)
     # (20)+(23), D3/D4: agent i predicts E_i(k+1) = E_i(k) + B_i ΔO_d(k+1)
     #   - (d_i + B_i) θ̂_i Δu_i(k) and sets σ_i(k+1) = (1 - q) σ_i(k)
     eq = e + s.topology.pinning * d_ref + (p.lam2 / p.lam1) * (e - s.e1)
-    if p.reach != 1.0:  # the reaching term vanishes at q = 1 (D3)
-        eq = eq - (1.0 - p.reach) * sigma / p.lam1
+    if q != 1.0:  # the reaching term vanishes at q = 1 (D3)
+        eq = eq - (1.0 - q) * sigma / p.lam1
     eq = eq / s.topology.diagonal_pinned
     # (24), sign as derived (D4): the switching term pushes σ towards zero
     return (eq + p.lam3 * np.sign(sigma)) / theta

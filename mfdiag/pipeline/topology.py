@@ -136,6 +136,18 @@ class Topology:
             object.__setattr__(self, "_lb_t_cache", cached)
         return cached
 
+    @property
+    def pinned_radius(self) -> float:
+        """ρ(D⁻¹ L_B), D = diag(d_i + B_i): the spectral radius of the loop every agent
+        closes when it drives its own E_i(k+1) to zero (docs/paper.md, D14). At most 2
+        (Gershgorin: each row of D⁻¹ L_B has 1 on the diagonal and off-diagonal sum at most
+        1); near 2 on bipartite graphs (rings of even length, lines, stars). Cached."""
+        cached = self.__dict__.get("_radius_cache")
+        if cached is None:
+            cached = _pinned_radius(self)
+            object.__setattr__(self, "_radius_cache", cached)
+        return float(cached)
+
     def permuted(self, perm: ArrayLike) -> Topology:
         """The same graph with agents renumbered: new agent ``i`` is old ``perm[i]``."""
         p = np.asarray(perm)
@@ -152,10 +164,10 @@ class Topology:
     def from_dict(cls, data: dict[str, Any], where: str = "topology") -> Topology:
         """A topology from a TOML/JSON table, in one of four forms (docs/files.md).
 
-        ``preset`` (one of :attr:`NAMED`) with ``n``, ``pinned`` (agent indices) and, for
-        ``random``, ``p`` and ``seed``; ``adjacency`` (dense, ``a_ij``) with ``pinning``;
-        ``laplacian`` (dense ``L_B`` as (65)); or ``n_agents``, ``edges``
-        (``[i, j, a_ij]``) and ``pinning``.
+        ``preset`` (one of :attr:`NAMED`) with ``n``, ``pinned`` (agent indices) or
+        ``pin_every`` = k (agents 0, k, 2k, … pinned) and, for ``random``, ``p`` and
+        ``seed``; ``adjacency`` (dense, ``a_ij``) with ``pinning``; ``laplacian`` (dense
+        ``L_B`` as (65)); or ``n_agents``, ``edges`` (``[i, j, a_ij]``) and ``pinning``.
 
         Examples
         --------
@@ -163,7 +175,7 @@ class Topology:
         array([1., 0., 0.])
         """
         forms = {
-            "preset": {"preset", "n", "pinned", "p", "seed"},
+            "preset": {"preset", "n", "pinned", "pin_every", "p", "seed"},
             "adjacency": {"adjacency", "pinning"},
             "laplacian": {"laplacian"},
             "edges": {"n_agents", "edges", "pinning"},
@@ -181,13 +193,17 @@ class Topology:
             )
         try:
             if form == "preset":
-                return cls.named(
-                    data["preset"],
-                    int(data.get("n", 3)),
-                    tuple(data.get("pinned", (0,))),
-                    float(data.get("p", 0.2)),
-                    int(data.get("seed", 0)),
-                )
+                n = int(data.get("n", 3))
+                pinned = tuple(data.get("pinned", (0,)))
+                if "pin_every" in data:  # agents 0, k, 2k, …: fewer hops to the reference
+                    if "pinned" in data:
+                        raise ConfigError(f"{where}: give pinned or pin_every, not both")
+                    every = data["pin_every"]
+                    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+                        raise ConfigError(f"{where}: pin_every must be a whole number >= 1")
+                    pinned = tuple(range(0, n, every))
+                return cls.named(data["preset"], n, pinned, float(data.get("p", 0.2)),
+                                 int(data.get("seed", 0)))  # fmt: skip
             if form == "adjacency":
                 return cls(np.asarray(data["adjacency"], dtype=np.float64), data["pinning"])
             if form == "laplacian":
@@ -403,6 +419,33 @@ def _check_spanning_tree(a: sp.csr_array, b: NDArray[np.float64]) -> None:
             f"no spanning tree rooted at a pinned agent: agent(s) {shown}{more} receive no "
             "information from any pinned agent (Lemma 1); add edges or pin them"
         )
+
+
+def _pinned_radius(t: Topology) -> float:
+    """ρ(D⁻¹ L_B): dense eigenvalues up to 400 agents, else ARPACK's largest-magnitude one
+    (of the symmetric D^-1/2 L_B D^-1/2 on an undirected graph); the bound 2 if it does
+    not converge."""
+    d = t.diagonal_pinned
+    lb = sp.csr_array(t.laplacian_pinned)
+    symmetric = (abs(t.adjacency - t.adjacency.T) > 0).nnz == 0
+    n = t.n_agents
+    if n <= 400:
+        dense = lb.toarray()
+        if symmetric:
+            s = 1.0 / np.sqrt(d)
+            return float(np.abs(np.linalg.eigvalsh(dense * s[:, None] * s[None, :])).max())
+        return float(np.abs(np.linalg.eigvals(dense / d[:, None])).max())
+    from scipy.sparse.linalg import ArpackNoConvergence, eigs, eigsh
+
+    try:
+        if symmetric:
+            s = sp.diags_array(1.0 / np.sqrt(d))
+            m = sp.csr_array(s @ lb @ s)
+            return float(np.abs(eigsh(m, k=1, which="LM", return_eigenvectors=False)).max())
+        m = sp.csr_array(sp.diags_array(1.0 / d) @ lb)
+        return float(np.abs(eigs(m, k=1, which="LM", return_eigenvectors=False)).max())
+    except ArpackNoConvergence:
+        return 2.0
 
 
 def _agent(v: str, labels: tuple[str, ...]) -> int:
