@@ -278,3 +278,31 @@ def test_cli_time_field_and_mapping_file(run: dict[str, np.ndarray], tmp_path: P
     res = CliRunner().invoke(app, ["replay", str(log), "--out", str(tmp_path / "c"), *fields,
                                    "--time-field", "header.when"])  # fmt: skip
     assert res.exit_code == 3 and "--time-field header.when" in res.stderr
+
+
+def test_numeric_time_field_in_seconds(run: dict[str, np.ndarray], tmp_path: Path) -> None:
+    """A JSON log whose messages carry their own time as float seconds (`--time-field t
+    --time-unit s`), received late and out of agent order: the Parquet log's diagnoses."""
+    from mcap.writer import Writer
+
+    log = tmp_path / "json.mcap"
+    rng = np.random.default_rng(0)
+    with open(log, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("AgentIO", "jsonschema", b"{}")
+        ch = [w.register_channel(f"/robot{i}/io", "json", sid) for i in range(3)]
+        for k in range(len(run["u"])):
+            late = rng.integers(0, 2_000_000, 3)  # up to 2 ms after the sample time
+            for i in np.argsort(late, kind="stable"):
+                msg = {"t": k * 0.1, "u": float(run["u"][k, i]), "y": float(run["y"][k, i])}
+                t = k * PERIOD_NS + int(late[i])
+                w.add_message(ch[i], t, json.dumps(msg).encode(), t)
+        w.finish()
+    mapping = Mapping(**AGENTS, tolerance=1e-6, time_field="t", time_unit="s")
+    res = replay(open_log(log, mapping), tmp_path / "s", PAIR)
+    assert res.error is None and res.steps == 400 and res.metrics["unaligned_messages"] == 0
+    replay(open_log(_parquet(tmp_path / "log.parquet", run)), tmp_path / "pq", PAIR)
+    _same_diagnoses(tmp_path / "s", tmp_path / "pq")
+    t_ns = pd.read_parquet(tmp_path / "s" / "estimates.parquet")["t_ns"].unique()
+    assert (t_ns == np.arange(400) * PERIOD_NS).all()
