@@ -306,3 +306,28 @@ def test_numeric_time_field_in_seconds(run: dict[str, np.ndarray], tmp_path: Pat
     _same_diagnoses(tmp_path / "s", tmp_path / "pq")
     t_ns = pd.read_parquet(tmp_path / "s" / "estimates.parquet")["t_ns"].unique()
     assert (t_ns == np.arange(400) * PERIOD_NS).all()
+
+
+def test_a_repeated_message_within_the_tolerance_opens_a_new_step(
+    run: dict[str, np.ndarray], tmp_path: Path
+) -> None:
+    """Agent 0's message of step 5 is logged twice before the others arrive: with a
+    tolerance, the first copy is dropped and counted and the step is completed with the
+    second; every step is diagnosed as in the Parquet log."""
+    from mcap.writer import Writer
+
+    log = tmp_path / "twice.mcap"
+    with open(log, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("AgentIO", "jsonschema", b"{}")
+        ch = [w.register_channel(f"/robot{i}/io", "json", sid) for i in range(3)]
+        for k in range(len(run["u"])):
+            for i in (0, 0, 1, 2) if k == 5 else (0, 1, 2):
+                msg = {"u": float(run["u"][k, i]), "y": float(run["y"][k, i])}
+                w.add_message(ch[i], k * PERIOD_NS + i, json.dumps(msg).encode(), k * PERIOD_NS)
+        w.finish()
+    res = replay(open_log(log, Mapping(**AGENTS, tolerance=1e-6)), tmp_path / "t", PAIR)
+    assert res.error is None and res.steps == 400 and res.metrics["unaligned_messages"] == 1
+    replay(open_log(_parquet(tmp_path / "log.parquet", run)), tmp_path / "pq", PAIR)
+    _same_diagnoses(tmp_path / "t", tmp_path / "pq")

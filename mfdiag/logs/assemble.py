@@ -120,13 +120,14 @@ class Assembler:
                     )
                 self._drop()
             self.t = t
+        for i, b in bs:  # a field twice: a sample of the step is missing
+            if self.slots[i] is not None:
+                if not self.tol:
+                    raise LogError(f"{self.where(t)}: {b.label} given twice for one step")
+                self._drop()  # the message opens the next step
+                self.t = t
+                break
         slots = self.slots
-        if any(slots[i] is not None for i, _ in bs):  # a field twice: a sample is missing
-            if not self.tol:
-                b = next(b for i, b in bs if slots[i] is not None)
-                raise LogError(f"{self.where(t)}: {b.label} given twice for one step")
-            self._drop()
-            self.t = t
         for i, b in bs:
             try:
                 slots[i] = b.get(msg)
