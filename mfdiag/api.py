@@ -63,24 +63,21 @@ def diagnose(
     """
     import pandas as pd
 
-    from mfdiag._config import ConfigError, load_toml
+    from mfdiag._config import ConfigError
     from mfdiag.logs import LogError, Mapping, open_log
+    from mfdiag.logs.mapping import topology_file
     from mfdiag.params import Params, load_params
-    from mfdiag.pipeline.topology import Topology
     from mfdiag.replay.engine import ReplayOptions, replay
 
     cols = {**COLUMNS, **(columns or {})}
     unknown = sorted(set(cols) - set(COLUMNS))
     if unknown:
         raise ValueError(f"columns: unknown role {unknown[0]!r}; known: {', '.join(COLUMNS)}")
-    csv = None
-    if isinstance(topology, str | Path):
-        path = Path(topology)
-        if path.suffix.lower() == ".csv":  # read against the frame's agent labels
-            csv, topology = (str(path), ("0",)), None
-        else:
-            data = load_toml(path, "topology")
-            topology = Topology.from_dict(data.get("topology", data), str(path))
+    graph = (
+        topology_file(Path(topology))
+        if isinstance(topology, str | Path)
+        else {"topology": topology}
+    )
     if isinstance(params, str | Path):
         params = load_params(Path(params))
     p = params or Params()
@@ -97,8 +94,7 @@ def diagnose(
             agent_column=cols["agent"],
             u_column=cols["u"],
             y_column=cols["y"],
-            topology=topology,
-            topology_csv=csv,
+            **graph,
         )
     except (ConfigError, ValueError) as exc:
         raise ValueError(str(exc)) from None

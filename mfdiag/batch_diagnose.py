@@ -24,7 +24,14 @@ from mfdiag import __version__
 from mfdiag._config import ConfigError, to_dict
 from mfdiag._io import atomic, write_text
 from mfdiag._proc import run_jobs
-from mfdiag.datasets.generate import GridSpec, read_json, scenario_of, sha256_of
+from mfdiag.datasets.generate import (
+    GridSpec,
+    read_json,
+    read_manifest,
+    scenario_of,
+    sha256_of,
+    task_done,
+)
 from mfdiag.logs import LogStep, Source
 from mfdiag.replay.engine import ReplayOptions, replay_into
 from mfdiag.replay.outputs import Block, estimate_columns
@@ -164,9 +171,9 @@ def diagnose_dataset(
     ``out`` holding a run of another dataset or other options."""
     opts = dataclasses.replace(options or ReplayOptions(), background_writer=False)
     dataset, out = dataset.resolve(), out.resolve()  # Dask workers resolve nothing of ours
-    manifest = read_json(dataset / "manifest.json", "the dataset's manifest")
+    manifest = read_manifest(dataset)
+    spec_dict, files = manifest["spec"], manifest["files"]
     try:
-        spec_dict, files = manifest["spec"], manifest["files"]
         scenarios = _scenario_params(dataset, spec_dict)
     except (KeyError, TypeError) as exc:
         raise ConfigError(f"{dataset}: not a dataset of mfdiag datasets generate ({exc})") from None
@@ -187,7 +194,9 @@ def diagnose_dataset(
         write_text(run_file_path, json.dumps({**run, "digest": digest}, indent=2) + "\n")
     for tmp in out.rglob("*.tmp"):  # leftovers of an interrupted run
         tmp.unlink()
-    todo = [f for f in files if not _done(out, f)]
+    todo = [
+        f for f in files if not task_done(out, out / "tasks" / f"{_task(f)}.json", ("metrics",))
+    ]
     done = len(files) - len(todo)
     jobs = [(dataset, f, spec_dict, scenarios, opts, out) for f in todo]
     for _ in run_jobs(run_file, jobs, workers, client):
@@ -203,25 +212,6 @@ def _scenario_params(dataset: Path, spec_dict: dict[str, Any]) -> dict[str, dict
 
     spec = GridSpec(**{**spec_dict, "partition_by": tuple(spec_dict["partition_by"])})
     return {p["id"]: p for t in tasks(spec) for p in t.params}
-
-
-def _done(out: Path, entry: dict[str, Any]) -> bool:
-    """Whether the task of ``entry`` is done: its marker reads and its files check out; a
-    damaged one is removed (the task is run again and writes the same bytes)."""
-    marker = out / "tasks" / f"{_task(entry)}.json"
-    if not marker.exists():
-        return False
-    try:
-        data = json.loads(marker.read_text(encoding="utf-8"))
-        ok = all(
-            (out / f["path"]).is_file() and sha256_of(out / f["path"]) == f["sha256"]
-            for f in data["files"]
-        ) and isinstance(data["metrics"], list)
-    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError):
-        ok = False
-    if not ok:
-        marker.unlink()
-    return ok
 
 
 def _finish(

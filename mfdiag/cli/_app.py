@@ -214,9 +214,9 @@ def _mapping(
     ``command``. ``columns``: the tidy-log column options by Mapping field."""
     import dataclasses
 
-    from mfdiag._config import ConfigError, load_toml
+    from mfdiag._config import ConfigError
     from mfdiag.logs import Mapping
-    from mfdiag.pipeline.topology import Topology
+    from mfdiag.logs.mapping import topology_file
 
     try:
         m = Mapping.load(mapping) if mapping else Mapping()
@@ -228,16 +228,11 @@ def _mapping(
         if agents is not None:
             changes["n_agents"] = agents
         topology, pinned = graph
-        if topology is not None and topology.suffix.lower() == ".csv":
-            # read once the log's agent labels are known (--pinned may name them)
-            changes["topology"] = None
-            changes["topology_csv"] = (str(topology), tuple(pinned or ("0",)))
-        elif topology is not None:
-            if pinned:
+        if topology is not None:
+            if pinned and topology.suffix.lower() != ".csv":
                 raise _fail(command, "--pinned goes with a CSV --topology; a TOML topology "
                             "says its own pinning", EXIT_USAGE)  # fmt: skip
-            data = load_toml(topology, "topology")
-            changes["topology"] = Topology.from_dict(data.get("topology", data), str(topology))
+            changes.update(topology_file(topology, tuple(pinned or ())))
         return dataclasses.replace(m, **changes) if changes else m
     except ConfigError as exc:
         raise _fail(command, str(exc)) from None

@@ -375,7 +375,7 @@ def generate(
         _write_json(spec_file, {"spec_hash": spec.digest, "spec": spec.as_dict()})
     for tmp in out.rglob("*.tmp"):  # leftovers of an interrupted run
         tmp.unlink()
-    todo = [t for t in tasks(spec) if not _done(out, t)]
+    todo = [t for t in tasks(spec) if not task_done(out, out / "tasks" / f"{t.id}.json")]
     sd = spec.as_dict()
     for n_done in _execute(todo, sd, out, mcap, workers, client):
         if on_task is not None:
@@ -404,18 +404,22 @@ def read_json(path: Path, what: str) -> dict[str, Any]:
     return data
 
 
-def _done(out: Path, task: Task) -> bool:
-    """Whether ``task`` is done: its marker reads and every file it lists is there with its
+def task_done(out: Path, marker: Path, required: tuple[str, ...] = ()) -> bool:
+    """Whether the task of ``marker`` (``out/tasks/ID.json``) is done: it reads, names its
+    task ID, holds the ``required`` keys, and every file it lists is there with its
     checksum. A task whose marker or files are damaged or gone is run again (it writes the
     same bytes); its marker is removed first."""
-    marker = out / "tasks" / f"{task.id}.json"
     if not marker.exists():
         return False
     try:
         data = json.loads(marker.read_text(encoding="utf-8"))
-        ok = data["task"] == task.id and all(
-            (out / f["path"]).is_file() and sha256_of(out / f["path"]) == f["sha256"]
-            for f in data["files"]
+        ok = (
+            data["task"] == marker.stem
+            and all(key in data for key in required)
+            and all(
+                (out / f["path"]).is_file() and sha256_of(out / f["path"]) == f["sha256"]
+                for f in data["files"]
+            )
         )
     except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError):
         ok = False
@@ -461,7 +465,7 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
 
 def info(out: Path) -> dict[str, Any]:
     """A summary of a finished dataset, from its manifest."""
-    manifest = _manifest(out)
+    manifest = read_manifest(out)
     by_status: dict[str, int] = {}
     for s in manifest["per_scenario"]:
         by_status[s["status"]] = by_status.get(s["status"], 0) + 1
@@ -483,7 +487,7 @@ def validate(out: Path) -> list[str]:
     """Problems of a dataset against its manifest (empty: it is whole)."""
     import pyarrow.parquet as pq
 
-    manifest = _manifest(out)
+    manifest = read_manifest(out)
     problems = []
     listed = {f["path"] for f in manifest["files"]}
     for f in manifest["files"]:
@@ -520,7 +524,7 @@ _MANIFEST = {"mfdiag_version": str, "spec_hash": str, "spec": dict, "scenarios":
              "rows": int, "files": list, "per_scenario": list}  # fmt: skip
 
 
-def _manifest(out: Path) -> dict[str, Any]:
+def read_manifest(out: Path) -> dict[str, Any]:
     if not (out / "manifest.json").exists():
         raise ConfigError(f"{out}: no manifest.json; the run is unfinished (rerun it to resume)")
     manifest = read_json(out / "manifest.json", "the manifest")

@@ -10,6 +10,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mfdiag._config import ConfigError, check_keys, load_toml
+from mfdiag.exits import EXIT_BAD_INPUT
+from mfdiag.logs.records import LogError
 from mfdiag.pipeline.topology import Topology
 
 Array = NDArray[np.float64]
@@ -155,12 +157,26 @@ def _fields(value: Any, path: Path, key: str) -> tuple[str, ...]:
 
 def mapped_topology(mapping: Mapping, labels: tuple[str, ...]) -> Topology | None:
     """The mapping's topology, a CSV one read against the log's agent ``labels`` (agent i
-    is ``labels[i]``; empty: agents by index); None if the mapping gives none. Raises
-    ConfigError naming the file."""
+    is ``labels[i]``; empty: agents by index); None if the mapping gives none. A file
+    that does not fit raises LogError (exit 3) naming it."""
     if mapping.topology is not None or mapping.topology_csv is None:
         return mapping.topology
     path, pinned = mapping.topology_csv
-    return Topology.from_csv(path, pinned, labels)
+    try:
+        return Topology.from_csv(path, pinned, labels)
+    except ConfigError as exc:
+        raise LogError(str(exc), EXIT_BAD_INPUT) from None
+
+
+def topology_file(path: Path, pinned: tuple[str, ...] = ()) -> dict[str, Any]:
+    """The Mapping fields of a topology file (``--topology``): a CSV is read once the log's
+    agent labels are known (``pinned`` may name them; default agent 0), a TOML table (at
+    top level or under ``[topology]``) now. Raises ConfigError naming the file."""
+    if path.suffix.lower() == ".csv":
+        return {"topology": None, "topology_csv": (str(path), pinned or ("0",))}
+    data = load_toml(path, "topology")
+    return {"topology": Topology.from_dict(data.get("topology", data), str(path)),
+            "topology_csv": None}  # fmt: skip
 
 
 def default_topology(n: int) -> Topology:

@@ -14,7 +14,6 @@ import numpy as np
 import orjson
 from numpy.typing import NDArray
 
-from mfdiag._config import ConfigError
 from mfdiag.exits import EXIT_BAD_INPUT
 from mfdiag.logs.assemble import Assembler, Binding
 from mfdiag.logs.decode import Decoders, getter
@@ -193,10 +192,7 @@ def _mcap_source(path: Path, records: _Records, mapping: Mapping) -> Source:
         topo = default_topology(n)
     topo_from: Literal["log", "mapping", "default"] = "log" if native else "default"
     labels = tuple(spec.split(":")[0] for spec in u_specs) if len(u_specs) > 1 else ()
-    try:
-        mapped = mapped_topology(mapping, labels)
-    except ConfigError as exc:
-        raise LogError(str(exc), EXIT_BAD_INPUT) from None
+    mapped = mapped_topology(mapping, labels)
     if mapped is not None:
         topo, topo_from = mapped, "mapping"
     if topo.n_agents != n:

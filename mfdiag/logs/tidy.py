@@ -13,7 +13,6 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from mfdiag._config import ConfigError
 from mfdiag.exits import EXIT_BAD_INPUT, EXIT_DAMAGED_LOG
 from mfdiag.logs.mapping import UNIT_NS, Mapping, default_topology, mapped_topology
 from mfdiag.logs.records import LogError, LogStep, Source, decode_metadata
@@ -115,10 +114,8 @@ def open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) -> 
             f"{path}: the first step has {len(labels)} agents, expected {n}", EXIT_DAMAGED_LOG
         )
     topo_from: Literal["log", "mapping", "default"]
-    try:
-        mapped = mapped_topology(mapping, tuple(str(v) for v in labels.tolist()))
-    except ConfigError as exc:
-        raise LogError(str(exc), EXIT_BAD_INPUT) from None
+    text = tuple(str(v) for v in labels.tolist())
+    mapped = mapped_topology(mapping, text)
     if mapped is not None:
         topo, topo_from = mapped, "mapping"
     elif native:
@@ -137,7 +134,6 @@ def open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) -> 
     integrity: Literal["checksums", "partial", "none"] = (
         "none" if kind == "csv" else "checksums" if metadata else "partial"
     )
-    text = tuple(str(v) for v in labels.tolist())
     return Source(path, kind, n, topo, metadata, steps, lambda: (done[0], total), truth,
                   () if native else text, integrity, topo_from)  # fmt: skip
 

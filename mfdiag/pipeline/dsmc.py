@@ -88,7 +88,7 @@ def effective_reach(p: MFDSMCParams, topology: Topology) -> float:
 
 def dsmc_law(p: MFDSMCParams, s: LoopState, e: Array, theta: Array, d_ref: float) -> Array:
     """Δu(k) of MF-DSMC from E(k), θ̂(k) and ΔO_d(k+1)."""
-    q = p.reach if p.reach > 0.0 else auto_reach(s.topology)
+    q = effective_reach(p, s.topology)
     # (19): σ(k) = λ1 E(k) + λ2 ΔE(k-1)
     sigma = p.lam1 * e + p.lam2 * (s.e1 - s.e2)
     # (20)+(23), D3/D4: agent i predicts E_i(k+1) = E_i(k) + B_i ΔO_d(k+1)

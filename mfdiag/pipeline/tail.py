@@ -29,10 +29,12 @@ def threshold_for(values: Array, rate: float) -> float:
 
         z_q = t - σ ln(q n / N_t)                     (SPOT's z_q at γ → 0)
 
-    SPOT fits γ too. From the ~60 excesses of a 400-step calibration log its estimate has
-    a standard error near 0.15, which the extrapolation by a factor 20-60 in rate turns
-    into rates off by several times; with γ = 0 the measured false-alarm rate of LFD
-    came closer to the requested one (docs/methods.md, "Calibration").
+    SPOT fits γ too. The maximum-likelihood γ of N_t excesses has an asymptotic standard
+    error of (1 + γ)/√N_t (Smith 1987): 0.13 for the ~60 excesses (2 % of ~3,000 scores)
+    of a 400-step calibration run of ten agents, which the extrapolation from N_t/n down
+    to the requested rate turns into rates off by several times. With γ = 0 the measured
+    false-alarm rate of LFD came closer to the requested one (docs/methods.md,
+    "Calibration").
 
     Examples
     --------

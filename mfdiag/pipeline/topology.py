@@ -13,6 +13,7 @@ overhead (about 5 µs) would dominate a 3-agent monitor step.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any, TypeAlias
 
 import numpy as np
@@ -127,26 +128,18 @@ class Topology:
         """
         return self.pinning * reference - y @ self._lb_t
 
-    @property
+    @cached_property
     def _lb_t(self) -> Operator:
         """``L_Bᵀ`` as a step operator (cached: topologies are immutable)."""
-        cached = self.__dict__.get("_lb_t_cache")
-        if cached is None:
-            cached = step_operator(sp.csr_array(self.laplacian_pinned.T))
-            object.__setattr__(self, "_lb_t_cache", cached)
-        return cached
+        return step_operator(sp.csr_array(self.laplacian_pinned.T))
 
-    @property
+    @cached_property
     def pinned_radius(self) -> float:
         """ρ(D⁻¹ L_B), D = diag(d_i + B_i): the spectral radius of the loop every agent
         closes when it drives its own E_i(k+1) to zero (docs/paper.md, D14). At most 2
         (Gershgorin: each row of D⁻¹ L_B has 1 on the diagonal and off-diagonal sum at most
         1); near 2 on bipartite graphs (rings of even length, lines, stars). Cached."""
-        cached = self.__dict__.get("_radius_cache")
-        if cached is None:
-            cached = _pinned_radius(self)
-            object.__setattr__(self, "_radius_cache", cached)
-        return float(cached)
+        return _pinned_radius(self)
 
     def permuted(self, perm: ArrayLike) -> Topology:
         """The same graph with agents renumbered: new agent ``i`` is old ``perm[i]``."""
