@@ -1,9 +1,10 @@
 """``mfdiag datasets diagnose``: every scenario of a dataset through the replay engine.
 
 A task is one data file of the dataset (``data/…/part-TASK.parquet``): its checksum is
-checked against the manifest, each of its scenarios is replayed from its rows by
-:func:`mfdiag.replay.engine.replay_into` (the code of ``mfdiag replay``, so a scenario's
-diagnoses equal the replay of its MCAP log bit for bit), and the task writes
+checked against the manifest, its scenarios are replayed from their rows by
+:func:`mfdiag.replay.engine.replay_many` (the code of ``mfdiag replay``, stepping the
+scenarios side by side where the methods allow it, so a scenario's diagnoses equal the
+replay of its MCAP log bit for bit), and the task writes
 ``estimates/…/part-TASK.parquet`` and a done-marker holding its scenarios' metrics. A rerun
 resumes: a task whose marker and files check out is not run again. Tasks run serially, on
 a process pool, or on a Dask cluster, with the same bytes out (docs/datasets.md).
@@ -33,7 +34,7 @@ from mfdiag.datasets.generate import (
     task_done,
 )
 from mfdiag.logs import LogStep, Source
-from mfdiag.replay.engine import ReplayOptions, replay_into
+from mfdiag.replay.engine import ReplayOptions, replay_many
 from mfdiag.replay.outputs import Block, estimate_columns
 
 __all__ = ["DamagedDataset", "diagnose_dataset"]
@@ -85,24 +86,27 @@ def run_file(
     cols = {c: table[c].to_numpy() for c in COLUMNS[1:]}
     starts = np.flatnonzero(np.r_[True, codes[1:] != codes[:-1]])
     ends = np.r_[starts[1:], len(codes)]
-    est: list[pa.Table] = []
-    rows: list[dict[str, Any]] = []
+    sids, sources = [], []
     for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
         sid = names[codes[a]]
         sc = scenario_of(spec, params[sid])
         n = sc.topology.n_agents
         part = {c: v[a:b].reshape(-1, n) for c, v in cols.items()}
-        source = Source(path=path, kind="parquet", n_agents=n, topology=sc.topology,
-                        metadata={}, steps=_steps(part, sc.period_ns),
-                        progress=lambda: (0, 0), has_truth=True)  # fmt: skip
-        sink = _Collect()
-        res = replay_into(source, sink, opts)
+        sids.append(sid)
+        sources.append(Source(path=path, kind="parquet", n_agents=n, topology=sc.topology,
+                              metadata={}, steps=_steps(part, sc.period_ns),
+                              progress=lambda: (0, 0), has_truth=True))  # fmt: skip
+    sinks = [_Collect() for _ in sources]
+    est: list[pa.Table] = []
+    rows: list[dict[str, Any]] = []
+    for sid, source, sink, res in zip(sids, sources, sinks, replay_many(sources, sinks, opts),
+                                      strict=True):  # fmt: skip
         if res.interrupted:  # never a marker for a task cut short: a rerun redoes it
             raise KeyboardInterrupt
         blocks = {key: np.concatenate([blk[key] for blk in sink.blocks]) for key in
                   sink.blocks[0]} if sink.blocks else None  # fmt: skip
         if blocks is not None:
-            c = estimate_columns(blocks, n)
+            c = estimate_columns(blocks, source.n_agents)
             c["scenario_id"] = np.full(len(c["k"]), sid)
             est.append(pa.table(c))
         rows.append({"scenario_id": sid, **_flat(res.metrics)})

@@ -1,9 +1,11 @@
-"""``mfdiag calibrate``: learn, from logs of normal operation, what LFD and the Kalman
-filter need (LFD's data model and threshold; the filter's Q, R and gate).
+"""``mfdiag calibrate``: learn, from logs of normal operation, what LFD, the Kalman filter
+and the calibrated MF-DSMO need (LFD's data model and threshold; the filter's Q, R and
+gate; the level h of ``mf-dsmo-cal``).
 
 Each log is read through the same mapping as ``mfdiag replay`` and must be fault-free:
 a log whose ground truth flags a fault anywhere is refused, as is one too short to
-calibrate on. The result is a parameter file (``[monitor.lfd]``, ``[monitor.kf]``) that
+calibrate on. The result is a parameter file (``[monitor.lfd]``, ``[monitor.kf]``,
+``[monitor.mf_dsmo_cal]``) that
 ``replay``, ``score`` and ``regress`` accept as ``--params`` (docs/methods.md).
 """
 
@@ -20,7 +22,9 @@ from mfdiag.exits import EXIT_BAD_INPUT
 from mfdiag.logs import LogError, Mapping, open_log
 from mfdiag.pipeline.kalman import calibrate_kf
 from mfdiag.pipeline.lfd import calibrate
-from mfdiag.pipeline.monitor import MonitorParams
+from mfdiag.pipeline.monitor import Monitor, MonitorParams, run_monitor
+from mfdiag.pipeline.observercal import calibrate_level
+from mfdiag.pipeline.topology import Topology
 
 __all__ = ["CalibrationError", "calibrate_logs", "calibrate_monitor", "read_healthy"]
 
@@ -35,9 +39,9 @@ class CalibrationError(Exception):
 
 def read_healthy(
     path: Path, mapping: Mapping | None = None, dropped: list[int] | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """(u, y) of shape (K, N) of a fault-free log; raises CalibrationError otherwise.
-    ``dropped`` gets the log's unaligned message count (MCAP with a tolerance)."""
+) -> tuple[np.ndarray, np.ndarray, Topology]:
+    """(u, y) of shape (K, N) of a fault-free log and its graph; raises CalibrationError
+    otherwise. ``dropped`` gets the log's unaligned message count (MCAP with a tolerance)."""
     us, ys = [], []
     try:
         source = open_log(path, mapping)
@@ -61,19 +65,25 @@ def read_healthy(
         raise CalibrationError(str(exc), exc.exit_code) from None
     if not us:
         raise CalibrationError(f"{path}: no steps to calibrate on")
-    return np.array(us), np.array(ys)
+    return np.array(us), np.array(ys), source.topology
 
 
 def calibrate_monitor(
-    runs: Sequence[tuple[np.ndarray, np.ndarray]], monitor: MonitorParams
+    runs: Sequence[tuple[np.ndarray, np.ndarray]], monitor: MonitorParams, topology: Topology
 ) -> MonitorParams:
     """``monitor`` with every method that learns from normal operation calibrated on
-    ``runs`` ((u, y) of shape (K, N)): LFD (:func:`mfdiag.pipeline.lfd.calibrate`) and the
-    Kalman filter (:func:`mfdiag.pipeline.kalman.calibrate_kf`, its α set to LFD's far).
-    MF-DSMO keeps the paper's threshold (7)/(68). Raises ValueError on unusable runs."""
+    ``runs`` ((u, y) of shape (K, N)) of the system of ``topology``: LFD
+    (:func:`mfdiag.pipeline.lfd.calibrate`), the Kalman filter
+    (:func:`mfdiag.pipeline.kalman.calibrate_kf`, its α set to LFD's far) and the level of
+    the calibrated MF-DSMO (:func:`mfdiag.pipeline.observercal.calibrate_level`, its far
+    LFD's). MF-DSMO itself keeps the paper's threshold (7)/(68). Raises ValueError on
+    unusable runs."""
     lfd = calibrate(runs, monitor.lfd)
     kf = calibrate_kf(runs, dataclasses.replace(monitor.kf, alpha=lfd.far), monitor.ppd)
-    return dataclasses.replace(monitor, lfd=lfd, kf=kf)
+    observer = Monitor(dataclasses.replace(monitor, detector="mf-dsmo"), topology)
+    residuals = [run_monitor(observer, u, y).residual for u, y in runs]
+    level = calibrate_level(residuals, dataclasses.replace(monitor.mf_dsmo_cal, far=lfd.far))
+    return dataclasses.replace(monitor, lfd=lfd, kf=kf, mf_dsmo_cal=level)
 
 
 def calibrate_logs(
@@ -82,14 +92,17 @@ def calibrate_logs(
     settings: MonitorParams | None = None,
     progress: Callable[[int, int, str], None] | None = None,
 ) -> tuple[MonitorParams, dict[str, Any]]:
-    """``settings`` (default: MonitorParams()) with LFD and the Kalman filter calibrated
-    on ``paths``, and a summary. ``progress(i, logs, name)`` before reading log i."""
+    """``settings`` (default: MonitorParams()) with LFD, the Kalman filter and the
+    calibrated MF-DSMO's level calibrated on ``paths`` (on the first log's graph), and a
+    summary. ``progress(i, logs, name)`` before reading log i."""
     dropped: list[int] = []
-    runs = []
+    runs, graphs = [], []
     for i, p in enumerate(paths):
         if progress is not None:
             progress(i, len(paths), p.name)
-        runs.append(read_healthy(p, mapping, dropped))
+        u, y, graph = read_healthy(p, mapping, dropped)
+        runs.append((u, y))
+        graphs.append(graph)
     n = {u.shape[1] for u, _ in runs}
     if len(n) != 1:
         raise CalibrationError(
@@ -97,7 +110,7 @@ def calibrate_logs(
             "system on its own logs"
         )
     try:
-        cal = calibrate_monitor(runs, settings or MonitorParams())
+        cal = calibrate_monitor(runs, settings or MonitorParams(), graphs[0])
     except ValueError as exc:
         raise CalibrationError(f"{paths[0]}: {exc}") from None
     summary: dict[str, Any] = {
@@ -109,6 +122,7 @@ def calibrate_logs(
         "scale": [round(v, 6) for v in cal.lfd.scale],
         "threshold": round(cal.lfd.threshold[0], 6),
         "kf_gate": round(cal.kf.gate, 6),
+        "mf_dsmo_cal_level": round(cal.mf_dsmo_cal.level, 6),
         "unaligned_messages": sum(dropped),
     }
     return cal, summary

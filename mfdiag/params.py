@@ -2,7 +2,8 @@
 
 A TOML file with any of the tables ``[mf_dsmc]``, ``[mfac]`` (controller parameters, with
 their ``[….ppd]``) and ``[monitor.ppd]``, ``[monitor.observer]``, ``[monitor.threshold]``,
-``[monitor.mf_dfosme]``, ``[monitor.ref28]``, ``[monitor.kf]``, ``[monitor.lfd]``. Missing
+``[monitor.mf_dsmo_cal]``, ``[monitor.mf_dfosme]``, ``[monitor.ref28]``, ``[monitor.kf]``,
+``[monitor.lfd]``. Missing
 keys keep their defaults. ``mfdiag tune`` and ``mfdiag calibrate`` write this format;
 ``simulate``, ``replay``, ``score``, ``regress`` and ``reproduce`` read it.
 """

@@ -260,7 +260,7 @@ def calibrated(s: SuiteScenario, monitor: MonitorParams) -> MonitorParams:
         healthy = dataclasses.replace(s.scenario, fault=None, seed=seed)
         r = simulate(healthy)
         runs.append((r.u, r.y))
-    return calibrate_monitor(runs, monitor)
+    return calibrate_monitor(runs, monitor, s.scenario.topology)
 
 
 #: resamples of the bootstrap interval of a table mean, and its generator's seed

@@ -200,6 +200,7 @@ def test_methods_lists_the_registry() -> None:
         ("kf", "detector"), ("lfd", "detector"), ("mf-dfosme", "estimator"),
         ("ref28", "estimator"), ("kf", "estimator"), ("lfd", "estimator"),
         ("mfac-fair", "controller"), ("ref28-local", "estimator"),  # issue 13's fair variants
+        ("mf-dsmo-cal", "detector"),  # the threshold ablation
     }  # fmt: skip
     dsmo = next(m for m in listing if m["name"] == "mf-dsmo")
     lam4 = next(p for p in dsmo["params"] if p["name"] == "lam4")
@@ -220,7 +221,7 @@ def test_unknown_method_is_a_usage_error(tmp_path: Path) -> None:
 
     res = CliRunner().invoke(app, ["replay", str(tmp_path / "x.mcap"), "--detector", "nope"])
     assert res.exit_code == 2
-    assert "'nope' is not one of 'mf-dsmo', 'kf', 'lfd'" in res.output
+    assert "'nope' is not one of 'mf-dsmo', 'mf-dsmo-cal', 'kf', 'lfd'" in res.output
     listed = CliRunner().invoke(app, ["replay", "--help"], env={"TERM": "dumb", "COLUMNS": "200"})
     assert f"--detector <{'|'.join(names('detector'))}>" in listed.output
     assert f"--estimator <{'|'.join(names('estimator'))}>" in listed.output

@@ -21,6 +21,7 @@ from mfdiag.pipeline.lfd import LFD, MIN_SAMPLES, LFDParams
 from mfdiag.pipeline.mfac import MFAC, MFACParams
 from mfdiag.pipeline.monitor import Monitor, MonitorParams
 from mfdiag.pipeline.observer import MFDSMO, MFDSMOParams
+from mfdiag.pipeline.observercal import MFDSMOCalParams
 from mfdiag.pipeline.ppd import PPD, PPDParams
 from mfdiag.pipeline.ref28 import Ref28, Ref28Params
 from mfdiag.pipeline.registry import Method, Sample, methods
@@ -111,6 +112,7 @@ STAGES: dict[str, Stage] = {
 # settings that let a method give its output within N_STEPS (the defaults wait longer)
 QUICK: dict[str, Any] = {
     "lfd": LFDParams(skip=0, warmup=MIN_SAMPLES),
+    "mf_dsmo_cal": MFDSMOCalParams(skip=1, warmup=10),
     "kf": KFParams(skip=1, window=20),
     "mf_dfosme": MFDFOSMEParams(warmup=3),
     "ref28": Ref28Params(warmup=3),

@@ -126,14 +126,15 @@ def test_an_interrupted_run_resumes_to_the_same_bytes(
 
     import mfdiag.batch_diagnose as bd
 
-    real, calls = bd.replay_into, []
+    real, calls = bd.replay_many, []
 
     def cut(*args: object, **kw: object) -> object:
         res = real(*args, **kw)  # type: ignore[arg-type]
-        calls.append(1)
-        return dataclasses.replace(res, interrupted=True) if len(calls) == 6 else res
+        calls.append(1)  # the second task's second scenario is cut short
+        return [dataclasses.replace(r, interrupted=i == 1 and len(calls) == 2)
+                for i, r in enumerate(res)]  # fmt: skip
 
-    monkeypatch.setattr(bd, "replay_into", cut)
+    monkeypatch.setattr(bd, "replay_many", cut)
     with pytest.raises(KeyboardInterrupt):
         diagnose_dataset(dataset, tmp_path / "cut", workers=1)
     monkeypatch.undo()

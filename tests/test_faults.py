@@ -116,6 +116,34 @@ def test_scalar_random_walk_steady_state_gain() -> None:
     assert kf.K[0, 0] == pytest.approx((np.sqrt(5) - 1) / 2, abs=1e-10)  # 0.6180339887
 
 
+def test_kalman_blocks_are_one_filter_per_agent() -> None:
+    """40 agents (blocks of 32 and 8) give the scores and fault states of 40 independent
+    two-state filters, each built and stepped on its own as the module docstring writes
+    the model."""
+    from mfdiag.pipeline.kalman import BLOCK
+
+    rng = np.random.default_rng(5)
+    n, steps, p = BLOCK + 8, 300, KFParams()
+    du = rng.normal(0, 0.05, (steps, n))
+    theta = 1.0 + 0.5 * rng.random((steps, n))
+    y = np.cumsum(theta * du, axis=0) + rng.normal(0, 0.01, (steps, n))
+    y[200:, 3] += 0.3  # a bias on one agent moves only its own filter
+    bank = KalmanBank(p, n)
+    out = [bank.step(y[k], theta[k], du[k]) for k in range(steps)]
+    start = p.skip + p.window
+    q, r = bank.state.q, bank.state.r
+    for i in range(n):
+        kf = make_filter(np.array([[1.0, 0.0], [0.0, p.persistence]]), np.array([[1.0, 1.0]]),
+                         np.diag([q[i], p.fault_q * q[i]]), r[i], np.array([y[start, i], 0.0]),
+                         np.diag([r[i], r[i]]))  # fmt: skip
+        for k in range(start + 1, steps):
+            kf.predict(u=du[k, i], B=np.array([[theta[k, i]], [0.0]]))
+            kf.update(y[k, i])
+            assert out[k].score[i] == pytest.approx(kf.y[0, 0] / np.sqrt(kf.S[0, 0]), rel=1e-9)
+            assert out[k].fault_estimate[i] == pytest.approx(kf.x[1, 0], rel=1e-9, abs=1e-15)
+    assert len(bank.state.filters) == 2
+
+
 def test_kalman_fault_free_nis_near_one() -> None:
     """On a system that is the filter's model with f = 0, calibrated Q, R give NIS ≈ 1."""
     rng = np.random.default_rng(0)

@@ -286,8 +286,8 @@ def calibrate(
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
     quiet: Annotated[bool, typer.Option(help="No progress or summary on stderr.")] = False,
 ) -> None:
-    """Learn LFD's data model and threshold and the Kalman filter's Q, R and gate from
-    fault-free logs; write a parameter file."""
+    """Learn LFD's data model and threshold, the Kalman filter's Q, R and gate and the
+    calibrated MF-DSMO's level from fault-free logs; write a parameter file."""
     import dataclasses
 
     from mfdiag.calibrate import CalibrationError, calibrate_logs

@@ -1,4 +1,4 @@
-"""Kalman-filter baseline: one ``filterpy.kalman.KalmanFilter`` per agent on the CFDL model.
+"""Kalman-filter baseline: a ``filterpy.kalman.KalmanFilter`` per agent on the CFDL model.
 
 Model of agent i, state z = [x, f]ᵀ (fault-free output x, sensor fault f), input Δu(k-1):
 
@@ -25,6 +25,11 @@ q_f = ``fault_q`` · q. ``floor`` is a sensor-resolution variance: on noise-free
 lag-1 covariance of the model mismatch is positive and would give r = 0. The healthy data
 are either a window at the start of the log itself (the default) or separate fault-free
 runs (:func:`calibrate_kf`, what ``mfdiag calibrate`` and the scorecard use).
+
+**Blocks.** The agents' filters are independent; up to ``BLOCK`` of them run as one filterpy
+filter with block-diagonal F, B, Q, H, R and P (P stays block-diagonal, S diagonal), which
+is the same filters with one call per block instead of one per agent (a test compares
+them with one filter per agent).
 
 **Detection**: the normalized innovation ν/√S against a gate: √χ²₁(1 - α) by default; after
 :func:`calibrate_kf`, the level |ν|/√S exceeds with probability α on the fault-free runs
@@ -66,6 +71,9 @@ __all__ = [
 Array = NDArray[np.float64]
 #: steps after the filters start that the calibrated gate leaves out (their start-up)
 SETTLE = 10
+#: agents per filterpy filter (block-diagonal, see the module docstring): dense 2·BLOCK
+#: matrices cost little next to a Python call per agent
+BLOCK = 32
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -192,11 +200,14 @@ def kf_step(
     zeros = np.zeros(n)
     if s.filters:
         score, f_hat = np.empty(n), np.empty(n)
-        for i, kf in enumerate(s.filters):
-            kf.predict(u=du_prev[i], B=np.array([[theta[i]], [0.0]]))
-            kf.update(y[i])
-            score[i] = kf.y[0, 0] / math.sqrt(kf.S[0, 0])
-            f_hat[i] = kf.x[1, 0]
+        for a, kf in zip(range(0, n, BLOCK), s.filters, strict=True):
+            c, g = slice(a, a + kf.dim_z), kf.dim_z
+            b = np.zeros((2 * g, g))
+            b[2 * np.arange(g), np.arange(g)] = theta[c]  # B(k) = [θ̂(k), 0]ᵀ per agent
+            kf.predict(u=du_prev[c].reshape(-1, 1), B=b)
+            kf.update(y[c].reshape(-1, 1))
+            score[c] = kf.y[:, 0] / np.sqrt(np.diag(kf.S))
+            f_hat[c] = kf.x[1::2, 0]
         return s, KFResult(score, f_hat, True, s.gate)
     if p.calibrated:
         if k == p.skip:
@@ -218,15 +229,20 @@ def _start(p: KFParams, s: KFState, y: Array, q0: Array, r0: Array) -> None:
     s.r, s.q = p.r_scale * r0, p.q_scale * q0
     f_mat = np.array([[1.0, 0.0], [0.0, p.persistence]])
     h_mat = np.array([[1.0, 1.0]])
-    for i in range(s.n_agents):
-        q, r = s.q[i], s.r[i]
+    for a in range(0, s.n_agents, BLOCK):
+        c = slice(a, min(a + BLOCK, s.n_agents))
+        q, r, g = s.q[c], s.r[c], len(s.q[c])
         # x starts at the measurement, f at zero: both with the measurement's variance
-        x0, p0 = np.array([y[i], 0.0]), np.diag([r, r])
-        s.filters.append(make_filter(f_mat, h_mat, np.diag([q, p.fault_q * q]), r, x0, p0))
+        x0 = np.column_stack([y[c], np.zeros(g)]).ravel()
+        p0 = np.diag(np.repeat(r, 2))
+        q_mat = np.diag(np.column_stack([q, p.fault_q * q]).ravel())
+        eye = np.eye(g)
+        s.filters.append(make_filter(np.kron(eye, f_mat), np.kron(eye, h_mat), q_mat,
+                                     np.diag(r), x0, p0))  # fmt: skip
 
 
 class KalmanBank:
-    """The per-agent filters. ``step`` takes y(k), θ̂(k), Δu(k-1).
+    """The agents' filters. ``step`` takes y(k), θ̂(k), Δu(k-1).
 
     Examples
     --------
@@ -303,8 +319,11 @@ def calibrate_kf(runs: Sequence[tuple[Array, Array]], params: KFParams, ppd: PPD
     return dataclasses.replace(cal, gate=max(gate, 1e-9))
 
 
-def make_filter(f: Array, h: Array, q: Array, r: float, x0: Array, p0: Array) -> KalmanFilter:
-    """A filterpy ``KalmanFilter`` with every matrix given (none left at its default).
+def make_filter(
+    f: Array, h: Array, q: Array, r: Array | float, x0: Array, p0: Array
+) -> KalmanFilter:
+    """A filterpy ``KalmanFilter`` with every matrix given (none left at its default); ``r``
+    is R, or its one entry.
 
     Examples
     --------
@@ -321,7 +340,7 @@ def make_filter(f: Array, h: Array, q: Array, r: float, x0: Array, p0: Array) ->
 
     kf = KalmanFilter(dim_x=len(x0), dim_z=h.shape[0])
     kf.F, kf.H, kf.Q = f, h, q
-    kf.R = np.array([[r]])
+    kf.R = np.atleast_2d(np.asarray(r, dtype=np.float64))
     kf.x = x0.reshape(-1, 1).copy()
     kf.P = p0.copy()
     return kf

@@ -58,8 +58,18 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mfdiag.pipeline._check import check_fraction, check_positive
-from mfdiag.pipeline.narx import LMAX, STRUCTURES, TERMS, XMAX, fit, lag_matrix, phi, simulate
-from mfdiag.pipeline.registry import Detection, Method, Sample
+from mfdiag.pipeline.narx import (
+    LMAX,
+    STRUCTURES,
+    TERMS,
+    XMAX,
+    fit,
+    lag_matrix,
+    phi,
+    predict,
+    simulate,
+)
+from mfdiag.pipeline.registry import Detection, Method, Sample, Uncalibrable
 from mfdiag.pipeline.tail import threshold_for
 
 __all__ = [
@@ -173,6 +183,12 @@ class LFDParams:
     def calibrated(self) -> bool:
         return bool(self.structure)
 
+    def tiled(self, systems: int) -> LFDParams:
+        """This calibration repeated for ``systems`` copies of its system side by side."""
+        if systems == 1 or not self.calibrated:
+            return self
+        return replace(self, **{k: getattr(self, k) * systems for k in _CALIBRATION})
+
     def uncalibrated(self) -> LFDParams:
         """These settings without the calibration."""
         empty: dict[str, Any] = {k: () for k in _CALIBRATION}
@@ -272,10 +288,12 @@ def _run_evidence(
 
 
 # ----- calibration ------------------------------------------------------------------------
-def calibrate(runs: Sequence[tuple[Array, Array]], params: LFDParams | None = None) -> LFDParams:
+def calibrate(
+    runs: Sequence[tuple[Array, Array]], params: LFDParams | None = None, systems: int = 1
+) -> LFDParams:
     """Learn the data model and the threshold of every agent from fault-free runs.
 
-    ``runs`` holds (u, y) pairs of shape (K, N), each a contiguous run of normal operation;
+    ``runs`` holds (u, y) pairs of shape (K, M), each a contiguous run of normal operation;
     samples before ``params.skip`` are left out. Each run is cut into ``FOLDS`` time blocks
     and fold j is block j of every run (runs of one system under one reference can be
     identical when there is no noise; time blocks still differ in operating point). Per
@@ -283,108 +301,140 @@ def calibrate(runs: Sequence[tuple[Array, Array]], params: LFDParams | None = No
     is chosen (the alarm runs (L1) as a simulation); s, the channel scales and h come from
     the held-out one-step deviations, so in-sample optimism does not lower them; the
     final model is refitted on all the data. Raises ValueError on unusable runs.
+
+    The M columns may hold ``systems`` systems of n = M / systems agents side by side
+    (column g·n + i is agent i of system g): each is calibrated exactly as on its own,
+    every step of the computation being one agent's alone but for h, which pools the
+    agents of one system. So many runs of a dataset calibrate at once, bit for bit as one
+    by one (:class:`mfdiag.pipeline.monitor.Monitor`'s ``runs``).
     """
     # data that overflow are refused by the checks ("no data model fits"), not by warnings
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        return _calibrate(runs, params)
+        return _calibrate(runs, params, systems)
 
 
-def _calibrate(runs: Sequence[tuple[Array, Array]], params: LFDParams | None) -> LFDParams:
+def _calibrate(
+    runs: Sequence[tuple[Array, Array]], params: LFDParams | None, systems: int
+) -> LFDParams:
     p = (params or LFDParams()).uncalibrated()
     if not runs:
         raise ValueError("calibration needs at least one run")
-    n = runs[0][0].shape[1]
-    if any(u.shape != y.shape or u.ndim != 2 or u.shape[1] != n for u, y in runs):
+    m = runs[0][0].shape[1]
+    if any(u.shape != y.shape or u.ndim != 2 or u.shape[1] != m for u, y in runs):
         raise ValueError("every calibration run needs u and y of the same shape (K, N)")
+    if systems < 1 or m % systems:
+        raise ValueError(f"{m} agents cannot be {systems} systems of equal size")
+    n = m // systems
     lengths = [max(len(u) - p.skip, 0) for u, _ in runs]
     if min(lengths) < MIN_SAMPLES:
         raise ValueError(
             f"calibration needs at least {MIN_SAMPLES} samples per run after the first {p.skip}, "
             f"got {min(lengths)}"
         )
-    segs, fold = [], []
+    # agent-first (M, K) segments: every statistic over time runs along the last axis
+    us, ys, fold = [], [], []
     for u, y in runs:
         u, y = u[p.skip :], y[p.skip :]
         cut = [j * len(u) // FOLDS for j in range(FOLDS + 1)]
         for j in range(FOLDS):
-            segs.append((u[cut[j] : cut[j + 1]], y[cut[j] : cut[j + 1]]))
+            us.append(np.ascontiguousarray(u[cut[j] : cut[j + 1]].T))
+            ys.append(np.ascontiguousarray(y[cut[j] : cut[j + 1]].T))
             fold.append(j)
-    cal: dict[str, list[Any]] = {k: [] for k in _CALIBRATION}
-    held = [np.empty((len(u) - LMAX, n)) for u, _ in segs]  # one-step d per segment
-    fold_coef: list[list[tuple[float, ...]]] = [[] for _ in range(FOLDS)]  # w per fold
-    for i in range(n):
-        ui = [u[:, i] for u, _ in segs]
-        yi = [y[:, i] for _, y in segs]
-        rng = (min(float(v.min()) for v in ui), max(float(v.max()) for v in ui),
-               min(float(v.min()) for v in yi), max(float(v.max()) for v in yi))  # fmt: skip
-        lags = [lag_matrix(v) for v in ui]
-        lo, hi, ylo, yhi = (np.array([v]) for v in rng)
-        rows = [phi(lag_matrix(v)[:XMAX, LMAX:], lg[:, LMAX:], lo, hi, ylo, yhi).T
-                for v, lg in zip(yi, lags, strict=True)]  # fmt: skip
-        targets = [v[LMAX:] for v in yi]
-        best: tuple[float, str, list[Array], list[Array]] | None = None
-        for name, terms in STRUCTURES.items():
-            mask = np.isin(np.array(TERMS), terms)
-            one_step: list[Array] = [np.empty(0)] * len(segs)
-            sim, ws = [], []
-            for j in range(FOLDS):
-                rest = [s for s, f in enumerate(fold) if f != j]
-                ws.append(fit([rows[s] for s in rest], [targets[s] for s in rest], mask))
-                for s in (s for s, f in enumerate(fold) if f == j):
-                    one_step[s] = targets[s] - rows[s] @ ws[j]
-                    sim.append(simulate(ws[j], yi[s], lags[s], rng))
-            err = float(np.mean(np.concatenate(sim) ** 2))
-            if not math.isfinite(err):
-                continue
-            if best is None or err < best[0] * (1 - 1e-2):  # a bigger model must earn it
-                best = (err, name, one_step, ws)
-        if best is None:
-            raise ValueError(f"agent {i}: no data model fits the calibration data")
-        err, name, ds, ws = best
-        for s, dd in enumerate(ds):
-            held[s][:, i] = dd
-        for j in range(FOLDS):
-            fold_coef[j].append(tuple(ws[j].tolist()))
-        mask = np.isin(np.array(TERMS), STRUCTURES[name])
-        w = fit(rows, targets, mask)
-        for key, val in (("structure", name), ("coef", tuple(w.tolist())),
-                         ("u_low", rng[0]), ("u_high", rng[1]),
-                         ("y_low", rng[2]), ("y_high", rng[3]),
-                         ("sim_scale", math.sqrt(err))):  # fmt: skip
-            cal[key].append(val)
-    d_all = np.vstack(held)
-    y_all = np.vstack([y for _, y in segs])
+    y_all = np.concatenate(ys, axis=1)
+    u_all = np.concatenate(us, axis=1)
+    rng = (u_all.min(axis=1), u_all.max(axis=1), y_all.min(axis=1), y_all.max(axis=1))
+    lo, hi, ylo, yhi = (v[:, None] for v in rng)
+    lags = [lag_matrix(v) for v in us]  # (LMAX, M, K)
+    rows = [np.ascontiguousarray(phi(lag_matrix(v)[:XMAX, :, LMAX:], lg[:, :, LMAX:],
+                                     lo, hi, ylo, yhi).transpose(1, 2, 0))
+            for v, lg in zip(ys, lags, strict=True)]  # (M, K - LMAX, T)  # fmt: skip
+    targets = [v[:, LMAX:] for v in ys]
+    in_fold = [[s for s, f in enumerate(fold) if f == j] for j in range(FOLDS)]
+    # w of every structure and fold, fitted on the other folds: (S, FOLDS, M, T)
+    names = list(STRUCTURES)
+    masks = [np.isin(np.array(TERMS), STRUCTURES[name]) for name in names]
+    ws = np.stack([
+        np.stack([fit([rows[s] for s in range(len(rows)) if fold[s] != j],
+                      [targets[s] for s in range(len(rows)) if fold[s] != j], mask)
+                  for j in range(FOLDS)])
+        for mask in masks
+    ])  # fmt: skip
+    n_s = len(names)
+    # held-out simulation error of every structure: all structures as one set of agents
+    sims = []
+    for j in range(FOLDS):
+        for s in in_fold[j]:
+            w = ws[:, j].reshape(n_s * m, -1)
+            tiled = (np.tile(v, n_s) for v in rng)
+            sims.append(simulate(w, np.tile(ys[s], (n_s, 1)), np.tile(lags[s], (1, n_s, 1)),
+                                 tuple(tiled)).reshape(n_s, m, -1))  # type: ignore[arg-type]  # fmt: skip
+    sim = np.concatenate(sims, axis=2)
+    errs = (sim * sim).mean(axis=2)  # (S, M)
+    best, best_err = np.full(m, -1), np.full(m, np.inf)
+    for k in range(n_s):  # in order; a bigger model must earn its place by 1 %
+        take = np.isfinite(errs[k]) & (errs[k] < best_err * (1 - 1e-2))
+        best, best_err = np.where(take, k, best), np.where(take, errs[k], best_err)
+    if (best < 0).any():
+        bad = np.flatnonzero(best < 0)
+        failing = tuple(sorted({int(i) // n for i in bad}))
+        where = f"agent {bad[0] % n}"
+        where = where if systems == 1 else f"system {bad[0] // n}, {where}"
+        raise Uncalibrable(f"{where}: no data model fits the calibration data", failing)
+    lane = np.arange(m)
+    fold_w = ws[best, :, lane].transpose(1, 0, 2)  # (FOLDS, M, T): each agent's own structure
+    held = [np.empty(0)] * len(rows)  # one-step d per segment, (M, K - LMAX)
+    for j in range(FOLDS):
+        for s in in_fold[j]:
+            held[s] = targets[s] - predict(rows[s], fold_w[j])
+    coef = np.empty((m, len(TERMS)))
+    for k, mask in enumerate(masks):
+        pick = np.flatnonzero(best == k)
+        if len(pick):
+            coef[pick] = fit([r[pick] for r in rows], [t[pick] for t in targets], mask)
+    d_all = np.concatenate(held, axis=1)
     # s of (L2), no smaller than ``resolution`` of the output's spread: noise-free data
     # let the model fit to 1e-4 of it, and a healthy agent whose neighbours' fault moves
     # it off the calibrated trajectory then deviates by many s (docs/methods.md)
-    floor = np.maximum(p.resolution * y_all.std(axis=0), 1e-12)
-    s = np.maximum(np.sqrt(np.mean(d_all * d_all, axis=0)), floor)
-    cal["scale"] = s.tolist()
-    cal["sim_scale"] = np.maximum(cal["sim_scale"], s).tolist()
+    floor = np.maximum(p.resolution * y_all.std(axis=1), 1e-12)
+    s_ = np.maximum(np.sqrt((d_all * d_all).mean(axis=1)), floor)
+    sim_scale = np.maximum(np.sqrt(best_err), s_)
     # the channels of (L3)-(L4) free of the latch (h = ∞: no alarm restarts them)
-    ones, never = np.ones(n), np.full(n, np.inf)
-    chans = np.concatenate([_run_evidence(d, s, s, ones, never, p)[0] for d in held])
-    q = np.maximum(np.quantile(chans, CHANNEL_QUANTILE, axis=0), 1e-12)  # (3, N)
-    cal["channel_scale"] = [tuple(c) for c in q.T.tolist()]
-    scores = (chans / q).max(axis=1).ravel()
-    # the latch lengthens a false alarm beyond the sample that raised it: the rate asked
-    # of S is far / D, D the mean false-alarm length of the held-out folds' own models
-    # run as the stream does, at a lower threshold (the 99 % quantile of S)
-    cal["threshold"] = [float(np.quantile(scores, 0.99))] * n
+    ones, never = np.ones(m), np.full(m, np.inf)
+    chans = np.concatenate([_run_evidence(np.ascontiguousarray(d.T), s_, s_, ones, never, p)[0]
+                            for d in held])  # (K, 3, M)  # fmt: skip
+    q = np.maximum(np.quantile(chans, CHANNEL_QUANTILE, axis=0), 1e-12)  # (3, M)
+    scores = (chans / q).max(axis=1)  # (K, M)
+    group = [scores[:, g * n : (g + 1) * n].ravel() for g in range(systems)]
+    cal: dict[str, list[Any]] = {
+        "structure": [names[k] for k in best.tolist()],
+        "coef": [tuple(c) for c in coef.tolist()],
+        "u_low": rng[0].tolist(), "u_high": rng[1].tolist(),
+        "y_low": rng[2].tolist(), "y_high": rng[3].tolist(),
+        "scale": s_.tolist(), "sim_scale": sim_scale.tolist(),
+        "channel_scale": [tuple(c) for c in q.T.tolist()],
+        # the latch lengthens a false alarm beyond the sample that raised it: the rate
+        # asked of S is far / D, D the mean false-alarm length of the held-out folds' own
+        # models run as the stream does, at a lower threshold (the 99 % quantile of S)
+        "threshold": np.repeat([float(np.quantile(v, 0.99)) for v in group], n).tolist(),
+    }  # fmt: skip
     probe = replace(p, skip=0, **_fields(cal))
-    alarmed = entries = 0
-    for (u, y), j in zip(segs, fold, strict=True):
-        det = LFD(replace(probe, coef=tuple(fold_coef[j])), n)
-        a = np.array([det.step(u[k], y[k]).alarm for k in range(len(u))])[LMAX:]
-        alarmed += int(a.sum())
-        entries += int((a[1:] & ~a[:-1]).sum() + a[0].sum())
-    length = max(alarmed / entries, 1.0) if entries else 1.0
-    h = max(threshold_for(scores, p.far / length), 1e-9)
+    alarmed, entries = np.zeros(systems, np.int64), np.zeros(systems, np.int64)
+    for s, j in enumerate(fold):
+        det = LFD(replace(probe, coef=tuple(tuple(c) for c in fold_w[j].tolist())), m)
+        uk, yk = us[s].T, ys[s].T
+        a = np.array([det.step(uk[k], yk[k]).alarm for k in range(len(uk))])[LMAX:]
+        a = a.reshape(len(a), systems, n)
+        alarmed += a.sum(axis=(0, 2))
+        entries += (a[1:] & ~a[:-1]).sum(axis=(0, 2)) + a[0].sum(axis=1)
+    h = np.array([
+        max(threshold_for(v, p.far / (max(al / en, 1.0) if en else 1.0)), 1e-9)
+        for v, al, en in zip(group, alarmed.tolist(), entries.tolist(), strict=True)
+    ]).repeat(n)  # fmt: skip
     # no channel alarms on a deviation below the resolution: its level in units of d is
     # h q_c s (the energy's h q_3 s²), held at or above the floor
-    level = np.stack([floor / s, floor / s, (floor / s) ** 2]) / h
+    level = np.stack([floor / s_, floor / s_, (floor / s_) ** 2]) / h
     cal["channel_scale"] = [tuple(c) for c in np.maximum(q, level).T.tolist()]
-    cal["threshold"] = [h] * n
+    cal["threshold"] = h.tolist()
     return replace(p, **_fields(cal))
 
 
@@ -414,25 +464,32 @@ class LFDState:
     model: tuple[Array, ...] = ()
     """``calibration`` as arrays: w, the four ranges, s, s_sim, q (3, N), h."""
     ready_from: int = 0
+    systems: int = 1
+    """Systems side by side (:func:`lfd_init`)."""
 
 
-def lfd_init(params: LFDParams, n_agents: int) -> LFDState:
-    if params.calibrated and len(params.structure) != n_agents:
+def lfd_init(params: LFDParams, n_agents: int, systems: int = 1) -> LFDState:
+    """The state for ``n_agents`` agents: ``systems`` systems of n_agents / systems agents
+    side by side (agent g·n + i is agent i of system g), each calibrated online on its own
+    data (:func:`calibrate`) and, with a calibration, each the calibration's system."""
+    cal = params.tiled(systems)
+    if cal.calibrated and len(cal.structure) != n_agents:
         raise ValueError(
             f"the LFD calibration is for {len(params.structure)} agents, the system has "
-            f"{n_agents}: calibrate on logs of this system"
+            f"{n_agents // systems}: calibrate on logs of this system"
         )
     n = n_agents
-    s = LFDState(n, params, 0, np.zeros((LMAX, n)), np.zeros((XMAX, n)), [], _Evidence.start(n))
-    if params.calibrated:
-        _set(s, params, params.skip + LMAX)  # ready where calibration data start
+    s = LFDState(n, params, 0, np.zeros((LMAX, n)), np.zeros((XMAX, n)), [], _Evidence.start(n),
+                 systems=systems)  # fmt: skip
+    if cal.calibrated:
+        _set(s, cal, params.skip + LMAX)  # ready where calibration data start
     return s
 
 
 def _set(s: LFDState, c: LFDParams, ready_from: int) -> None:
     s.calibration, s.ready_from = c, ready_from
     s.model = (
-        np.array(c.coef).T,  # (len(TERMS), N)
+        np.array(c.coef),  # (N, len(TERMS))
         *(np.array(v) for v in (c.u_low, c.u_high, c.y_low, c.y_high)),
         np.array(c.scale),
         np.array(c.sim_scale),
@@ -455,11 +512,12 @@ def lfd_step(p: LFDParams, s: LFDState, u: Array, y: Array) -> tuple[LFDState, L
         if len(s.warm) == p.warmup:
             us, ys = (np.array(v) for v in zip(*s.warm, strict=True))
             s.warm = []
-            _set(s, calibrate([(us, ys)], replace(p, skip=0)), s.k)  # ready from k + 1
+            _set(s, calibrate([(us, ys)], replace(p, skip=0), s.systems), s.k)  # ready from k + 1
         return s, _not_ready(s, u, y)
     w, ulo, uhi, ylo, yhi, sc, s_sim, q, thr = s.model
     # (L1)-(L2): d(k) = y(k) - ŷ(k) from x(k-1) and the inputs before k
-    y_hat = (w * phi(s.x_lags, s.u_lags, ulo, uhi, ylo, yhi)).sum(axis=0)
+    # summed along a contiguous last axis: the same sums for any number of agents
+    y_hat = (w * np.ascontiguousarray(phi(s.x_lags, s.u_lags, ulo, uhi, ylo, yhi).T)).sum(axis=-1)
     d = y - y_hat
     if k < s.ready_from:
         return s, _not_ready(s, u, y)
@@ -531,10 +589,14 @@ def _common() -> dict[str, Any]:
     def init(params: tuple[LFDParams], topology: Any) -> LFDState:
         return lfd_init(params[0], topology.n_agents)
 
+    def init_lanes(params: tuple[LFDParams], topology: Any, runs: int) -> LFDState:
+        return lfd_init(params[0], topology.n_agents * runs, runs)
+
     def step(params: tuple[LFDParams], state: LFDState, x: Sample) -> tuple[LFDState, LFDResult]:
         return lfd_step(params[0], state, x.u, x.y)
 
     return dict(tables=("lfd",), params=(LFDParams,), init=init, step=step, uses_graph=False,
+                init_lanes=init_lanes,
                 per_step=False, equations="(L1)-(L7), docs/methods.md")  # fmt: skip
 
 

@@ -23,6 +23,7 @@ from mfdiag.pipeline.dfosme import MFDFOSMEParams
 from mfdiag.pipeline.kalman import KFParams
 from mfdiag.pipeline.lfd import LFDParams
 from mfdiag.pipeline.observer import MFDSMOParams
+from mfdiag.pipeline.observercal import MFDSMOCalParams
 from mfdiag.pipeline.ppd import PPDParams, PPDState, ppd_init, ppd_step
 from mfdiag.pipeline.ref28 import Ref28Params
 from mfdiag.pipeline.registry import Detection, Method, Sample, get, names
@@ -34,6 +35,7 @@ __all__ = [
     "MonitorParams",
     "MonitorResult",
     "MonitorTrace",
+    "lanes",
     "run_monitor",
 ]
 
@@ -52,6 +54,7 @@ class MonitorParams:
     ppd: PPDParams = field(default_factory=PPDParams)
     observer: MFDSMOParams = field(default_factory=MFDSMOParams)
     threshold: FDTParams = field(default_factory=FDTParams)
+    mf_dsmo_cal: MFDSMOCalParams = field(default_factory=MFDSMOCalParams)
     detector: DetectorName = "mf-dsmo"
     estimator: EstimatorName = "mf-dfosme"
     mf_dfosme: MFDFOSMEParams = field(default_factory=MFDFOSMEParams)
@@ -89,8 +92,20 @@ class MonitorResult:
     ``skip`` steps (and its online calibration when it has no calibration file)."""
 
 
+def lanes(params: MonitorParams) -> bool:
+    """Whether the detector and estimator of ``params`` can step several runs side by side
+    (:attr:`mfdiag.pipeline.registry.Method.init_lanes`)."""
+    pair = (("detector", params.detector), ("estimator", params.estimator))
+    return all(get(role, name).init_lanes is not None for role, name in pair)  # type: ignore[arg-type]
+
+
 class Monitor:
     """Streaming fault detector and estimator for all agents.
+
+    With ``runs`` > 1 (methods that treat each agent alone, :func:`lanes`) it diagnoses
+    that many runs of the topology's system at once: every step takes the runs' samples
+    side by side (run r's agent i at r·n + i) and each run's results equal those of a
+    monitor of its own, bit for bit. The PPD (3) is per agent too.
 
     Examples
     --------
@@ -101,14 +116,20 @@ class Monitor:
     (False, [False, False, False])
     """
 
-    def __init__(self, params: MonitorParams, topology: Topology) -> None:
+    def __init__(self, params: MonitorParams, topology: Topology, runs: int = 1) -> None:
         self.params = params
         self.topology = topology
+        self.runs = runs
+        if runs > 1 and not lanes(params):
+            raise ValueError(
+                f"{params.detector} and {params.estimator} cannot step several runs as one"
+            )
         self.reset()
 
     @property
     def n_agents(self) -> int:
-        return self.topology.n_agents
+        """Agents per step: ``runs`` copies of the topology's side by side."""
+        return self.topology.n_agents * self.runs
 
     def reset(self) -> None:
         """Back to the initial state, for the detector and estimator of ``params`` now."""
@@ -120,10 +141,14 @@ class Monitor:
         self._det, self._est = get("detector", p.detector), get("estimator", p.estimator)
         # a detector and an estimator of one engine share one state, stepped once
         self._shared = self._det.engine == self._est.engine
-        self._det_state = self._det.init(p.tables(self._det), self.topology)
-        self._est_state = (
-            None if self._shared else self._est.init(p.tables(self._est), self.topology)
-        )
+        self._det_state = self._init(self._det)
+        self._est_state = None if self._shared else self._init(self._est)
+
+    def _init(self, m: Method) -> Any:
+        if self.runs == 1:
+            return m.init(self.params.tables(m), self.topology)
+        assert m.init_lanes is not None  # checked by lanes() in __init__
+        return m.init_lanes(self.params.tables(m), self.topology, self.runs)
 
     def state(self, role: str) -> Any:
         """The current state of the detector's or estimator's engine (for inspection)."""

@@ -25,6 +25,7 @@ __all__ = [
     "fit",
     "lag_matrix",
     "phi",
+    "predict",
     "simulate",
 ]
 
@@ -97,59 +98,78 @@ def nonlinear(u1: Array, u2: Array, x: Array, lo: Array, hi: Array, ylo: Array, 
 
 
 def phi(x_lags: Array, u_lags: Array, lo: Array, hi: Array, ylo: Array, yhi: Array) -> Array:
-    """φ of (L1) for every agent (or row): x_lags (XMAX, M) and u_lags (LMAX, M), row j-1
-    holding lag j -> (len(TERMS), M)."""
+    """φ of (L1) for every agent (or sample): x_lags (XMAX, …) and u_lags (LMAX, …), row
+    j-1 holding lag j, the ranges broadcasting against the rest -> (len(TERMS), …)."""
     x_lags = held(x_lags, ylo, yhi)
     nl = nonlinear(u_lags[0], u_lags[1], x_lags[0], lo, hi, ylo, yhi)
-    return np.vstack([np.ones_like(x_lags[0]), x_lags, u_lags, *nl])
+    return np.concatenate([np.ones_like(x_lags[:1]), x_lags, u_lags, np.stack(nl)])
 
 
 def lag_matrix(u: Array) -> Array:
-    """(LMAX, K): row j-1 holds u(k-j) at column k (0 before the run starts)."""
-    k_n = len(u)
-    return np.stack([np.concatenate([np.zeros(j), u[: k_n - j]]) for j in range(1, LMAX + 1)])
+    """u (…, K) -> (LMAX, …, K): row j-1 holds u(k-j) at k (0 before the run starts)."""
+    k_n = u.shape[-1]
+    pad = np.zeros((*u.shape[:-1], LMAX))
+    return np.stack([np.concatenate([pad[..., :j], u[..., : k_n - j]], axis=-1)
+                     for j in range(1, LMAX + 1)])  # fmt: skip
+
+
+def predict(rows: Array, w: Array) -> Array:
+    """wᵀφ of (L1) for regressor rows (M, K, T) and coefficients (M, T) -> (M, K)."""
+    return (rows * w[:, None, :]).sum(axis=-1)
 
 
 def fit(xs: Sequence[Array], ts: Sequence[Array], mask: NDArray[np.bool_]) -> Array:
-    """Ridge least squares of (L1) on the terms in ``mask`` (regressor rows (K, T)),
-    standardised (the constant is not penalised); the full-length coefficient vector."""
-    x, t = np.vstack(xs)[:, mask], np.concatenate(ts)
-    mu, sd = x[:, 1:].mean(axis=0), x[:, 1:].std(axis=0)
+    """Ridge least squares of (L1) on the terms in ``mask``, for M agents at once: regressor
+    rows (M, K, T) and targets (M, K) per segment, concatenated along K; standardised (the
+    constant is not penalised). Each agent's fit is its own (a batched solve): the full-
+    length coefficient vectors (M, len(TERMS))."""
+    x, t = np.concatenate(xs, axis=1)[:, :, mask], np.concatenate(ts, axis=1)
+    # statistics over time along the last, contiguous axis: the same sums for any M
+    xt = np.ascontiguousarray(x[:, :, 1:].transpose(0, 2, 1))
+    mu, sd = xt.mean(axis=-1), xt.std(axis=-1)  # (M, T' - 1)
     sd = np.where(sd > 0, sd, 1.0)
-    xs_ = np.column_stack([np.ones(len(x)), (x[:, 1:] - mu) / sd])
-    pen = RIDGE * len(t) * np.eye(x.shape[1])
+    m, k_n, n_t = x.shape
+    xs_ = np.concatenate([np.ones((m, k_n, 1)), (x[:, :, 1:] - mu[:, None, :]) / sd[:, None, :]],
+                         axis=2)  # fmt: skip
+    pen = RIDGE * k_n * np.eye(n_t)
     pen[0, 0] = 0.0
-    w = np.linalg.solve(xs_.T @ xs_ + pen, xs_.T @ t)
-    b = w[1:] / sd
-    out = np.zeros(len(mask))
-    out[mask] = np.concatenate([[w[0] - float(mu @ b)], b])
+    xt_ = xs_.transpose(0, 2, 1)
+    w = np.linalg.solve(xt_ @ xs_ + pen, xt_ @ t[:, :, None])[:, :, 0]
+    b = w[:, 1:] / sd
+    out = np.zeros((m, len(mask)))
+    out[:, mask] = np.concatenate([w[:, :1] - (mu * b).sum(axis=-1, keepdims=True), b], axis=1)
     return out
 
 
-def simulate(w: Array, y: Array, lags: Array, rng: tuple[float, float, float, float]) -> Array:
-    """d = y - ŷ of (L1) run as a simulation (x = ŷ) from row LMAX on, x starting at y:
-    the terms in x of :func:`phi` written out for one agent, for speed."""
-    lo, hi, ylo, yhi = rng
-    # the terms that do not involve x, for every row at once
-    sq1, sq2 = square(lags[0], lo, hi), square(lags[1], lo, hi)
+def simulate(w: Array, y: Array, lags: Array, rng: tuple[Array, Array, Array, Array]) -> Array:
+    """d = y - ŷ of (L1) run as a simulation (x = ŷ) from sample LMAX on, x starting at y,
+    for M agents at once: w (M, T), y (M, K), lags (LMAX, M, K), the ranges (M,) ->
+    (M, K - LMAX). The terms in x of :func:`phi` written out, one time step at a time."""
+    lo, hi, ylo, yhi = (v[:, None] for v in rng)
+    # the terms that do not involve x, for every sample at once
     t = TERM_INDEX
-    base = w[0] + w[t["u1"] : t["u1"] + LMAX] @ lags + w[t["ū1²"]] * sq1 + w[t["ū2²"]] * sq2
+    base = w[:, t["1"], None] + w[:, t["ū1²"], None] * square(lags[0], lo, hi)
+    base = base + w[:, t["ū2²"], None] * square(lags[1], lo, hi)
+    for j in range(LMAX):
+        base = base + w[:, t["u1"] + j, None] * lags[j]
     w1, w2, w3, wux, wxx, wuxx = (
-        float(w[t[name]]) for name in ("x1", "x2", "x3", "ū1·x̄1", "x̄1²", "ū1·x̄1²")
+        w[:, t[name]] for name in ("x1", "x2", "x3", "ū1·x̄1", "x̄1²", "ū1·x̄1²")
     )
-    a_ = np.clip(lags[0], lo, hi)
-    ua, du, b = a_.tolist(), (lags[0] - a_).tolist(), base.tolist()
+    ua = np.clip(lags[0], lo, hi)
+    du = lags[0] - ua
+    ua, du, base = (np.ascontiguousarray(v.T) for v in (ua, du, base))  # (K, M)
+    ylo, yhi = ylo[:, 0], yhi[:, 0]
     margin = EXTRAPOLATE * (yhi - ylo)
     xlo, xhi = ylo - margin, yhi + margin
     # x(k-1), x(k-2), x(k-3), held
-    x1, x2, x3 = (min(max(float(y[LMAX - j]), xlo), xhi) for j in (1, 2, 3))
-    out = []
-    for k in range(LMAX, len(y)):
-        a, c = ua[k], min(max(x1, ylo), yhi)
+    x1, x2, x3 = (np.clip(y[:, LMAX - j], xlo, xhi) for j in (1, 2, 3))
+    out = np.empty((y.shape[1] - LMAX, y.shape[0]))
+    for k in range(LMAX, y.shape[1]):
+        a, c, dk = ua[k], np.clip(x1, ylo, yhi), du[k]
         dc = x1 - c
-        x = (b[k] + w1 * x1 + w2 * x2 + w3 * x3 + wux * (a * c + c * du[k] + a * dc)
+        x = (base[k] + w1 * x1 + w2 * x2 + w3 * x3 + wux * (a * c + c * dk + a * dc)
              + wxx * (c * c + 2 * c * dc)
-             + wuxx * (a * c * c + c * c * du[k] + 2 * a * c * dc))  # fmt: skip
-        out.append(x)
-        x1, x2, x3 = min(max(x, xlo), xhi), x1, x2
-    return y[LMAX:] - np.array(out)
+             + wuxx * (a * c * c + c * c * dk + 2 * a * c * dc))  # fmt: skip
+        out[k - LMAX] = x
+        x1, x2, x3 = np.clip(x, xlo, xhi), x1, x2
+    return y[:, LMAX:] - out.T

@@ -16,7 +16,7 @@ cached without the values it was derived from).
 Examples
 --------
 >>> [m.name for m in methods("detector")]
-['mf-dsmo', 'kf', 'lfd']
+['mf-dsmo', 'mf-dsmo-cal', 'kf', 'lfd']
 >>> get("estimator", "ref28").tables
 ('ref28',)
 """
@@ -41,6 +41,7 @@ __all__ = [
     "Method",
     "Role",
     "Sample",
+    "Uncalibrable",
     "describe",
     "get",
     "methods",
@@ -110,6 +111,15 @@ class Detection:
     ready: bool
 
 
+class Uncalibrable(ValueError):
+    """Data a method cannot calibrate on; ``systems`` names the failing ones among systems
+    side by side (:attr:`Method.init_lanes`), so the others still run."""
+
+    def __init__(self, message: str, systems: tuple[int, ...] = (0,)) -> None:
+        super().__init__(message)
+        self.systems = systems
+
+
 @dataclass(frozen=True)
 class Method:
     """One registered method (see the module docstring).
@@ -134,6 +144,12 @@ class Method:
     """Whether the method reads the communication graph (else only each agent's data)."""
     per_step: bool = True
     """Whether its parameters act from step to step (DDPG can tune them per step)."""
+    init_lanes: Callable[[Any, Any, int], Any] | None = None
+    """For a method whose every step treats each agent alone: ``init_lanes(params,
+    topology, runs)``, the state of ``runs`` runs of the topology's system side by side as
+    one system of runs × n agents (run r's agent i is agent r·n + i), each run still
+    learning from its own data alone; with ``runs`` = 1 the state of ``init``. Many runs
+    then step as one, bit for bit as one by one (:class:`mfdiag.pipeline.monitor.Monitor`)."""
 
     def __post_init__(self) -> None:
         if self.role not in ROLES:
@@ -174,6 +190,7 @@ ORDER = (
     "mfac",
     "mfac-fair",
     "mf-dsmo",
+    "mf-dsmo-cal",
     "kf",
     "mf-dfosme",
     "ref28",

@@ -13,7 +13,7 @@ import dataclasses
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -31,14 +31,18 @@ from mfdiag.pipeline.monitor import (
     Monitor,
     MonitorParams,
     MonitorResult,
+    lanes,
 )
+from mfdiag.pipeline.registry import Uncalibrable
 from mfdiag.replay.metrics import StreamScore
 from mfdiag.replay.outputs import BackgroundWriter, Block, DiagnosisWriter
 
-__all__ = ["ReplayOptions", "ReplayResult", "Sink", "replay", "replay_into"]
+__all__ = ["ReplayOptions", "ReplayResult", "Sink", "replay", "replay_into", "replay_many"]
 
 #: rows (steps × agents) per output block
 FLUSH_ROWS = 65536
+#: the most runs :func:`replay_many` steps side by side (their steps are held in memory)
+LANES = 256
 
 
 #: the --rate range: slower or faster than this, a step's sleep is not representable
@@ -208,7 +212,18 @@ def replay_into(
     on_progress: Callable[[int], None] | None = None,
 ) -> ReplayResult:
     """:func:`replay` with the blocks going to ``outputs`` and no metrics.json."""
-    opts = options or ReplayOptions()
+    return _replay_into(source, outputs, options or ReplayOptions(), on_progress, None)
+
+
+def _replay_into(
+    source: Source,
+    outputs: Sink,
+    opts: ReplayOptions,
+    on_progress: Callable[[int], None] | None,
+    results: Iterator[MonitorResult] | None,
+) -> ReplayResult:
+    """The replay loop; ``results``, if given, are the monitor's results for the source's
+    steps, already computed (:func:`replay_many`)."""
     n = source.n_agents
     monitor = Monitor(opts.monitor_params, source.topology)
     score = StreamScore(n)
@@ -238,7 +253,11 @@ def replay_into(
                 if pacer is not None:
                     pacer.wait(step.t_ns)
                 try:
-                    res = monitor.step(step.k - opts.start, step.u, step.y)
+                    res = (
+                        monitor.step(step.k - opts.start, step.u, step.y)
+                        if results is None
+                        else next(results)
+                    )
                 except ValueError as exc:  # e.g. an online calibration the data cannot support
                     raise LogError(f"{source.path}: step {step.k}: {exc}", EXIT_BAD_INPUT) from None
                 # one dot product (~1 µs): NaN and ±inf in either, or absurd sizes, show
@@ -297,6 +316,106 @@ def replay_into(
         "tracking_rmse": _round(score.tracking_rmse()),
     }
     return ReplayResult(metrics, done, error, interrupted, files)
+
+
+def replay_many(
+    sources: Sequence[Source], outputs: Sequence[Sink], options: ReplayOptions | None = None
+) -> list[ReplayResult]:
+    """:func:`replay_into` of every source into its sink, with the same results bit for bit.
+
+    Where the detector and estimator treat each agent alone (:func:`lanes`: they read no
+    graph), runs with the same number of agents and steps are diagnosed side by side by one
+    monitor (its ``runs``), a step of all of them at a time: the cost of a step barely grows with the
+    number of agents, so many short runs (a dataset's scenarios) go many times faster than
+    one by one. Every step of those runs is held in memory until they are done, so this is
+    for short runs; a run whose log is damaged, whose calibration fails or whose diagnosis
+    is not finite is replayed alone, so it stops and says so as :func:`replay` does.
+    """
+    opts = options or ReplayOptions()
+    results: list[ReplayResult | None] = [None] * len(sources)
+    plain = bool(opts.start or opts.end is not None or opts.rate) or not lanes(opts.monitor_params)
+    if plain or len(sources) < 2:
+        return [replay_into(s, o, opts) for s, o in zip(sources, outputs, strict=True)]
+    read = [_read(s) for s in sources]
+    groups: dict[tuple[int, int], list[int]] = {}
+    for r, (steps, error) in enumerate(read):
+        if error is None and steps and all(st.k == k for k, st in enumerate(steps)):
+            groups.setdefault((sources[r].n_agents, len(steps)), []).append(r)
+    for runs in groups.values():
+        for a in range(0, len(runs), LANES):
+            chunk = runs[a : a + LANES]
+            for r, res in _lanes([read[r][0] for r in chunk], sources[chunk[0]], opts, chunk):
+                again = dataclasses.replace(sources[r], steps=iter(read[r][0]))
+                results[r] = _replay_into(again, outputs[r], opts, None, iter(res))
+    for r, result in enumerate(results):
+        if result is None:  # alone, as replay would: the same steps, then the same error
+            again = dataclasses.replace(sources[r], steps=_again(*read[r]))
+            results[r] = _replay_into(again, outputs[r], opts, None, None)
+    return [r for r in results if r is not None]
+
+
+def _read(source: Source) -> tuple[list[LogStep], LogError | None]:
+    steps: list[LogStep] = []
+    try:
+        steps.extend(source.steps)
+    except LogError as exc:
+        return steps, exc
+    return steps, None
+
+
+def _again(steps: list[LogStep], error: LogError | None) -> Iterator[LogStep]:
+    yield from steps
+    if error is not None:
+        raise error
+
+
+def _lanes(
+    steps: list[list[LogStep]], first: Source, opts: ReplayOptions, ids: list[int]
+) -> list[tuple[int, list[MonitorResult]]]:
+    """The monitor's results for runs of equal length side by side, by run id; runs whose
+    calibration fails or whose diagnosis is not finite are left out (replayed alone)."""
+    while len(ids) > 1:
+        try:
+            return list(zip(ids, _side_by_side(steps, first, opts), strict=True))
+        except _LeaveOut as exc:
+            keep = [i for i in range(len(ids)) if i not in exc.runs]
+            steps, ids = [steps[i] for i in keep], [ids[i] for i in keep]
+        except ValueError:  # a failure not tied to one run: every run alone
+            return []
+    return []
+
+
+class _LeaveOut(Exception):
+    def __init__(self, runs: set[int]) -> None:
+        self.runs = runs
+
+
+#: above this a diagnosis may overflow where replay's check (a dot product) would say so
+_HUGE = 1e150
+
+
+def _side_by_side(
+    steps: list[list[LogStep]], first: Source, opts: ReplayOptions
+) -> list[list[MonitorResult]]:
+    n, runs = first.n_agents, len(steps)
+    monitor = Monitor(opts.monitor_params, first.topology, runs=runs)
+    out: list[list[MonitorResult]] = [[] for _ in range(runs)]
+    cuts = [slice(r * n, (r + 1) * n) for r in range(runs)]
+    for k in range(len(steps[0])):
+        u = np.concatenate([s[k].u for s in steps])
+        y = np.concatenate([s[k].y for s in steps])
+        try:
+            res = monitor.step(k, u, y)
+        except Uncalibrable as exc:
+            raise _LeaveOut(set(exc.systems)) from None
+        size = np.maximum(np.abs(res.residual), np.abs(res.fault_estimate))
+        bad = ~(size <= _HUGE)  # NaN too
+        if bad.any():
+            raise _LeaveOut({int(i) // n for i in np.flatnonzero(bad)})
+        for r, c in enumerate(cuts):
+            out[r].append(MonitorResult(k, res.residual[c], res.threshold, res.alarm[c],
+                                        res.fault_estimate[c], res.ready))  # fmt: skip
+    return out
 
 
 def _merge(*per_method: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:

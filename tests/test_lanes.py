@@ -1,0 +1,151 @@
+"""Runs side by side (Monitor's ``runs``, ``calibrate(systems=…)``, ``replay_many``): every
+run's calibration, diagnosis and metrics equal those of the run alone, bit for bit; runs
+that cannot share (a failed calibration, a diagnosis that is not finite, a damaged log)
+are replayed alone and stop as ``replay`` does."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mfdiag.datasets.scenario import Scenario, simulate
+from mfdiag.exits import EXIT_DAMAGED_LOG
+from mfdiag.logs import LogError, LogStep, Source
+from mfdiag.pipeline.lfd import LFDParams, calibrate
+from mfdiag.pipeline.monitor import Monitor, MonitorParams, lanes
+from mfdiag.pipeline.topology import Topology
+from mfdiag.replay import engine
+from mfdiag.replay.engine import ReplayOptions, replay_into, replay_many
+from mfdiag.replay.outputs import Block
+
+PAPER = Scenario.paper()
+STEPS = 260
+
+
+@pytest.fixture(scope="module")
+def runs() -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(u, y, true fault) of five runs of the paper's system: other seeds and noise."""
+    out = []
+    for seed, sigma in ((0, 0.0), (1, 0.01), (2, 0.02), (3, 0.01), (4, 0.05)):
+        r = simulate(dataclasses.replace(PAPER, n_steps=STEPS, seed=seed, noise_std=sigma))
+        out.append((r.u, r.y, r.fault))
+    return out
+
+
+def _part(cal: LFDParams, g: int, n: int) -> LFDParams:
+    fields = ("structure", "coef", "u_low", "u_high", "y_low", "y_high", "scale", "sim_scale",
+              "channel_scale", "threshold")  # fmt: skip
+    return dataclasses.replace(cal, **{f: getattr(cal, f)[g * n : (g + 1) * n] for f in fields})
+
+
+@pytest.mark.parametrize("agents", [3, 1])
+def test_systems_side_by_side_calibrate_as_alone(runs: list, agents: int) -> None:
+    us = [u[:, :agents] for u, _, _ in runs]
+    ys = [y[:, :agents] for _, y, _ in runs]
+    p = LFDParams(skip=10)
+    alone = [calibrate([(u[:150], y[:150])], p) for u, y in zip(us, ys, strict=True)]
+    together = calibrate([(np.hstack([u[:150] for u in us]), np.hstack([y[:150] for y in ys]))],
+                         p, systems=len(us))  # fmt: skip
+    assert [_part(together, g, agents) for g in range(len(us))] == alone
+    with pytest.raises(ValueError, match="systems of equal size"):
+        calibrate([(us[0], ys[0])], p, systems=2 * agents)
+
+
+def test_monitor_runs_equal_monitors_alone(runs: list) -> None:
+    """Online calibration (the default LFD) and a file calibration, tiled over the runs."""
+    topo = Topology.paper()
+    u = np.hstack([r[0] for r in runs])
+    y = np.hstack([r[1] for r in runs])
+    cal = calibrate([(runs[0][0], runs[0][1])])
+    for lfd in (LFDParams(), cal):
+        p = MonitorParams(detector="lfd", estimator="lfd", lfd=lfd)
+        many = Monitor(p, topo, runs=len(runs))
+        assert many.n_agents == 3 * len(runs)
+        res = [many.step(k, u[k], y[k]) for k in range(STEPS)]
+        assert res[-1].ready and res[-1].alarm.any()  # a diagnosis, not zeros
+        for r, (ur, yr, _) in enumerate(runs):
+            one, c = Monitor(p, topo), slice(3 * r, 3 * r + 3)
+            for k in range(STEPS):
+                a, b = one.step(k, ur[k], yr[k]), res[k]
+                assert (a.ready, a.threshold) == (b.ready, b.threshold)
+                for f in ("residual", "alarm", "fault_estimate"):
+                    np.testing.assert_array_equal(getattr(a, f), getattr(b, f)[c])
+
+
+def test_methods_that_read_the_graph_cannot_share() -> None:
+    paper = MonitorParams()
+    assert not lanes(paper) and lanes(MonitorParams(detector="lfd", estimator="lfd"))
+    with pytest.raises(ValueError, match="cannot step several runs"):
+        Monitor(paper, Topology.paper(), runs=2)
+
+
+class _Keep:
+    def __init__(self) -> None:
+        self.blocks: list[Block] = []
+
+    def write(self, b: Block) -> None:
+        self.blocks.append(b)
+
+    def close(self) -> tuple[Path, ...]:
+        return ()
+
+
+def _source(u: np.ndarray, y: np.ndarray, fault: np.ndarray, damaged_at: int | None) -> Source:
+    def steps() -> Iterator[LogStep]:
+        for k in range(len(u)):
+            if k == damaged_at:
+                raise LogError("log.mcap: chunk 3: CRC mismatch", EXIT_DAMAGED_LOG)
+            st = LogStep(k, k * 10**7, u[k], y[k], 0.0)
+            st.fault, st.faulty, st.output = fault[k], fault[k] != 0, y[k]
+            yield st
+
+    return Source(path=Path("log.mcap"), kind="mcap", n_agents=3, topology=Topology.paper(),
+                  metadata={}, steps=steps(), progress=lambda: (0, 0), has_truth=True)  # fmt: skip
+
+
+@pytest.mark.parametrize("detector", ["lfd", "mf-dsmo"])
+def test_replay_many_equals_replay_alone(
+    runs: list, detector: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Five healthy-to-faulty runs plus one whose calibration window overflows, one that
+    turns non-finite after it, and one damaged part-way: each result and each block is
+    replay_into's of that source alone (LFD steps the rest side by side; the paper's
+    detector replays every run alone)."""
+    u0, y0, f0 = runs[0]
+    bad_cal, bad_late = y0.copy(), y0.copy()
+    bad_cal[40:60, 1] = 1e300  # the online calibration fits no model to this
+    bad_late[200, 2] = np.nan
+    cases = [(u, y, f, None) for u, y, f in runs]
+    cases += [(u0, bad_cal, f0, None), (u0, bad_late, f0, None), (u0, y0, f0, 220)]
+    opts = ReplayOptions(detector=detector, estimator=detector if detector == "lfd" else "ref28",
+                         score_from=101)  # fmt: skip
+    sinks, shared = [_Keep() for _ in cases], []
+    real = engine._side_by_side
+
+    def spy(steps: list, *args: object) -> object:
+        shared.append(len(steps))
+        return real(steps, *args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(engine, "_side_by_side", spy)
+    got = replay_many([_source(*c) for c in cases], sinks, opts)
+    monkeypatch.undo()
+    for c, sink, res in zip(cases, sinks, got, strict=True):
+        alone = _Keep()
+        want = replay_into(_source(*c), alone, opts)
+        assert (res.metrics, res.steps) == (want.metrics, want.steps)
+        assert str(res.error) == str(want.error)
+        assert len(sink.blocks) == len(alone.blocks) == 1
+        for key, v in alone.blocks[0].items():
+            np.testing.assert_array_equal(sink.blocks[0][key], v)
+    assert all(r.error is None and r.metrics["complete"] for r in got[:5])
+    errors = [str(r.error) for r in got[-3:]]
+    assert "CRC" in errors[2]
+    if detector == "lfd":  # the damaged log is never shared; the other two are left out
+        assert shared == [7, 6, 5]
+        assert "no data model fits" in errors[0] and "not finite" in errors[1]
+    else:
+        assert shared == []
