@@ -222,11 +222,14 @@ def _score_one(
         w.write(step)
     w.close()
     figures: dict[str, dict[str, Any]] = {}
+    # the log is read once; every pair replays the same steps (as many readers would give)
+    log = open_log(logdir / "log.mcap")
+    steps = list(log.steps)
     for det, est in RUNS:
         rep_dir = out / "replays" / s.label / f"{det}+{est}"
         opts = ReplayOptions(detector=det, estimator=est, score_from=score_from,
                              background_writer=False, monitor=monitor)  # fmt: skip
-        res = replay(open_log(logdir / "log.mcap"), rep_dir, opts)
+        res = replay(dataclasses.replace(log, steps=iter(steps)), rep_dir, opts)
         if res.interrupted:  # a cut-short replay's metrics must never reach a scorecard
             raise KeyboardInterrupt
         if res.error is not None:

@@ -122,17 +122,17 @@ def test_terms_continue_along_their_tangent_outside_the_range() -> None:
     lags = np.zeros((8, 1))
     lags[:2] = 1.25  # u(k-1), u(k-2) a quarter of the range above it
     x_lags = np.full((3, 1), 2.5)
-    row = phi(x_lags, lags, lo, hi, ylo, yhi)[:, 0]
+    row = phi(x_lags, lags, lo, hi, ylo, yhi)[0]
     t = dict(zip(TERMS, row, strict=True))
     assert t["u1"] == 1.25  # linear terms are not clipped
     assert t["ū1²"] == pytest.approx(1.0 + 2 * 1.0 * 0.25)  # f(1) + f'(1)·0.25
     assert t["x̄1²"] == pytest.approx(4.0 + 2 * 2.0 * 0.5)
     assert t["ū1·x̄1"] == pytest.approx(2.0 + 2.0 * 0.25 + 1.0 * 0.5)
     # inside the range the terms are the plain products
-    inside = dict(zip(TERMS, phi(x_lags * 0.6, lags * 0.4, lo, hi, ylo, yhi)[:, 0], strict=True))
+    inside = dict(zip(TERMS, phi(x_lags * 0.6, lags * 0.4, lo, hi, ylo, yhi)[0], strict=True))
     assert inside["ū1·x̄1²"] == pytest.approx(0.5 * 1.5**2)
     # x beyond the range plus one width (2.0) is held there, at every lag
-    far = dict(zip(TERMS, phi(x_lags * 3.6, lags, lo, hi, ylo, yhi)[:, 0], strict=True))
+    far = dict(zip(TERMS, phi(x_lags * 3.6, lags, lo, hi, ylo, yhi)[0], strict=True))
     assert far["x1"] == far["x3"] == 4.0
 
 

@@ -245,8 +245,10 @@ def _evidence_step(
     # (L5)
     score = a.max(axis=0) / thr
     on = st.on
-    # (L6): ℓ = ln N(d; 0, s²) - ln N(d; μ_f, σ_f²), judged by the fault model so far
     s2 = s_sim * s_sim
+    if not on.any():  # no alarm to hold or clear (most steps): what the rest gives then
+        return _Evidence(m, e, score > 1.0, np.zeros_like(d), d.copy(), s2), a, score
+    # (L6): ℓ = ln N(d; 0, s²) - ln N(d; μ_f, σ_f²), judged by the fault model so far
     fvar = np.maximum(st.var, s2)
     ratio = fvar / s2
     log_ratio = np.log(ratio)
@@ -345,8 +347,7 @@ def _calibrate(
     rng = (u_all.min(axis=1), u_all.max(axis=1), y_all.min(axis=1), y_all.max(axis=1))
     lo, hi, ylo, yhi = (v[:, None] for v in rng)
     lags = [lag_matrix(v) for v in us]  # (LMAX, M, K)
-    rows = [np.ascontiguousarray(phi(lag_matrix(v)[:XMAX, :, LMAX:], lg[:, :, LMAX:],
-                                     lo, hi, ylo, yhi).transpose(1, 2, 0))
+    rows = [phi(lag_matrix(v)[:XMAX, :, LMAX:], lg[:, :, LMAX:], lo, hi, ylo, yhi)
             for v, lg in zip(ys, lags, strict=True)]  # (M, K - LMAX, T)  # fmt: skip
     targets = [v[:, LMAX:] for v in ys]
     in_fold = [[s for s, f in enumerate(fold) if f == j] for j in range(FOLDS)]
@@ -517,7 +518,7 @@ def lfd_step(p: LFDParams, s: LFDState, u: Array, y: Array) -> tuple[LFDState, L
     w, ulo, uhi, ylo, yhi, sc, s_sim, q, thr = s.model
     # (L1)-(L2): d(k) = y(k) - ŷ(k) from x(k-1) and the inputs before k
     # summed along a contiguous last axis: the same sums for any number of agents
-    y_hat = (w * np.ascontiguousarray(phi(s.x_lags, s.u_lags, ulo, uhi, ylo, yhi).T)).sum(axis=-1)
+    y_hat = (w * phi(s.x_lags, s.u_lags, ulo, uhi, ylo, yhi)).sum(axis=-1)
     d = y - y_hat
     if k < s.ready_from:
         return s, _not_ready(s, u, y)

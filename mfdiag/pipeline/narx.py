@@ -36,7 +36,7 @@ LMAX = 8
 #: the longest output memory of any structure (na of (L1))
 XMAX = 3
 #: the regressors φ of (L1); a bar marks a term continued linearly outside the calibration
-#: range (:func:`nonlinear`)
+#: range (:func:`phi`)
 TERMS: tuple[str, ...] = (
     "1", *(f"x{j}" for j in range(1, XMAX + 1)), *(f"u{j}" for j in range(1, LMAX + 1)),
     "ū1²", "ū2²", "ū1·x̄1", "x̄1²", "ū1·x̄1²",
@@ -66,43 +66,52 @@ RIDGE = 1e-6
 EXTRAPOLATE = 1.0
 
 
+def clip(v: Array, lo: Array | float, hi: Array | float) -> Array:
+    """``np.clip(v, lo, hi)`` (the same values, NaN kept) as two ufunc calls, a third of
+    np.clip's cost on the few-element arrays of a replay step."""
+    return np.minimum(np.maximum(v, lo), hi)
+
+
 def held(v: Array, lo: Array | float, hi: Array | float) -> Array:
     """The fed-back regressor x held inside its calibration range [lo, hi] widened by
     ``EXTRAPOLATE`` of its width on each side, so a simulation of (L1) whose slope in x at
     the edge of the data exceeds 1 cannot diverge; the inputs are not held (no feedback)."""
     margin = EXTRAPOLATE * (np.asarray(hi) - np.asarray(lo))
-    return np.clip(v, lo - margin, hi + margin)
+    return clip(v, lo - margin, hi + margin)
 
 
 def square(v: Array, lo: Array | float, hi: Array | float) -> Array:
     """v² inside [lo, hi], continued along its tangent outside: c² + 2c(v - c), c = v clipped."""
-    c = np.clip(v, lo, hi)
+    c = clip(v, lo, hi)
     return c * c + 2 * c * (v - c)
-
-
-def nonlinear(u1: Array, u2: Array, x: Array, lo: Array, hi: Array, ylo: Array, yhi: Array,
-               ) -> tuple[Array, ...]:  # fmt: skip
-    """The nonlinear terms of φ: inside the calibration range as written, outside it
-    continued along their tangent at its edge, f(ū, x̄) + ∇f(ū, x̄)·(u - ū, x - x̄) with ū,
-    x̄ the values clipped to the range. So (L1) extrapolates linearly with the slope it has
-    at the edge of its data (continuous with its first derivative there)."""
-    a, c = np.clip(u1, lo, hi), np.clip(x, ylo, yhi)
-    da, dc = u1 - a, x - c
-    return (
-        square(u1, lo, hi),  # ū1²
-        square(u2, lo, hi),  # ū2²
-        a * c + c * da + a * dc,  # ū1·x̄1
-        square(x, ylo, yhi),  # x̄1²
-        a * c * c + c * c * da + 2 * a * c * dc,  # ū1·x̄1²
-    )
 
 
 def phi(x_lags: Array, u_lags: Array, lo: Array, hi: Array, ylo: Array, yhi: Array) -> Array:
     """φ of (L1) for every agent (or sample): x_lags (XMAX, …) and u_lags (LMAX, …), row
-    j-1 holding lag j, the ranges broadcasting against the rest -> (len(TERMS), …)."""
-    x_lags = held(x_lags, ylo, yhi)
-    nl = nonlinear(u_lags[0], u_lags[1], x_lags[0], lo, hi, ylo, yhi)
-    return np.concatenate([np.ones_like(x_lags[:1]), x_lags, u_lags, np.stack(nl)])
+    j-1 holding lag j, the ranges broadcasting against the rest -> (…, len(TERMS)), the
+    terms along the last axis.
+
+    The nonlinear terms are as written inside the calibration range and continued along
+    their tangent at its edge outside it, f(ū, x̄) + ∇f(ū, x̄)·(u - ū, x - x̄) with ū, x̄ the
+    values clipped to the range (v² so is :func:`square`). So (L1) extrapolates linearly
+    with the slope it has at the edge of its data (continuous with its first derivative
+    there)."""
+    x = held(x_lags, ylo, yhi)
+    u1, u2 = u_lags[0], u_lags[1]
+    a, b, c = clip(u1, lo, hi), clip(u2, lo, hi), clip(x[0], ylo, yhi)
+    da, dc = u1 - a, x[0] - c
+    out = np.empty((*np.broadcast_shapes(x.shape[1:], u1.shape), len(TERMS)))
+    t = TERM_INDEX
+    out[..., t["1"]] = 1.0
+    last = (*range(1, x.ndim), 0)  # the lag axis last
+    out[..., t["x1"] : t["x1"] + XMAX] = x.transpose(last)
+    out[..., t["u1"] : t["u1"] + LMAX] = u_lags.transpose(last)
+    out[..., t["ū1²"]] = a * a + 2 * a * da
+    out[..., t["ū2²"]] = b * b + 2 * b * (u2 - b)
+    out[..., t["ū1·x̄1"]] = a * c + c * da + a * dc
+    out[..., t["x̄1²"]] = c * c + 2 * c * dc
+    out[..., t["ū1·x̄1²"]] = a * c * c + c * c * da + 2 * a * c * dc
+    return out
 
 
 def lag_matrix(u: Array) -> Array:
@@ -155,21 +164,21 @@ def simulate(w: Array, y: Array, lags: Array, rng: tuple[Array, Array, Array, Ar
     w1, w2, w3, wux, wxx, wuxx = (
         w[:, t[name]] for name in ("x1", "x2", "x3", "ū1·x̄1", "x̄1²", "ū1·x̄1²")
     )
-    ua = np.clip(lags[0], lo, hi)
+    ua = clip(lags[0], lo, hi)
     du = lags[0] - ua
     ua, du, base = (np.ascontiguousarray(v.T) for v in (ua, du, base))  # (K, M)
     ylo, yhi = ylo[:, 0], yhi[:, 0]
     margin = EXTRAPOLATE * (yhi - ylo)
     xlo, xhi = ylo - margin, yhi + margin
     # x(k-1), x(k-2), x(k-3), held
-    x1, x2, x3 = (np.clip(y[:, LMAX - j], xlo, xhi) for j in (1, 2, 3))
+    x1, x2, x3 = (clip(y[:, LMAX - j], xlo, xhi) for j in (1, 2, 3))
     out = np.empty((y.shape[1] - LMAX, y.shape[0]))
     for k in range(LMAX, y.shape[1]):
-        a, c, dk = ua[k], np.clip(x1, ylo, yhi), du[k]
+        a, c, dk = ua[k], clip(x1, ylo, yhi), du[k]
         dc = x1 - c
         x = (base[k] + w1 * x1 + w2 * x2 + w3 * x3 + wux * (a * c + c * dk + a * dc)
              + wxx * (c * c + 2 * c * dc)
              + wuxx * (a * c * c + c * c * dk + 2 * a * c * dc))  # fmt: skip
         out[k - LMAX] = x
-        x1, x2, x3 = np.clip(x, xlo, xhi), x1, x2
+        x1, x2, x3 = clip(x, xlo, xhi), x1, x2
     return y[:, LMAX:] - out.T

@@ -325,11 +325,12 @@ def replay_many(
 
     Where the detector and estimator treat each agent alone (:func:`lanes`: they read no
     graph), runs with the same number of agents and steps are diagnosed side by side by one
-    monitor (its ``runs``), a step of all of them at a time: the cost of a step barely grows with the
-    number of agents, so many short runs (a dataset's scenarios) go many times faster than
-    one by one. Every step of those runs is held in memory until they are done, so this is
-    for short runs; a run whose log is damaged, whose calibration fails or whose diagnosis
-    is not finite is replayed alone, so it stops and says so as :func:`replay` does.
+    monitor (its ``runs``), a step of all of them at a time: the cost of a step barely grows
+    with the number of agents, so many short runs (a dataset's scenarios) go many times
+    faster than one by one. Every step of those runs is held in memory until they are done,
+    so this is for short runs; a run whose log is damaged, whose calibration fails or whose
+    diagnosis is not finite is replayed alone, so it stops and says so as :func:`replay`
+    does.
     """
     opts = options or ReplayOptions()
     results: list[ReplayResult | None] = [None] * len(sources)
