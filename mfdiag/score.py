@@ -167,8 +167,9 @@ def score(
     """Simulate and replay every scenario; the scorecard as a dict (docs/score.md).
 
     ``monitor`` is the one parameter set of every method (default: ``MonitorParams()``).
-    ``workers`` processes run the scenarios (and first the calibrations); the scorecard
-    does not depend on how many (a test).
+    ``workers`` processes run the scenarios, each with all its seeds (and first the
+    calibrations); the scorecard does not depend on how many (a test). ``progress`` is
+    called as each scenario finishes.
     """
     base_monitor = monitor or MonitorParams()
     first: dict[tuple[str, float], SuiteScenario] = {}
@@ -176,9 +177,21 @@ def score(
         first.setdefault((s.base, s.noise_std), s)
     jobs = [(s, base_monitor) for s in first.values()]
     calibrations = dict(zip(first, _ordered(calibrated, jobs, workers), strict=True))
-    tasks = [(s, out, score_from, calibrations[(s.base, s.noise_std)]) for s in scenarios]
-    labels = [s.label for s in scenarios]
-    rows = [r for rs in _ordered(_score_one, tasks, workers, progress, labels) for r in rs]
+    groups: dict[str, list[SuiteScenario]] = {}  # a scenario's seeds, in suite order
+    for s in scenarios:
+        groups.setdefault(s.name, []).append(s)
+    tasks = [(g, out, score_from, calibrations[(g[0].base, g[0].noise_std)])
+             for g in groups.values()]  # fmt: skip
+    labels = [g[0].label if len(g) == 1 else f"{g[0].name} ({len(g)} seeds)"
+              for g in groups.values()]  # fmt: skip
+    # the longest first, so that no worker is left with one at the end
+    cost = [len(g) * (g[0].scenario.topology.n_agents + 5) * g[0].scenario.n_steps
+            for g in groups.values()]  # fmt: skip
+    order = sorted(range(len(tasks)), key=lambda i: -cost[i])
+    done = _ordered(_score_scenario, [tasks[i] for i in order], workers, progress,
+                    [labels[i] for i in order])  # fmt: skip
+    by_task = dict(zip(order, done, strict=True))
+    rows = [r for i in range(len(tasks)) for r in by_task[i]]
     return {
         "mfdiag_version": __version__,
         "score_from": score_from,
@@ -209,48 +222,57 @@ def _ordered(
     return out
 
 
-def _score_one(
-    s: SuiteScenario, out: Path, score_from: int, monitor: MonitorParams
+def _score_scenario(
+    runs: list[SuiteScenario], out: Path, score_from: int, monitor: MonitorParams
 ) -> list[dict[str, Any]]:
-    """One scenario: its log, every pair's replay, its rows of the scorecard."""
+    """One scenario over its seeds: their logs, every pair's replays, their rows of the
+    scorecard. Each pair replays the seeds' logs through :func:`replay_all`, so a pair that
+    treats each agent alone (LFD) diagnoses the seeds side by side; each log is read once."""
     from mfdiag.logs import LogWriter, open_log
-    from mfdiag.replay.engine import ReplayOptions, replay
+    from mfdiag.replay.engine import ReplayOptions, replay_all
 
-    logdir = out / "logs" / s.label
-    w = LogWriter(logdir, s.scenario.log_meta("mf-dsmc"))
-    for step in closed_loop(s.scenario):
-        w.write(step)
-    w.close()
-    figures: dict[str, dict[str, Any]] = {}
-    # the log is read once; every pair replays the same steps (as many readers would give)
-    log = open_log(logdir / "log.mcap")
-    steps = list(log.steps)
+    logs, steps = [], []
+    for s in runs:
+        w = LogWriter(out / "logs" / s.label, s.scenario.log_meta("mf-dsmc"))
+        for step in closed_loop(s.scenario):
+            w.write(step)
+        w.close()
+        logs.append(open_log(out / "logs" / s.label / "log.mcap"))
+        steps.append(list(logs[-1].steps))  # every pair replays the same steps
+    figures: list[dict[str, dict[str, Any]]] = [{} for _ in runs]
     for det, est in RUNS:
-        rep_dir = out / "replays" / s.label / f"{det}+{est}"
+        dirs = [out / "replays" / s.label / f"{det}+{est}" for s in runs]
         opts = ReplayOptions(detector=det, estimator=est, score_from=score_from,
                              background_writer=False, monitor=monitor)  # fmt: skip
-        res = replay(dataclasses.replace(log, steps=iter(steps)), rep_dir, opts)
-        if res.interrupted:  # a cut-short replay's metrics must never reach a scorecard
-            raise KeyboardInterrupt
-        if res.error is not None:
-            raise ValueError(f"{s.name}: {res.error}")
-        m = res.metrics["methods"]
-        if det not in figures:
-            d = m[det]
-            figures[det] = {k: d.get(k) for k in DETECTION if k != "isolation"}
-            figures[det]["isolation"] = _isolation(
-                rep_dir / "estimates.parquet", logdir / "log.parquet", s.scenario, score_from
+        sources = [
+            dataclasses.replace(g, steps=iter(st)) for g, st in zip(logs, steps, strict=True)
+        ]
+        results = replay_all(sources, dirs, opts)
+        for s, fig, rep_dir, res in zip(runs, figures, dirs, results, strict=True):
+            if res.interrupted:  # a cut-short replay's metrics must never reach a scorecard
+                raise KeyboardInterrupt
+            if res.error is not None:
+                raise ValueError(f"{s.name}: {res.error}")
+            m = res.metrics["methods"]
+            if det not in fig:
+                d = m[det]
+                fig[det] = {k: d.get(k) for k in DETECTION if k != "isolation"}
+                fig[det]["isolation"] = _isolation(rep_dir / "estimates.parquet",
+                                                   out / "logs" / s.label / "log.parquet",
+                                                   s.scenario, score_from)  # fmt: skip
+            # an actuator fault is not in output units: no estimator is scored against it
+            actuator = s.scenario.fault is not None and s.scenario.fault.entry == "actuator"
+            rmse, rms = m[est]["estimation_rmse"], m[est]["fault_rms"]
+            fig.setdefault(est, {}).update(
+                estimation_rmse=None if actuator else rmse,
+                relative_rmse=None if actuator or not rms else round(rmse / rms, 4),
             )
-        # an actuator fault is not in output units: no estimator is scored against it
-        actuator = s.scenario.fault is not None and s.scenario.fault.entry == "actuator"
-        rmse, rms = m[est]["estimation_rmse"], m[est]["fault_rms"]
-        figures.setdefault(est, {}).update(
-            estimation_rmse=None if actuator else rmse,
-            relative_rmse=None if actuator or not rms else round(rmse / rms, 4),
-        )
-    info = {"scenario": s.name, "seed": s.seed, "fault": s.fault, "base": s.base,
-            "noise_std": s.noise_std}  # fmt: skip
-    return [{**info, "method": method, **figures[method]} for method in METHODS]
+    rows = []
+    for s, fig in zip(runs, figures, strict=True):
+        info = {"scenario": s.name, "seed": s.seed, "fault": s.fault, "base": s.base,
+                "noise_std": s.noise_std}  # fmt: skip
+        rows += [{**info, "method": method, **fig[method]} for method in METHODS]
+    return rows
 
 
 def calibrated(s: SuiteScenario, monitor: MonitorParams) -> MonitorParams:

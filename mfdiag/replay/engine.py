@@ -37,7 +37,15 @@ from mfdiag.pipeline.registry import Uncalibrable
 from mfdiag.replay.metrics import StreamScore
 from mfdiag.replay.outputs import BackgroundWriter, Block, DiagnosisWriter
 
-__all__ = ["ReplayOptions", "ReplayResult", "Sink", "replay", "replay_into", "replay_many"]
+__all__ = [
+    "ReplayOptions",
+    "ReplayResult",
+    "Sink",
+    "replay",
+    "replay_all",
+    "replay_into",
+    "replay_many",
+]
 
 #: rows (steps × agents) per output block
 FLUSH_ROWS = 65536
@@ -188,18 +196,36 @@ def replay(
     metrics then cover every step before it, and the result says why it stopped.
     """
     opts = options or ReplayOptions()
-    meta = {
+    background = opts.background_writer and BackgroundWriter.available()
+    writer = (BackgroundWriter if background else DiagnosisWriter)(
+        out, source.n_agents, opts.detector, _meta(source, opts)
+    )
+    return _with_metrics(replay_into(source, writer, opts, on_progress), out)
+
+
+def replay_all(
+    sources: Sequence[Source], outs: Sequence[Path], options: ReplayOptions | None = None
+) -> list[ReplayResult]:
+    """:func:`replay` of every source into its directory, through :func:`replay_many` (runs
+    side by side where the methods allow it), the outputs written in this process."""
+    opts = options or ReplayOptions()
+    sinks = [DiagnosisWriter(out, s.n_agents, opts.detector, _meta(s, opts))
+             for s, out in zip(sources, outs, strict=True)]  # fmt: skip
+    results = replay_many(sources, sinks, opts)
+    return [_with_metrics(r, out) for r, out in zip(results, outs, strict=True)]
+
+
+def _meta(source: Source, opts: ReplayOptions) -> dict[str, str]:
+    return {
         "mfdiag_version": __version__,
         "log": str(source.path),
         "detector": opts.detector,
         "estimator": opts.estimator,
         "monitor": json.dumps(to_dict(opts.monitor)),
     }
-    background = opts.background_writer and BackgroundWriter.available()
-    writer = BackgroundWriter if background else DiagnosisWriter
-    result = replay_into(
-        source, writer(out, source.n_agents, opts.detector, meta), opts, on_progress
-    )
+
+
+def _with_metrics(result: ReplayResult, out: Path) -> ReplayResult:
     path = out / "metrics.json"
     write_text(path, json.dumps(result.metrics, indent=2, allow_nan=False) + "\n")
     return dataclasses.replace(result, files=(*result.files, path))
