@@ -137,10 +137,13 @@ def test_ctrl_c_on_follow_exits_130_with_valid_outputs(tmp_path: Path, signame: 
         [*exe, "simulate", "--out", str(tmp_path / "s"), "--realtime", "--period", "0.01"],
         env=env, stderr=subprocess.DEVNULL,
     )  # fmt: skip
+    # a shell's background job ignores SIGINT, and a child keeps that; a terminal's Ctrl-C
+    # reaches a process that has the default handler, so the replay gets that one
     rep = subprocess.Popen(
         [*exe, "replay", str(tmp_path / "s" / "log.mcap"), "--follow", "--out",
          str(tmp_path / "out")],
         env=env, stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
     # replaying: its background writer is running (Linux). A start-up helper process (a
     # library probing the system) can be a child for a moment: wait for one that stays
