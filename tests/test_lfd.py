@@ -4,6 +4,7 @@ alarms that follow a fault's level, and the `mfdiag calibrate` command."""
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -245,6 +246,14 @@ def test_calibrate_command(tmp_path: Path) -> None:
         code, _, err = _cli("replay", str(tmp_path / "h101" / "log.mcap"), "--params", str(out),
                             "--out", str(tmp_path / "rep"), "--quiet", *flags)  # fmt: skip
         assert code == 0, err
+        metrics = json.loads((tmp_path / "rep" / "metrics.json").read_text())
+        assert metrics["calibration"] == {flags[1] if flags else "lfd": "file"}
+    # without a calibration file the default calibrates online, and replay says so
+    code, text, err = _cli("replay", str(tmp_path / "h101" / "log.mcap"), "--json",
+                           "--out", str(tmp_path / "online"))  # fmt: skip
+    assert code == 0, err
+    assert json.loads(text)["calibration"] == {"lfd": "online"}
+    assert "lfd calibrated online" in err and "mfdiag calibrate" in err
 
 
 def test_calibrate_refuses_faulty_or_short_logs(tmp_path: Path) -> None:

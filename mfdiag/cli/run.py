@@ -235,6 +235,14 @@ def replay(
             f'"{source.integrity}")',
             err=True,
         )
+    online = [name for name, how in result.metrics["calibration"].items() if how == "online"]
+    if online and not quiet and result.metrics["complete"]:  # an error stays one line
+        typer.echo(
+            f"mfdiag replay: note: {' and '.join(online)} calibrated online on this log's first "
+            "steps, so the false-alarm rate is only roughly the one asked (metrics.json: "
+            '"calibration"); calibrate on fault-free logs (mfdiag calibrate) and pass --params',
+            err=True,
+        )
     if result.metrics["unaligned_messages"]:
         typer.echo(
             f"mfdiag replay: note: {result.metrics['unaligned_messages']} messages dropped: "

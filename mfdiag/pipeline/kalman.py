@@ -365,7 +365,13 @@ def _fault(r: KFResult) -> Array:
 
 
 _COMMON: dict[str, Any] = dict(
-    tables=("kf",), params=(KFParams,), init=_init, step=_step, uses_graph=False, per_step=False
+    tables=("kf",),
+    params=(KFParams,),
+    init=_init,
+    step=_step,
+    uses_graph=False,
+    per_step=False,
+    calibrated=lambda p: p[0].calibrated,
 )
 METHODS = (
     Method(

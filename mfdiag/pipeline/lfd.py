@@ -597,7 +597,7 @@ def _common() -> dict[str, Any]:
         return lfd_step(params[0], state, x.u, x.y)
 
     return dict(tables=("lfd",), params=(LFDParams,), init=init, step=step, uses_graph=False,
-                init_lanes=init_lanes,
+                init_lanes=init_lanes, calibrated=lambda p: p[0].calibrated,
                 per_step=False, equations="(L1)-(L7), docs/methods.md")  # fmt: skip
 
 

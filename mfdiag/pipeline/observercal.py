@@ -121,5 +121,6 @@ METHODS = (
         summary="ablation: MF-DSMO's residual against a level calibrated on normal operation",
         equations="(29)-(42) residual, (43) against h for far on fault-free data",
         per_step=False,
+        calibrated=lambda p: p[1].level > 0,
     ),
 )

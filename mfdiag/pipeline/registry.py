@@ -144,6 +144,10 @@ class Method:
     """Whether the method reads the communication graph (else only each agent's data)."""
     per_step: bool = True
     """Whether its parameters act from step to step (DDPG can tune them per step)."""
+    calibrated: Callable[[Any], bool] | None = None
+    """For a method that learns from normal operation: whether its parameter tables hold a
+    calibration (from ``mfdiag calibrate``); if not, it calibrates online over a warm-up of
+    the log itself (said in metrics.json ``calibration`` and by ``replay``)."""
     init_lanes: Callable[[Any, Any, int], Any] | None = None
     """For a method whose every step treats each agent alone: ``init_lanes(params,
     topology, runs)``, the state of ``runs`` runs of the topology's system side by side as

@@ -33,7 +33,7 @@ from mfdiag.pipeline.monitor import (
     MonitorResult,
     lanes,
 )
-from mfdiag.pipeline.registry import Uncalibrable
+from mfdiag.pipeline.registry import Uncalibrable, get
 from mfdiag.replay.metrics import StreamScore
 from mfdiag.replay.outputs import BackgroundWriter, Block, DiagnosisWriter
 
@@ -328,6 +328,7 @@ def _replay_into(
         "topology": source.topology_source,
         "integrity": source.integrity,
         "unaligned_messages": source.unaligned(),
+        "calibration": calibration(opts.monitor_params),
         "detector": opts.detector,
         "estimator": opts.estimator,
         "methods": _merge(
@@ -442,6 +443,17 @@ def _side_by_side(
         for r, c in enumerate(cuts):
             out[r].append(MonitorResult(k, res.residual[c], res.threshold, res.alarm[c],
                                         res.fault_estimate[c], res.ready))  # fmt: skip
+    return out
+
+
+def calibration(params: MonitorParams) -> dict[str, str]:
+    """How each method of ``params`` that learns from normal operation was calibrated:
+    ``file`` (a calibration in its parameters) or ``online`` (on the log's own first steps)."""
+    out = {}
+    for role, name in (("detector", params.detector), ("estimator", params.estimator)):
+        m = get(role, name)  # type: ignore[arg-type]
+        if m.calibrated is not None:
+            out[name] = "file" if m.calibrated(params.tables(m)) else "online"
     return out
 
 
