@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mfdiag.batch_diagnose import _Collect as _Keep  # a sink that keeps the blocks
 from mfdiag.datasets.scenario import Scenario, simulate
 from mfdiag.exits import EXIT_DAMAGED_LOG
 from mfdiag.logs import LogError, LogStep, Source
@@ -20,7 +21,6 @@ from mfdiag.pipeline.monitor import Monitor, MonitorParams, lanes
 from mfdiag.pipeline.topology import Topology
 from mfdiag.replay import engine
 from mfdiag.replay.engine import ReplayOptions, replay_into, replay_many
-from mfdiag.replay.outputs import Block
 
 PAPER = Scenario.paper()
 STEPS = 260
@@ -83,17 +83,6 @@ def test_methods_that_read_the_graph_cannot_share() -> None:
         Monitor(paper, Topology.paper(), runs=2)
 
 
-class _Keep:
-    def __init__(self) -> None:
-        self.blocks: list[Block] = []
-
-    def write(self, b: Block) -> None:
-        self.blocks.append(b)
-
-    def close(self) -> tuple[Path, ...]:
-        return ()
-
-
 def _source(u: np.ndarray, y: np.ndarray, fault: np.ndarray, damaged_at: int | None) -> Source:
     def steps() -> Iterator[LogStep]:
         for k in range(len(u)):
@@ -149,3 +138,16 @@ def test_replay_many_equals_replay_alone(
         assert "no data model fits" in errors[0] and "not finite" in errors[1]
     else:
         assert shared == []
+
+
+def test_calibration_chunks_its_simulations_without_changing_them(
+    runs: list, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Many agents' held-out simulations run SIM_CHUNK agent-samples at a time (a bound on
+    memory); chunks of one agent give the calibration of one call."""
+    import mfdiag.pipeline.lfd as lfd
+
+    u, y, _ = runs[1]
+    whole = calibrate([(u, y)])
+    monkeypatch.setattr(lfd, "SIM_CHUNK", 1)
+    assert calibrate([(u, y)]) == whole

@@ -93,6 +93,8 @@ CHANNEL_QUANTILE = 0.95
 FOLDS = 5
 #: the fewest samples a calibration run needs after ``skip``: two per input lag in each fold
 MIN_SAMPLES = FOLDS * 2 * LMAX
+#: agent-samples per simulation call of the calibration: bounds its memory for many agents
+SIM_CHUNK = 1 << 20
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -361,14 +363,19 @@ def _calibrate(
         for mask in masks
     ])  # fmt: skip
     n_s = len(names)
-    # held-out simulation error of every structure: all structures as one set of agents
+    # held-out simulation error of every structure: all structures as one set of agents,
+    # simulated SIM_CHUNK samples at a time (each agent's simulation is its own)
     sims = []
     for j in range(FOLDS):
         for s in in_fold[j]:
-            w = ws[:, j].reshape(n_s * m, -1)
-            tiled = (np.tile(v, n_s) for v in rng)
-            sims.append(simulate(w, np.tile(ys[s], (n_s, 1)), np.tile(lags[s], (1, n_s, 1)),
-                                 tuple(tiled)).reshape(n_s, m, -1))  # type: ignore[arg-type]  # fmt: skip
+            w, per = ws[:, j].reshape(n_s * m, -1), max(1, SIM_CHUNK // ys[s].shape[1])
+            parts = []
+            for first in range(0, n_s * m, per):
+                lane = np.arange(first, min(first + per, n_s * m))
+                agent = lane % m
+                r4 = (rng[0][agent], rng[1][agent], rng[2][agent], rng[3][agent])
+                parts.append(simulate(w[lane], ys[s][agent], lags[s][:, agent], r4))
+            sims.append(np.concatenate(parts).reshape(n_s, m, -1))
     sim = np.concatenate(sims, axis=2)
     errs = (sim * sim).mean(axis=2)  # (S, M)
     best, best_err = np.full(m, -1), np.full(m, np.inf)
@@ -381,8 +388,8 @@ def _calibrate(
         where = f"agent {bad[0] % n}"
         where = where if systems == 1 else f"system {bad[0] // n}, {where}"
         raise Uncalibrable(f"{where}: no data model fits the calibration data", failing)
-    lane = np.arange(m)
-    fold_w = ws[best, :, lane].transpose(1, 0, 2)  # (FOLDS, M, T): each agent's own structure
+    # (FOLDS, M, T): each agent's own structure
+    fold_w = ws[best, :, np.arange(m)].transpose(1, 0, 2)
     held = [np.empty(0)] * len(rows)  # one-step d per segment, (M, K - LMAX)
     for j in range(FOLDS):
         for s in in_fold[j]:
