@@ -269,3 +269,16 @@ def test_calibrate_refuses_faulty_or_short_logs(tmp_path: Path) -> None:
     code, _, err = _cli("calibrate", str(tmp_path / "s" / "log.mcap"), "--out", str(out))
     assert code == 3 and not out.exists()
     assert len(err.strip().splitlines()) == 1 and "at least" in err
+
+
+def test_a_constant_channel_calibrates_and_flags_any_change() -> None:
+    """An output that never moves in the calibration data (a dead sensor) is calibrated
+    at the resolution floor, not refused with a message about thresholds: it stays quiet
+    while constant and alarms on a later change of 0.01 for as long as it lasts."""
+    u, y = np.zeros((300, 1)), np.ones((300, 1))
+    cal = calibrate([(u, y)])
+    det = LFD(cal, 1)
+    y2 = y.copy()
+    y2[200:] += 0.01
+    alarms = np.array([det.step(u[k], y2[k]).alarm[0] for k in range(300)])
+    assert not alarms[:200].any() and alarms[200:].all()

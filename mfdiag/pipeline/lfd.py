@@ -423,7 +423,8 @@ def _calibrate(
         # the latch lengthens a false alarm beyond the sample that raised it: the rate
         # asked of S is far / D, D the mean false-alarm length of the held-out folds' own
         # models run as the stream does, at a lower threshold (the 99 % quantile of S)
-        "threshold": np.repeat([float(np.quantile(v, 0.99)) for v in group], n).tolist(),
+        "threshold": np.repeat([max(float(np.quantile(v, 0.99)), 1e-9) for v in group],
+                               n).tolist(),
     }  # fmt: skip
     probe = replace(p, skip=0, **_fields(cal))
     alarmed, entries = np.zeros(systems, np.int64), np.zeros(systems, np.int64)
