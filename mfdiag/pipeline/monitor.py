@@ -120,10 +120,6 @@ class Monitor:
         self.params = params
         self.topology = topology
         self.runs = runs
-        if runs > 1 and not lanes(params):
-            raise ValueError(
-                f"{params.detector} and {params.estimator} cannot step several runs as one"
-            )
         self.reset()
 
     @property
@@ -134,6 +130,8 @@ class Monitor:
     def reset(self) -> None:
         """Back to the initial state, for the detector and estimator of ``params`` now."""
         p, n = self.params, self.n_agents
+        if self.runs > 1 and not lanes(p):
+            raise ValueError(f"{p.detector} and {p.estimator} cannot step several runs as one")
         self._ppd: PPDState = ppd_init(p.ppd, n)
         self._u_prev = np.zeros(n)  # u(k-1); u(-1) = 0
         self._du_prev = np.zeros(n)  # Δu(k-1)
@@ -147,7 +145,7 @@ class Monitor:
     def _init(self, m: Method) -> Any:
         if self.runs == 1:
             return m.init(self.params.tables(m), self.topology)
-        assert m.init_lanes is not None  # checked by lanes() in __init__
+        assert m.init_lanes is not None  # checked by lanes() in reset
         return m.init_lanes(self.params.tables(m), self.topology, self.runs)
 
     def state(self, role: str) -> Any:
