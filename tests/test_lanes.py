@@ -151,3 +151,19 @@ def test_calibration_chunks_its_simulations_without_changing_them(
     whole = calibrate([(u, y)])
     monkeypatch.setattr(lfd, "SIM_CHUNK", 1)
     assert calibrate([(u, y)]) == whole
+
+
+def test_replay_many_reads_lanes_runs_at_a_time(
+    runs: list, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With LANES = 2 the five runs are read and stepped two (then one) at a time, and each
+    result is still its replay alone."""
+    monkeypatch.setattr(engine, "LANES", 2)
+    opts = ReplayOptions(score_from=101)
+    sinks = [_Keep() for _ in runs]
+    got = replay_many([_source(u, y, f, None) for u, y, f in runs], sinks, opts)
+    for (u, y, f), sink, res in zip(runs, sinks, got, strict=True):
+        alone = _Keep()
+        assert res.metrics == replay_into(_source(u, y, f, None), alone, opts).metrics
+        for key, v in alone.blocks[0].items():
+            np.testing.assert_array_equal(sink.blocks[0][key], v)

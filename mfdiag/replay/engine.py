@@ -49,7 +49,8 @@ __all__ = [
 
 #: rows (steps × agents) per output block
 FLUSH_ROWS = 65536
-#: the most runs :func:`replay_many` steps side by side (their steps are held in memory)
+#: the most runs :func:`replay_many` reads and steps side by side at once (their steps are
+#: held in memory)
 LANES = 256
 
 
@@ -354,31 +355,31 @@ def replay_many(
     graph), runs with the same number of agents and steps are diagnosed side by side by one
     monitor (its ``runs``), a step of all of them at a time: the cost of a step barely grows
     with the number of agents, so many short runs (a dataset's scenarios) go many times
-    faster than one by one. Every step of those runs is held in memory until they are done,
-    so this is for short runs; a run whose log is damaged, whose calibration fails or whose
-    diagnosis is not finite is replayed alone, so it stops and says so as :func:`replay`
-    does.
+    faster than one by one. The steps of up to ``LANES`` runs are held in memory until they
+    are done, so this is for short runs; a run whose log is damaged, whose calibration
+    fails or whose diagnosis is not finite is replayed alone, so it stops and says so as
+    :func:`replay` does.
     """
     opts = options or ReplayOptions()
     results: list[ReplayResult | None] = [None] * len(sources)
     plain = bool(opts.start or opts.end is not None or opts.rate) or not lanes(opts.monitor_params)
     if plain or len(sources) < 2:
         return [replay_into(s, o, opts) for s, o in zip(sources, outputs, strict=True)]
-    read = [_read(s) for s in sources]
-    groups: dict[tuple[int, int], list[int]] = {}
-    for r, (steps, error) in enumerate(read):
-        if error is None and steps and all(st.k == k for k, st in enumerate(steps)):
-            groups.setdefault((sources[r].n_agents, len(steps)), []).append(r)
-    for runs in groups.values():
-        for a in range(0, len(runs), LANES):
-            chunk = runs[a : a + LANES]
-            for r, res in _lanes([read[r][0] for r in chunk], sources[chunk[0]], opts, chunk):
+    for first in range(0, len(sources), LANES):  # at most LANES runs' steps held at once
+        part = range(first, min(first + LANES, len(sources)))
+        read = {r: _read(sources[r]) for r in part}
+        groups: dict[tuple[int, int], list[int]] = {}
+        for r, (steps, error) in read.items():
+            if error is None and steps and all(st.k == k for k, st in enumerate(steps)):
+                groups.setdefault((sources[r].n_agents, len(steps)), []).append(r)
+        for runs in groups.values():
+            for r, res in _lanes([read[r][0] for r in runs], sources[runs[0]], opts, runs):
                 again = dataclasses.replace(sources[r], steps=iter(read[r][0]))
                 results[r] = _replay_into(again, outputs[r], opts, None, iter(res))
-    for r, result in enumerate(results):
-        if result is None:  # alone, as replay would: the same steps, then the same error
-            again = dataclasses.replace(sources[r], steps=_again(*read[r]))
-            results[r] = _replay_into(again, outputs[r], opts, None, None)
+        for r in part:
+            if results[r] is None:  # alone, as replay would: the same steps, then the error
+                again = dataclasses.replace(sources[r], steps=_again(*read[r]))
+                results[r] = _replay_into(again, outputs[r], opts, None, None)
     return [r for r in results if r is not None]
 
 
