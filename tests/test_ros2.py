@@ -5,6 +5,7 @@ replays to the same diagnoses as the Parquet log of the same data."""
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -153,6 +154,22 @@ AGENTS = {"u": tuple(f"/robot{i}/io:u" for i in range(3)),
           "y": tuple(f"/robot{i}/io:y" for i in range(3))}  # fmt: skip
 
 
+def _json_log(path: Path, messages: Iterable[tuple[int, int, int, dict[str, float]]]) -> Path:
+    """An MCAP log of JSON messages on /robot0/io … /robot2/io, each (agent, log time,
+    publish time, message), written in the order given."""
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("AgentIO", "jsonschema", b"{}")
+        ch = [w.register_channel(f"/robot{i}/io", "json", sid) for i in range(3)]
+        for i, log_time, publish_time, msg in messages:
+            w.add_message(ch[i], log_time, json.dumps(msg).encode(), publish_time)
+        w.finish()
+    return path
+
+
 def _same_diagnoses(got: Path, want: Path) -> None:
     a, b = _diagnoses(got), _diagnoses(want)
     for table in ("estimates", "alarms"):  # the step's time is its first message's
@@ -283,22 +300,17 @@ def test_cli_time_field_and_mapping_file(run: dict[str, np.ndarray], tmp_path: P
 def test_numeric_time_field_in_seconds(run: dict[str, np.ndarray], tmp_path: Path) -> None:
     """A JSON log whose messages carry their own time as float seconds (`--time-field t
     --time-unit s`), received late and out of agent order: the Parquet log's diagnoses."""
-    from mcap.writer import Writer
-
-    log = tmp_path / "json.mcap"
     rng = np.random.default_rng(0)
-    with open(log, "wb") as f:
-        w = Writer(f)
-        w.start()
-        sid = w.register_schema("AgentIO", "jsonschema", b"{}")
-        ch = [w.register_channel(f"/robot{i}/io", "json", sid) for i in range(3)]
+
+    def messages() -> Iterator[tuple[int, int, int, dict[str, float]]]:
         for k in range(len(run["u"])):
             late = rng.integers(0, 2_000_000, 3)  # up to 2 ms after the sample time
             for i in np.argsort(late, kind="stable"):
-                msg = {"t": k * 0.1, "u": float(run["u"][k, i]), "y": float(run["y"][k, i])}
                 t = k * PERIOD_NS + int(late[i])
-                w.add_message(ch[i], t, json.dumps(msg).encode(), t)
-        w.finish()
+                yield int(i), t, t, {"t": k * 0.1, "u": float(run["u"][k, i]),
+                                     "y": float(run["y"][k, i])}  # fmt: skip
+
+    log = _json_log(tmp_path / "json.mcap", messages())
     mapping = Mapping(**AGENTS, tolerance=1e-6, time_field="t", time_unit="s")
     res = replay(open_log(log, mapping), tmp_path / "s", PAIR)
     assert res.error is None and res.steps == 400 and res.metrics["unaligned_messages"] == 0
@@ -314,19 +326,11 @@ def test_a_repeated_message_within_the_tolerance_opens_a_new_step(
     """Agent 0's message of step 5 is logged twice before the others arrive: with a
     tolerance, the first copy is dropped and counted and the step is completed with the
     second; every step is diagnosed as in the Parquet log."""
-    from mcap.writer import Writer
-
-    log = tmp_path / "twice.mcap"
-    with open(log, "wb") as f:
-        w = Writer(f)
-        w.start()
-        sid = w.register_schema("AgentIO", "jsonschema", b"{}")
-        ch = [w.register_channel(f"/robot{i}/io", "json", sid) for i in range(3)]
-        for k in range(len(run["u"])):
-            for i in (0, 0, 1, 2) if k == 5 else (0, 1, 2):
-                msg = {"u": float(run["u"][k, i]), "y": float(run["y"][k, i])}
-                w.add_message(ch[i], k * PERIOD_NS + i, json.dumps(msg).encode(), k * PERIOD_NS)
-        w.finish()
+    log = _json_log(tmp_path / "twice.mcap", (
+        (i, k * PERIOD_NS + i, k * PERIOD_NS, {"u": float(run["u"][k, i]),
+                                                "y": float(run["y"][k, i])})
+        for k in range(len(run["u"])) for i in ((0, 0, 1, 2) if k == 5 else (0, 1, 2))
+    ))  # fmt: skip
     res = replay(open_log(log, Mapping(**AGENTS, tolerance=1e-6)), tmp_path / "t", PAIR)
     assert res.error is None and res.steps == 400 and res.metrics["unaligned_messages"] == 1
     replay(open_log(_parquet(tmp_path / "log.parquet", run)), tmp_path / "pq", PAIR)

@@ -94,6 +94,15 @@ PinnedOption = Annotated[
 WorkersOption = Annotated[
     int, typer.Option("--workers", help="Worker processes (default 0: all cores; 1: serial).")
 ]
+
+
+def _workers(n: int) -> int:
+    """A --workers value as a process count: 0 is every core."""
+    import os
+
+    return n or os.cpu_count() or 1
+
+
 TimeColOption = Annotated[str | None, typer.Option("--time-col", help="Parquet/CSV time column.")]
 TimeUnitOption = Annotated[
     TimeUnit | None,

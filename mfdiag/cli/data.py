@@ -21,6 +21,7 @@ from mfdiag.cli._app import (
     _fail,
     _params,
     _runs_progress,
+    _workers,
     app,
 )
 from mfdiag.exits import EXIT_DAMAGED_LOG, EXIT_INTERRUPTED, EXIT_USAGE
@@ -48,7 +49,6 @@ def datasets_generate(
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
     """Simulate every scenario of a grid into one partitioned Parquet dataset."""
-    import os
 
     from mfdiag._config import ConfigError
     from mfdiag.datasets.generate import generate, load_spec, tasks
@@ -57,7 +57,7 @@ def datasets_generate(
         grid = load_spec(spec, memory_mb)
     except ConfigError as exc:
         raise _fail("datasets generate", str(exc)) from None
-    n_workers = workers or os.cpu_count() or 1
+    n_workers = _workers(workers)
     total = sum(len(t.params) for t in tasks(grid))
     show = not quiet and sys.stderr.isatty()
     with _dataset_job("datasets generate", out, scheduler) as client:
@@ -158,7 +158,6 @@ def datasets_diagnose(
 ) -> None:
     """Diagnose every scenario of a dataset, as 'mfdiag replay' would its log: estimates,
     per-scenario metrics and a scorecard over the dataset's axes."""
-    import os
 
     from mfdiag.batch_diagnose import diagnose_dataset
     from mfdiag.replay.engine import ReplayOptions
@@ -172,7 +171,7 @@ def datasets_diagnose(
     with _dataset_job(command, out, scheduler) as client:
         with _runs_progress("diagnose", quiet) as tick:
             card = diagnose_dataset(
-                dataset, out, opts, workers=workers or os.cpu_count() or 1, client=client,
+                dataset, out, opts, workers=_workers(workers), client=client,
                 on_task=None if tick is None else lambda i, n: tick(i - 1, n, "data files"),
             )  # fmt: skip
     typer.echo(

@@ -19,6 +19,7 @@ from mfdiag.cli._app import (
     _params,
     _runs_progress,
     _scenario,
+    _workers,
     app,
 )
 from mfdiag.exits import EXIT_INTERRUPTED
@@ -147,14 +148,13 @@ def tune(
     quiet: Annotated[bool, typer.Option(help="No progress on stderr.")] = False,
 ) -> None:
     """Tune one stage's parameters (reward -Σ|error|, the paper's objective)."""
-    import os
 
     from mfdiag.tune import total_objective, write_outputs
     from mfdiag.tune import tune as run_tune
 
     sc = _scenario(scenario, None, None, None, "tune")
     base = _params("tune", params)
-    workers = workers or os.cpu_count() or 1
+    workers = _workers(workers)
     train_runs = _suite_runs("tune", train) if train is not None else None
     try:
         with _runs_progress("tune", quiet or as_json) as tick:
@@ -224,7 +224,6 @@ def score(
 ) -> None:
     """Run every detector and estimator on every scenario of a suite: one scorecard."""
     import dataclasses
-    import os
 
     from mfdiag._config import ConfigError
     from mfdiag.score import format_markdown, load_suite, write_card
@@ -239,7 +238,7 @@ def score(
         scenarios = [dataclasses.replace(s, scenario=p.apply(s.scenario)) for s in scenarios]
         with _runs_progress("score", quiet or as_json) as tick:
             card = run_score(scenarios, out, score_from, progress=tick, monitor=p.monitor,
-                             workers=workers or os.cpu_count() or 1)  # fmt: skip
+                             workers=_workers(workers))  # fmt: skip
         card["suite"] = name
         paths = write_card(card, out)
     except KeyboardInterrupt:
@@ -281,16 +280,14 @@ def regress(
     Exit codes: 0 all within tolerance; 1 a regression; 2 usage error; 3 a baseline or suite
     that cannot be read or does not match (a metric missing on either side, a changed suite).
     """
-    import os
 
     from mfdiag.regress import RegressError, run_regress
 
     try:
         p = _params("regress", params)
         with _runs_progress("regress", quiet or as_json) as tick:
-            n = workers or os.cpu_count() or 1
             code, findings, _ = run_regress(suite, baseline, out, update_baseline, params=p,
-                                            progress=tick, workers=n)  # fmt: skip
+                                            progress=tick, workers=_workers(workers))  # fmt: skip
     except KeyboardInterrupt:
         raise _fail(
             "regress", "interrupted; no report and no baseline written", EXIT_INTERRUPTED
@@ -343,13 +340,12 @@ def methods(
 
 
 def _reproduce_fair(out: Path, as_json: bool, budget: int) -> None:
-    import os
 
     from mfdiag._io import write_text
     from mfdiag.fair import format_fair, reproduce_fair
 
     try:
-        table = reproduce_fair(budget=budget, workers=os.cpu_count() or 1)
+        table = reproduce_fair(budget=budget, workers=_workers(0))
     except ValueError as exc:
         raise _fail("reproduce", str(exc)) from None
     out.mkdir(parents=True, exist_ok=True)

@@ -393,7 +393,7 @@ def _calibrate(
     held = [np.empty(0)] * len(rows)  # one-step d per segment, (M, K - LMAX)
     for j in range(FOLDS):
         for s in in_fold[j]:
-            held[s] = targets[s] - predict(rows[s], fold_w[j])
+            held[s] = targets[s] - predict(rows[s], fold_w[j][:, None, :])
     coef = np.empty((m, len(TERMS)))
     for k, mask in enumerate(masks):
         pick = np.flatnonzero(best == k)
@@ -525,8 +525,7 @@ def lfd_step(p: LFDParams, s: LFDState, u: Array, y: Array) -> tuple[LFDState, L
         return s, _not_ready(s, u, y)
     w, ulo, uhi, ylo, yhi, sc, s_sim, q, thr = s.model
     # (L1)-(L2): d(k) = y(k) - ŷ(k) from x(k-1) and the inputs before k
-    # summed along a contiguous last axis: the same sums for any number of agents
-    y_hat = (w * phi(s.x_lags, s.u_lags, ulo, uhi, ylo, yhi)).sum(axis=-1)
+    y_hat = predict(phi(s.x_lags, s.u_lags, ulo, uhi, ylo, yhi), w)
     d = y - y_hat
     if k < s.ready_from:
         return s, _not_ready(s, u, y)

@@ -123,8 +123,9 @@ def lag_matrix(u: Array) -> Array:
 
 
 def predict(rows: Array, w: Array) -> Array:
-    """wᵀφ of (L1) for regressor rows (M, K, T) and coefficients (M, T) -> (M, K)."""
-    return (rows * w[:, None, :]).sum(axis=-1)
+    """wᵀφ of (L1): regressor rows (…, T) and coefficients broadcasting against them ->
+    (…), summed along the contiguous last axis (the same sums for any number of agents)."""
+    return (rows * w).sum(axis=-1)
 
 
 def fit(xs: Sequence[Array], ts: Sequence[Array], mask: NDArray[np.bool_]) -> Array:

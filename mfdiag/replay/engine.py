@@ -252,7 +252,17 @@ def _replay_into(
     """The replay loop; ``results``, if given, are the monitor's results for the source's
     steps, already computed (:func:`replay_many`)."""
     n = source.n_agents
-    monitor = Monitor(opts.monitor_params, source.topology)
+    if results is None:
+        monitor = Monitor(opts.monitor_params, source.topology)
+
+        def result(step: LogStep) -> MonitorResult:
+            return monitor.step(step.k - opts.start, step.u, step.y)
+    else:
+        done_ahead = results
+
+        def result(step: LogStep) -> MonitorResult:
+            return next(done_ahead)
+
     score = StreamScore(n)
     block = _Block(max(1, FLUSH_ROWS // n), n)
 
@@ -280,11 +290,7 @@ def _replay_into(
                 if pacer is not None:
                     pacer.wait(step.t_ns)
                 try:
-                    res = (
-                        monitor.step(step.k - opts.start, step.u, step.y)
-                        if results is None
-                        else next(results)
-                    )
+                    res = result(step)
                 except ValueError as exc:  # e.g. an online calibration the data cannot support
                     raise LogError(f"{source.path}: step {step.k}: {exc}", EXIT_BAD_INPUT) from None
                 # one dot product (~1 µs): NaN and ±inf in either, or absurd sizes, show
