@@ -19,12 +19,13 @@ from mfdiag.pipeline.lfd import (
     LFD,
     TERMS,
     LFDParams,
-    _Evidence,
-    _evidence_step,
+    _constants,
+    _jit,
     calibrate,
+    lfd_init,
 )
 from mfdiag.pipeline.monitor import Monitor, MonitorParams, run_monitor
-from mfdiag.pipeline.narx import phi
+from mfdiag.pipeline.narx import phi, predict
 from mfdiag.pipeline.tail import threshold_for
 from mfdiag.pipeline.topology import Topology
 from mfdiag.replay.metrics import first_alarm_steps, rmse
@@ -137,17 +138,48 @@ def test_terms_continue_along_their_tangent_outside_the_range() -> None:
     assert far["x1"] == far["x3"] == 4.0
 
 
+def test_compiled_step_predicts_as_the_calibration_does() -> None:
+    """The compiled step's ŷ of (L1) equals narx's phi and predict (the calibration's
+    form) bit for bit, inside and outside the calibration ranges, for any agent count."""
+    jit, rng = _jit(), np.random.default_rng(7)
+    n = 500
+    lo, hi = rng.uniform(-1, 0, n), rng.uniform(0, 1, n)
+    ylo, yhi = rng.uniform(-2, 0, n), rng.uniform(0, 2, n)
+    u_lags = rng.uniform(-3, 3, (8, n)) * rng.choice([1e-3, 1.0, 1e3], (8, n))
+    x_lags = rng.uniform(-6, 6, (3, n))
+    w = rng.standard_normal((n, len(TERMS))) * rng.choice([0.0, 1e-4, 1.0, 1e4], (n, len(TERMS)))
+    expected = predict(phi(x_lags, u_lags, lo, hi, ylo, yhi), w)
+    st = np.zeros((n, jit.STATE))
+    st[:, jit.U_LAGS : jit.U_LAGS + 8], st[:, jit.X_LAGS : jit.X_LAGS + 3] = u_lags.T, x_lags.T
+    model = np.zeros((n, jit.MODEL))
+    model[:, : len(TERMS)] = w
+    model[:, [jit.ULO, jit.UHI, jit.YLO, jit.YHI]] = np.column_stack([lo, hi, ylo, yhi])
+    model[:, [jit.S, jit.S_SIM, jit.Q, jit.Q + 1, jit.Q + 2, jit.H]] = 1.0
+    out, alarm = np.empty((3, n)), np.empty(n, dtype=bool)
+    for agents in (slice(None), slice(0, 3), slice(499, 500)):
+        part = st[agents].copy()  # the step pushes the lags along
+        m = part.shape[0]
+        o, a = out[:, :m].copy(), alarm[:m].copy()
+        jit.step(part, np.ascontiguousarray(model[agents]), np.zeros(m), np.zeros(m), True,
+                 _constants(LFDParams()), o, a)  # fmt: skip
+        assert np.array_equal(o[1], -expected[agents])  # d = y - ŷ with y = 0
+
+
 def test_cleared_alarm_restarts_the_evidence_at_zero() -> None:
     """A cleared alarm restarts the EWMAs of (L3)-(L4) at 0, as at the start; restarting
     the energy at E[z²] = 1 raised an alarm at every restart on noise-free data."""
-    p = LFDParams()
-    on = _Evidence(np.array([3.0]), np.array([9.0]), np.array([True]), np.array([9.0]),
-                   np.array([0.0]), np.array([1.0]))  # fmt: skip
-    one, q = np.ones(1), np.ones((3, 1))
-    st, _, _ = _evidence_step(on, np.zeros(1), one, one, q, np.full(1, 5.0), p)
-    assert not st.on[0] and st.m[0] == 0.0 and st.e[0] == 0.0
-    start = _Evidence.start(1)
-    assert start.m[0] == 0.0 and start.e[0] == 0.0
+    jit = _jit()
+    st = np.zeros((1, jit.STATE))  # an alarm on, its CUSUM g = 9 past h_exit = 4
+    st[0, [jit.M, jit.E, jit.ON, jit.G, jit.MU, jit.VAR]] = 3.0, 9.0, 1.0, 9.0, 0.0, 1.0
+    model = np.zeros((1, jit.MODEL))  # w = 0: ŷ = 0, so d = y = 0
+    model[0, [jit.S, jit.S_SIM, jit.Q, jit.Q + 1, jit.Q + 2, jit.H]] = 1.0, 1.0, 1, 1, 1, 5.0
+    out, alarm = np.empty((3, 1)), np.empty(1, dtype=bool)
+    zero = np.zeros(1)
+    jit.step(st, model, zero, zero, True, _constants(LFDParams()), out, alarm)
+    assert not alarm[0] and st[0, jit.ON] == 0.0 and st[0, jit.M] == 0.0 and st[0, jit.E] == 0.0
+    assert out[0, 0] > 1.0  # the EWMAs before the restart were still above h
+    fresh = lfd_init(LFDParams(), 1).lanes
+    assert fresh[0, jit.M] == 0.0 and fresh[0, jit.E] == 0.0
 
 
 def test_noise_free_calibration_floors_every_level() -> None:

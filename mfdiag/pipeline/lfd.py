@@ -52,6 +52,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from functools import cache
 from typing import Any
 
 import numpy as np
@@ -214,83 +215,6 @@ class LFDResult:
     """False until calibrated (online: during the warm-up) and the input lags are filled."""
 
 
-@dataclass(frozen=True, slots=True)
-class _Evidence:
-    """Per-agent state of (L3)-(L6): the EWMAs, the alarm and its fault model."""
-
-    m: Array
-    e: Array
-    on: NDArray[np.bool_]
-    g: Array
-    mu: Array
-    var: Array
-
-    @classmethod
-    def start(cls, n: int) -> _Evidence:
-        z = np.zeros(n)
-        return cls(z, z, np.zeros(n, dtype=bool), z, z, z)
-
-
-def _evidence_step(
-    st: _Evidence, d: Array, s: Array, s_sim: Array, q: Array, thr: Array, p: LFDParams
-) -> tuple[_Evidence, Array, Array]:
-    """One step of (L3)-(L6) for every agent: (state, a / q of shape (3, N), S / h).
-
-    s is the spread of healthy one-step deviations, s_sim that of simulated ones: while
-    an alarm is on, (L1) runs as a simulation, so (L6) judges d against N(0, s_sim²)."""
-    z = d / s
-    lam = p.lam
-    # (L3)-(L4)
-    m = (1.0 - lam) * st.m + lam * z
-    e = (1.0 - lam) * st.e + lam * np.minimum(z * z, p.clip * p.clip)
-    a = np.stack([np.abs(z), np.abs(m) / math.sqrt(lam / (2.0 - lam)), e]) / q
-    # (L5)
-    score = a.max(axis=0) / thr
-    on = st.on
-    s2 = s_sim * s_sim
-    if not on.any():  # no alarm to hold or clear (most steps): what the rest gives then
-        return _Evidence(m, e, score > 1.0, np.zeros_like(d), d.copy(), s2), a, score
-    # (L6): ℓ = ln N(d; 0, s²) - ln N(d; μ_f, σ_f²), judged by the fault model so far
-    fvar = np.maximum(st.var, s2)
-    ratio = fvar / s2
-    log_ratio = np.log(ratio)
-    llr = 0.5 * ((d - st.mu) ** 2 / fvar - d * d / s2 + log_ratio)
-    # the instant channel alone above h resets the CUSUM; the smoothed channels still
-    # remember a fault that has just ended, so they may raise an alarm but not hold one
-    strong = np.abs(d) / (s_sim * q[0]) > thr
-    g = np.where(on & ~strong, np.maximum(0.0, st.g + llr), 0.0)
-    # a fault model that has drifted back to "healthy" explains nothing: the alarm also
-    # ends when its Kullback-Leibler divergence from N(0, s²) is below ½ (|μ_f| < s)
-    kl = 0.5 * (st.mu * st.mu / s2 + ratio - 1.0 - log_ratio)
-    still = on & (g <= p.exit) & (strong | (kl >= 0.5))
-    new_on = (~on & (score > 1.0)) | still
-    # the fault model: started at the first alarmed sample, then exponential forgetting
-    lf = p.forget
-    mu = np.where(on, (1 - lf) * st.mu + lf * d, d)
-    var = np.where(on, (1 - lf) * st.var + lf * (d - st.mu) ** 2, s2)
-    # a cleared alarm's evidence is spent: the EWMAs restart from 0, as at the start
-    # (not from E[z²] = 1: the clipped energy of healthy data is below it)
-    cleared = on & ~new_on
-    m = np.where(cleared, 0.0, m)
-    e = np.where(cleared, 0.0, e)
-    g = np.where(new_on, g, 0.0)
-    return _Evidence(m, e, new_on, g, mu, var), a, score
-
-
-def _run_evidence(
-    d: Array, s: Array, s_sim: Array, q: Array, thr: Array, p: LFDParams
-) -> tuple[Array, Array, NDArray[np.bool_]]:
-    """(L3)-(L6) over a run d (K, N): (a / q (K, 3, N), S / h (K, N), alarms (K, N))."""
-    k_n, n = d.shape
-    st = _Evidence.start(n)
-    chans, scores = np.empty((k_n, 3, n)), np.empty((k_n, n))
-    alarms = np.empty((k_n, n), dtype=bool)
-    for k in range(k_n):
-        st, chans[k], scores[k] = _evidence_step(st, d[k], s, s_sim, q, thr, p)
-        alarms[k] = st.on
-    return chans, scores, alarms
-
-
 # ----- calibration ------------------------------------------------------------------------
 def calibrate(
     runs: Sequence[tuple[Array, Array]], params: LFDParams | None = None, systems: int = 1
@@ -406,9 +330,8 @@ def _calibrate(
     floor = np.maximum(p.resolution * y_all.std(axis=1), 1e-12)
     s_ = np.maximum(np.sqrt((d_all * d_all).mean(axis=1)), floor)
     sim_scale = np.maximum(np.sqrt(best_err), s_)
-    # the channels of (L3)-(L4) free of the latch (h = ∞: no alarm restarts them)
-    ones, never = np.ones(m), np.full(m, np.inf)
-    chans = np.concatenate([_run_evidence(np.ascontiguousarray(d.T), s_, s_, ones, never, p)[0]
+    # the channels of (L3)-(L4) free of the latch (no alarm restarts them)
+    chans = np.concatenate([_jit().channels(np.ascontiguousarray(d.T), s_, _constants(p))
                             for d in held])  # (K, 3, M)  # fmt: skip
     q = np.maximum(np.quantile(chans, CHANNEL_QUANTILE, axis=0), 1e-12)  # (3, M)
     scores = (chans / q).max(axis=1)  # (K, M)
@@ -455,26 +378,39 @@ def _fields(cal: dict[str, list[Any]]) -> dict[str, Any]:
 # ----- the streaming stage ----------------------------------------------------------------
 @dataclass(eq=False, slots=True)
 class LFDState:
-    """The stage's state; ``lfd_step`` updates it in place (its lag buffers)."""
+    """The stage's state; ``lfd_step`` updates it in place (its ``lanes``)."""
 
     n_agents: int
     source: LFDParams
     """The params this state was built for (a run cannot change them)."""
     k: int
-    u_lags: Array
-    """Row j: u(k-1-j)."""
-    x_lags: Array
-    """Row j: x(k-1-j) of (L2)."""
+    lanes: Array
+    """One row per agent: its lags of u and of x (L2), and the evidence of (L3)-(L6)
+    (the columns of :mod:`mfdiag.pipeline._lfdjit`)."""
     warm: list[tuple[Array, Array]]
     """Online calibration samples."""
-    ev: _Evidence
     calibration: LFDParams | None = None
     """The calibration in force: the file's, or the one learnt online."""
-    model: tuple[Array, ...] = ()
-    """``calibration`` as arrays: w, the four ranges, s, s_sim, q (3, N), h."""
+    model: Array | None = None
+    """``calibration`` as one row per agent: w, the four ranges, s, s_sim, q_1…q_3, h."""
     ready_from: int = 0
     systems: int = 1
     """Systems side by side (:func:`lfd_init`)."""
+    constants: tuple[float, ...] = ()
+    """:func:`_constants` of ``source``."""
+
+
+@cache
+def _jit() -> Any:
+    """The compiled recursions, imported (with numba) at first use, not with mfdiag."""
+    from mfdiag.pipeline import _lfdjit
+
+    return _lfdjit
+
+
+def _constants(p: LFDParams) -> tuple[float, ...]:
+    """λ, c², √(λ / (2 - λ)), λ_f and h_exit of (L3)-(L6), as the compiled step takes them."""
+    return (p.lam, p.clip * p.clip, math.sqrt(p.lam / (2.0 - p.lam)), p.forget, p.exit)
 
 
 def lfd_init(params: LFDParams, n_agents: int, systems: int = 1) -> LFDState:
@@ -487,9 +423,8 @@ def lfd_init(params: LFDParams, n_agents: int, systems: int = 1) -> LFDState:
             f"the LFD calibration is for {len(params.structure)} agents, the system has "
             f"{n_agents // systems}: calibrate on logs of this system"
         )
-    n = n_agents
-    s = LFDState(n, params, 0, np.zeros((LMAX, n)), np.zeros((XMAX, n)), [], _Evidence.start(n),
-                 systems=systems)  # fmt: skip
+    s = LFDState(n_agents, params, 0, np.zeros((n_agents, _jit().STATE)), [], systems=systems,
+                 constants=_constants(params))  # fmt: skip
     if cal.calibrated:
         _set(s, cal, params.skip + LMAX)  # ready where calibration data start
     return s
@@ -497,14 +432,11 @@ def lfd_init(params: LFDParams, n_agents: int, systems: int = 1) -> LFDState:
 
 def _set(s: LFDState, c: LFDParams, ready_from: int) -> None:
     s.calibration, s.ready_from = c, ready_from
-    s.model = (
-        np.array(c.coef),  # (N, len(TERMS))
-        *(np.array(v) for v in (c.u_low, c.u_high, c.y_low, c.y_high)),
-        np.array(c.scale),
-        np.array(c.sim_scale),
-        np.array(c.channel_scale).T,  # (3, N)
-        np.array(c.threshold),
-    )
+    ranges = (c.u_low, c.u_high, c.y_low, c.y_high, c.scale, c.sim_scale)
+    s.model = np.ascontiguousarray(np.column_stack(
+        [np.array(c.coef), *(np.array(v) for v in ranges), np.array(c.channel_scale),
+         np.array(c.threshold)]
+    ))  # fmt: skip
 
 
 def lfd_step(p: LFDParams, s: LFDState, u: Array, y: Array) -> tuple[LFDState, LFDResult]:
@@ -513,40 +445,21 @@ def lfd_step(p: LFDParams, s: LFDState, u: Array, y: Array) -> tuple[LFDState, L
         raise ValueError("LFD's parameters cannot change during a run; reset it")
     k = s.k
     s.k += 1
-    u = np.asarray(u, dtype=np.float64)
-    y = np.asarray(y, dtype=np.float64)
-    if s.calibration is None:
-        if k >= p.skip:
-            s.warm.append((u, y))
+    u = np.ascontiguousarray(u, dtype=np.float64)
+    y = np.ascontiguousarray(y, dtype=np.float64)
+    if s.calibration is None and k >= p.skip:
+        s.warm.append((u, y))
         if len(s.warm) == p.warmup:
             us, ys = (np.array(v) for v in zip(*s.warm, strict=True))
             s.warm = []
             _set(s, calibrate([(us, ys)], replace(p, skip=0), s.systems), s.k)  # ready from k + 1
-        return s, _not_ready(s, u, y)
-    w, ulo, uhi, ylo, yhi, sc, s_sim, q, thr = s.model
-    # (L1)-(L2): d(k) = y(k) - ŷ(k) from x(k-1) and the inputs before k
-    y_hat = predict(phi(s.x_lags, s.u_lags, ulo, uhi, ylo, yhi), w)
-    d = y - y_hat
-    if k < s.ready_from:
-        return s, _not_ready(s, u, y)
-    s.ev, _, score = _evidence_step(s.ev, d, sc, s_sim, q, thr, p)
-    on = s.ev.on
-    # (L7); x(k) = y(k) - F̂(k): the simulated output while the alarm is on
-    f_hat = np.where(on, d, 0.0)
-    _push(s, u, y - f_hat)
-    return s, LFDResult(score, d, on, f_hat, True)  # on is a new array every step
-
-
-def _not_ready(s: LFDState, u: Array, y: Array) -> LFDResult:
-    _push(s, u, y)
-    z = np.zeros(s.n_agents)
-    return LFDResult(z, z, np.zeros(s.n_agents, dtype=bool), z, False)
-
-
-def _push(s: LFDState, u: Array, x: Array) -> None:
-    for lags, v in ((s.u_lags, u), (s.x_lags, x)):
-        lags[1:] = lags[:-1]
-        lags[0] = v
+            k = -1  # this sample is the warm-up's: not diagnosed
+    # (L1)-(L7), every agent; not ready, the lags only take u(k) and y(k)
+    ready = s.model is not None and k >= s.ready_from
+    out, alarm = np.empty((3, s.n_agents)), np.empty(s.n_agents, dtype=bool)
+    model = s.model if s.model is not None else np.empty((s.n_agents, _jit().MODEL))
+    _jit().step(s.lanes, model, u, y, ready, s.constants, out, alarm)
+    return s, LFDResult(out[0], out[1], alarm, out[2], ready)
 
 
 class LFD:
@@ -604,7 +517,7 @@ def _common() -> dict[str, Any]:
         return lfd_step(params[0], state, x.u, x.y)
 
     return dict(tables=("lfd",), params=(LFDParams,), init=init, step=step, uses_graph=False,
-                init_lanes=init_lanes, calibrated=lambda p: p[0].calibrated,
+                uses_theta=False, init_lanes=init_lanes, calibrated=lambda p: p[0].calibrated,
                 per_step=False, equations="(L1)-(L7), docs/methods.md")  # fmt: skip
 
 

@@ -141,6 +141,10 @@ class Monitor:
         self._shared = self._det.engine == self._est.engine
         self._det_state = self._init(self._det)
         self._est_state = None if self._shared else self._init(self._est)
+        # the PPD (3) runs only where a method reads θ̂(k); else θ̂ is NaN, so a method
+        # that declared wrongly shows at once
+        uses_theta = self._det.uses_theta or self._est.uses_theta
+        self._theta = None if uses_theta else np.full(n, np.nan)
 
     def _init(self, m: Method) -> Any:
         if self.runs == 1:
@@ -165,9 +169,13 @@ class Monitor:
             raise ValueError("the detector or estimator changed: reset the monitor first")
         u_k = np.asarray(u, dtype=np.float64)
         y_k = np.asarray(y, dtype=np.float64)
-        self._ppd, ppd = ppd_step(p.ppd, self._ppd, y_k, self._du_prev)
+        if self._theta is None:
+            self._ppd, ppd = ppd_step(p.ppd, self._ppd, y_k, self._du_prev)
+            theta = ppd.theta
+        else:
+            theta = self._theta
         du = u_k - self._u_prev
-        sample = Sample(k, u_k, y_k, du, self._du_prev, ppd.theta)
+        sample = Sample(k, u_k, y_k, du, self._du_prev, theta)
         self._det_state, det_out = self._det.step(p.tables(self._det), self._det_state, sample)
         if self._shared:
             est_out = det_out

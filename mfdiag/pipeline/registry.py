@@ -142,6 +142,9 @@ class Method:
     knobs: tuple[Knob, ...] = ()
     uses_graph: bool = True
     """Whether the method reads the communication graph (else only each agent's data)."""
+    uses_theta: bool = True
+    """Whether the method reads θ̂(k) (``Sample.theta``): a monitor none of whose methods
+    does runs no PPD (3)."""
     per_step: bool = True
     """Whether its parameters act from step to step (DDPG can tune them per step)."""
     calibrated: Callable[[Any], bool] | None = None
