@@ -340,8 +340,9 @@ def test_damaged_parquet_rows(
     pd.testing.assert_frame_equal(got, want)
 
 
-def _foreign_mcap(path: Path, steps: list, *, hook=None) -> None:
-    """The paper log in another layout: one topic per agent, {"u": .., "y": ..} each."""
+def _foreign_mcap(path: Path, steps: list, *, hook=None, faulty: bool = False) -> None:
+    """The paper log in another layout: one topic per agent, {"u": .., "y": ..} each (and
+    whether the agent is faulty, with ``faulty``)."""
     with open(path, "wb") as f:
         w = Writer(f, chunk_size=CHUNK)
         w.start()
@@ -350,6 +351,8 @@ def _foreign_mcap(path: Path, steps: list, *, hook=None) -> None:
         for s in steps:
             for i in range(3):
                 msg = {"state": {"u": float(s.u[i]), "y": [float(s.y[i])]}}
+                if faulty:
+                    msg["faulty"] = bool(s.faulty[i])
                 t = s.k * 10_000_000
                 if hook is not None:
                     msg, t = hook(s.k, i, msg, t)
@@ -374,6 +377,22 @@ def test_foreign_mcap_with_mapping_matches_native(full: dict, tmp_path: Path) ->
     cols = ["k", "residual", "alarm", "fault_estimate"]
     pd.testing.assert_frame_equal(got[cols], full["estimates"][cols])
     assert res.metrics["has_truth"] is False and res.metrics["tracking_rmse"] is None
+
+
+def test_foreign_mcap_with_faulty_alone_scores_detection(full: dict, tmp_path: Path) -> None:
+    """A mapping with the faulty flags but no true fault scores detection as the native
+    log does, and leaves the estimation figures out rather than scoring garbage."""
+    log = tmp_path / "foreign.mcap"
+    _foreign_mcap(log, list(closed_loop(Scenario.paper())), faulty=True)
+    mapping = dataclasses.replace(
+        FOREIGN, faulty=tuple(f"/robot{i}/state:faulty" for i in range(3))
+    )
+    res = replay(open_log(log, mapping), tmp_path / "out", PAPER)
+    assert res.error is None and res.metrics["has_truth"] is True
+    got, native = res.metrics["methods"], full["metrics"]["methods"]
+    assert got["mf-dsmo"] == native["mf-dsmo"]
+    assert got["mf-dfosme"]["estimation_rmse"] is None
+    assert native["mf-dfosme"]["estimation_rmse"] is not None
 
 
 @pytest.mark.parametrize(

@@ -134,8 +134,9 @@ class _Block:
         )  # fmt: skip
         self.reference[i] = step.reference
         self.output[i] = step.y if step.output is None else step.output
-        if step.fault is not None and step.faulty is not None:
-            self.fault[i], self.faulty[i] = step.fault, step.faulty
+        if step.faulty is not None:  # a mapping may give faulty alone: the true fault is
+            self.faulty[i] = step.faulty  # then NaN, as the tidy reader's
+            self.fault[i] = np.nan if step.fault is None else step.fault
         self.rows = i + 1
 
     def arrays(self) -> Block:
@@ -294,7 +295,7 @@ def _replay_into(
                 except ValueError as exc:  # e.g. an online calibration the data cannot support
                     raise LogError(f"{source.path}: step {step.k}: {exc}", EXIT_BAD_INPUT) from None
                 # one dot product (~1 µs): NaN and ±inf in either, or absurd sizes, show
-                if not math.isfinite(float(res.residual @ res.fault_estimate)):
+                if not math.isfinite(res.residual.dot(res.fault_estimate)):
                     raise LogError(  # a result that may be wrong is never written as one
                         f"{source.path}: step {step.k}: the diagnosis is not finite (|y| up to "
                         f"{float(np.abs(step.y).max()):.3g}); rescale the log's units",
