@@ -44,7 +44,7 @@ class LoopParams(Protocol):
     def ppd(self) -> PPDParams: ...
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class ControlSample:
     """What a controller sees at step k: y(k), O_d(k) and O_d(k+1)."""
 
@@ -53,7 +53,7 @@ class ControlSample:
     reference_next: float
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class ControlResult:
     u: Array
     """u(k), the input applied at step k."""

@@ -63,7 +63,7 @@ def check_common(anchor: float, warmup: int) -> None:
         raise ValueError(f"warmup must be an integer >= 1, got {warmup!r}")
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class EstimateResult:
     fault_estimate: Array
     """F̂(k); zero during warm-up."""

@@ -147,7 +147,7 @@ class KFParams:
         return math.sqrt(float(chi2.ppf(1.0 - self.alpha, 1)))
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class KFResult:
     score: Array
     """ν(k)/√S(k), the normalized innovation; 0 while not ready."""

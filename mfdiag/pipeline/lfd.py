@@ -202,7 +202,7 @@ _CALIBRATION = ("structure", "coef", "u_low", "u_high", "y_low", "y_high", "scal
                 "sim_scale", "channel_scale", "threshold")  # fmt: skip
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class LFDResult:
     score: Array
     """S(k) / h (L5): the alarm is raised above 1; 0 while not ready."""

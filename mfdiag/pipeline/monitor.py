@@ -72,7 +72,7 @@ class MonitorParams:
         return tuple(getattr(self, t) for t in method.tables)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class MonitorResult:
     k: int
     residual: Array

@@ -77,7 +77,7 @@ class ObserverState:
     """q(k-1)."""
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class ObserverResult:
     residual: Array
     """r(k) = y(k) - Ô(k) (42); zero for the first sample."""

@@ -58,7 +58,7 @@ class PPDState:
     """y(k-1); NaN before the first sample."""
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class PPDResult:
     theta: Array
     """θ̂(k)."""

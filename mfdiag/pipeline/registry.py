@@ -86,7 +86,7 @@ class Knob:
         return (v - self.low) / (self.high - self.low)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Sample:
     """What a monitor stage sees at step k: the agents' own data and the shared θ̂(k)."""
 
@@ -101,7 +101,7 @@ class Sample:
     """θ̂(k) of the monitor's PPD (3), shared by the CFDL-based stages."""
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Detection:
     """A detector's output at one step."""
 
