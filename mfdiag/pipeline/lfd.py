@@ -69,6 +69,7 @@ from mfdiag.pipeline.narx import (
     phi,
     predict,
     simulate,
+    standardise,
 )
 from mfdiag.pipeline.registry import Detection, Method, Sample, Uncalibrable
 from mfdiag.pipeline.tail import threshold_for
@@ -280,12 +281,10 @@ def _calibrate(
     # w of every structure and fold, fitted on the other folds: (S, FOLDS, M, T)
     names = list(STRUCTURES)
     masks = [np.isin(np.array(TERMS), STRUCTURES[name]) for name in names]
-    ws = np.stack([
-        np.stack([fit([rows[s] for s in range(len(rows)) if fold[s] != j],
-                      [targets[s] for s in range(len(rows)) if fold[s] != j], mask)
-                  for j in range(FOLDS)])
-        for mask in masks
-    ])  # fmt: skip
+    train = [standardise([rows[s] for s in range(len(rows)) if fold[s] != j],
+                         [targets[s] for s in range(len(rows)) if fold[s] != j])
+             for j in range(FOLDS)]  # fmt: skip
+    ws = np.stack([np.stack([fit(train[j], mask) for j in range(FOLDS)]) for mask in masks])
     n_s = len(names)
     # held-out simulation error of every structure: all structures as one set of agents,
     # simulated SIM_CHUNK samples at a time (each agent's simulation is its own)
@@ -319,10 +318,11 @@ def _calibrate(
         for s in in_fold[j]:
             held[s] = targets[s] - predict(rows[s], fold_w[j][:, None, :])
     coef = np.empty((m, len(TERMS)))
+    everything = standardise(rows, targets)
     for k, mask in enumerate(masks):
         pick = np.flatnonzero(best == k)
         if len(pick):
-            coef[pick] = fit([r[pick] for r in rows], [t[pick] for t in targets], mask)
+            coef[pick] = fit(everything, mask, pick)
     d_all = np.concatenate(held, axis=1)
     # s of (L2), no smaller than ``resolution`` of the output's spread: noise-free data
     # let the model fit to 1e-4 of it, and a healthy agent whose neighbours' fault moves

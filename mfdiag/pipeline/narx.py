@@ -27,6 +27,7 @@ __all__ = [
     "phi",
     "predict",
     "simulate",
+    "standardise",
 ]
 
 Array = NDArray[np.float64]
@@ -128,19 +129,36 @@ def predict(rows: Array, w: Array) -> Array:
     return (rows * w).sum(axis=-1)
 
 
-def fit(xs: Sequence[Array], ts: Sequence[Array], mask: NDArray[np.bool_]) -> Array:
-    """Ridge least squares of (L1) on the terms in ``mask``, for M agents at once: regressor
-    rows (M, K, T) and targets (M, K) per segment, concatenated along K; standardised (the
-    constant is not penalised). Each agent's fit is its own (a batched solve): the full-
-    length coefficient vectors (M, len(TERMS))."""
-    x, t = np.concatenate(xs, axis=1)[:, :, mask], np.concatenate(ts, axis=1)
+def standardise(xs: Sequence[Array], ts: Sequence[Array]) -> tuple[Array, Array, Array, Array]:
+    """The data of :func:`fit`, prepared once for any number of fits on subsets of its agents
+    and terms: regressor rows (M, K, T) and targets (M, K) per segment, concatenated along
+    K -> (rows standardised, the constant first; targets; each term's mean and spread over
+    time, (M, T - 1)). Every statistic is one agent's and one term's alone, so a fit on a
+    subset is bit for bit the fit of that subset's data prepared on its own."""
+    x, t = np.concatenate(xs, axis=1), np.concatenate(ts, axis=1)
     # statistics over time along the last, contiguous axis: the same sums for any M
     xt = np.ascontiguousarray(x[:, :, 1:].transpose(0, 2, 1))
-    mu, sd = xt.mean(axis=-1), xt.std(axis=-1)  # (M, T' - 1)
+    mu, sd = xt.mean(axis=-1), xt.std(axis=-1)  # (M, T - 1)
     sd = np.where(sd > 0, sd, 1.0)
-    m, k_n, n_t = x.shape
+    m, k_n, _ = x.shape
     xs_ = np.concatenate([np.ones((m, k_n, 1)), (x[:, :, 1:] - mu[:, None, :]) / sd[:, None, :]],
                          axis=2)  # fmt: skip
+    return xs_, t, mu, sd
+
+
+def fit(
+    data: tuple[Array, Array, Array, Array],
+    mask: NDArray[np.bool_],
+    agents: slice | NDArray[np.intp] = slice(None),
+) -> Array:
+    """Ridge least squares of (L1) on the terms in ``mask`` (the constant always among them)
+    for the ``agents`` of ``data`` (:func:`standardise`) at once, on standardised
+    regressors (the constant not penalised). Each agent's fit is its own (a batched
+    solve): the full-length coefficient vectors (len(agents), len(TERMS))."""
+    xs_all, t_all, mu_all, sd_all = data
+    xs_ = xs_all[agents][:, :, mask]
+    t, mu, sd = t_all[agents], mu_all[agents][:, mask[1:]], sd_all[agents][:, mask[1:]]
+    m, k_n, n_t = xs_.shape
     pen = RIDGE * k_n * np.eye(n_t)
     pen[0, 0] = 0.0
     xt_ = xs_.transpose(0, 2, 1)
