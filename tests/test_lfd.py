@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -163,6 +166,21 @@ def test_compiled_step_predicts_as_the_calibration_does() -> None:
         jit.step(part, np.ascontiguousarray(model[agents]), np.zeros(m), np.zeros(m), True,
                  _constants(LFDParams()), o, a)  # fmt: skip
         assert np.array_equal(o[1], -expected[agents])  # d = y - ŷ with y = 0
+
+
+def test_compiled_step_runs_where_numba_cannot_cache() -> None:
+    """With no writable cache directory numba would refuse ``cache=True`` at import; the
+    step is then compiled in the process instead (here: no cache locator applies)."""
+    code = (
+        "import numpy as np; from mfdiag.pipeline.lfd import LFD, LFDParams\n"
+        "d = LFD(LFDParams(warmup=100), 2); r = np.random.default_rng(0)\n"
+        "out = [d.step(r.standard_normal(2), r.standard_normal(2)) for _ in range(200)][-1]\n"
+        "print(out.ready, len(d.calibration.structure))"
+    )
+    env = {**os.environ, "NUMBA_CACHE_LOCATOR_CLASSES": "IPythonCacheLocator"}
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["True", "2"]
 
 
 def test_cleared_alarm_restarts_the_evidence_at_zero() -> None:

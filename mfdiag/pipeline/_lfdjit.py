@@ -5,17 +5,29 @@ Every agent's step is its own, a loop over agents of scalar arithmetic written i
 order of the array expressions it replaced (each ``*``, ``+`` and ``/`` as numpy's
 elementwise ufuncs do it, wᵀφ summed as numpy sums 17 terms), so a run's diagnosis does
 not depend on how many agents or runs are stepped together. numba compiles these
-functions on first use and caches the machine code beside this file (or in the user's
-cache directory where that is read-only); importing this module imports numba, which
-:mod:`mfdiag.pipeline.lfd` defers to the first calibrated step.
+functions on first use and caches the machine code (:func:`_compiled`); importing this
+module imports numba, which :mod:`mfdiag.pipeline.lfd` defers to its first use.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from numba import njit
+
+
+def _compiled(f: Callable[..., Any]) -> Any:
+    """``numba.njit``, its machine code cached where numba finds a writable place
+    (``NUMBA_CACHE_DIR``, beside this file, or the user's cache directory); with none,
+    compiled afresh in each process (a few seconds) instead of failing at import."""
+    try:
+        return njit(cache=True)(f)
+    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
+        return njit(f)
+
 
 # columns of an agent's state row
 U_LAGS = 0  # u(k-1) … u(k-8)
@@ -27,24 +39,24 @@ ULO, UHI, YLO, YHI, S, S_SIM, Q, H = 17, 18, 19, 20, 21, 22, 23, 26
 MODEL = 27
 
 
-@njit(cache=True, inline="always")
+@njit(inline="always")
 def _max(a: float, b: float) -> float:
     """np.maximum(a, b): a NaN in either wins."""
     return a if (a >= b or a != a) else b
 
 
-@njit(cache=True, inline="always")
+@njit(inline="always")
 def _min(a: float, b: float) -> float:
     """np.minimum(a, b): a NaN in either wins."""
     return a if (a <= b or a != a) else b
 
 
-@njit(cache=True, inline="always")
+@njit(inline="always")
 def _clip(v: float, lo: float, hi: float) -> float:
     return _min(_max(v, lo), hi)
 
 
-@njit(cache=True, inline="always")
+@njit(inline="always")
 def _predict(x: np.ndarray, w: np.ndarray) -> float:  # pragma: no cover - compiled
     """ŷ(k) = wᵀφ (L1) of one agent, its state row ``x`` and model row ``w``: the terms of
     narx.phi, summed as numpy sums 17 values (eight running sums, combined pairwise,
@@ -69,7 +81,7 @@ def _predict(x: np.ndarray, w: np.ndarray) -> float:  # pragma: no cover - compi
     return ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7)) + last
 
 
-@njit(cache=True, inline="always")
+@njit(inline="always")
 def _evidence(
     x: np.ndarray, d: float, w: np.ndarray, c: tuple[float, ...]
 ) -> tuple[float, float, float, float]:  # pragma: no cover - compiled
@@ -109,7 +121,7 @@ def _evidence(
     return score, a0, a1, a2
 
 
-@njit(cache=True, inline="always")
+@njit(inline="always")
 def _push(x: np.ndarray, u: float, y: float) -> None:  # pragma: no cover - compiled
     """u(k) and x(k) into the lags of a state row."""
     for j in range(7, 0, -1):
@@ -118,7 +130,7 @@ def _push(x: np.ndarray, u: float, y: float) -> None:  # pragma: no cover - comp
     x[X_LAGS + 2], x[X_LAGS + 1], x[X_LAGS] = x[X_LAGS + 1], x[X_LAGS], y
 
 
-@njit(cache=True)
+@_compiled
 def step(
     st: np.ndarray,
     mo: np.ndarray,
@@ -146,7 +158,7 @@ def step(
         _push(x, u[i], y[i] - f_hat)  # x(k) = y(k) - F̂(k)
 
 
-@njit(cache=True)
+@_compiled
 def channels(
     d: np.ndarray, s: np.ndarray, c: tuple[float, ...]
 ) -> np.ndarray:  # pragma: no cover - compiled
