@@ -281,10 +281,11 @@ def _calibrate(
     # w of every structure and fold, fitted on the other folds: (S, FOLDS, M, T)
     names = list(STRUCTURES)
     masks = [np.isin(np.array(TERMS), STRUCTURES[name]) for name in names]
-    train = [standardise([rows[s] for s in range(len(rows)) if fold[s] != j],
+    # one fold's training data standardised at a time, for all structures (memory)
+    train = (standardise([rows[s] for s in range(len(rows)) if fold[s] != j],
                          [targets[s] for s in range(len(rows)) if fold[s] != j])
-             for j in range(FOLDS)]  # fmt: skip
-    ws = np.stack([np.stack([fit(train[j], mask) for j in range(FOLDS)]) for mask in masks])
+             for j in range(FOLDS))  # fmt: skip
+    ws = np.stack([np.stack([fit(tr, mask) for mask in masks]) for tr in train], axis=1)
     n_s = len(names)
     # held-out simulation error of every structure: all structures as one set of agents,
     # simulated SIM_CHUNK samples at a time (each agent's simulation is its own)
