@@ -12,7 +12,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mfdiag import __version__
-from mfdiag.logs.mcapwrite import McapWriter
 from mfdiag.logs.records import METADATA_NAME, PROFILE, dump_message, json_array
 
 Array = NDArray[np.float64]
@@ -94,6 +93,7 @@ class DiagnosisWriter:
     def __init__(self, out: Path, n: int, method: str, meta: dict[str, str]) -> None:
         import pyarrow as pa
         import pyarrow.parquet as pq
+        from mcap.writer import CompressionType, Writer
 
         out.mkdir(parents=True, exist_ok=True)
         self.out, self.n, self.method = out, n, method
@@ -129,7 +129,7 @@ class DiagnosisWriter:
             self.tmp["alarms.parquet"], self.alarm_schema, write_page_checksum=True
         )
         self.mcap_file: IO[bytes] = open(self.tmp["diagnosis.mcap"], "wb")
-        w = McapWriter(self.mcap_file)
+        w = Writer(self.mcap_file, compression=CompressionType.ZSTD)
         w.start(profile=PROFILE, library=f"mfdiag {__version__}")
         w.add_metadata(METADATA_NAME, meta)
         diag = w.register_schema(
