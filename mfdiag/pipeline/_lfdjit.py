@@ -37,6 +37,8 @@ STATE = 17
 # columns of an agent's model row: w over narx.TERMS (0-16), the ranges, s, s_sim, q_1..q_3, h
 ULO, UHI, YLO, YHI, S, S_SIM, Q, H = 17, 18, 19, 20, 21, 22, 23, 26
 MODEL = 27
+#: the model rows of a step that is not ready (the step reads none)
+IDLE = np.empty((0, MODEL))
 
 
 @njit(inline="always")
@@ -87,7 +89,10 @@ def _evidence(
 ) -> tuple[float, float, float, float]:  # pragma: no cover - compiled
     """One step of (L3)-(L6) for one agent, its state row ``x`` updated in place, with s,
     s_sim, q and h from its model row ``w`` and the constants ``c`` of lfd._constants:
-    S / h and the channels a_c / q_c."""
+    S / h and the channels a_c / q_c.
+
+    s is the spread of healthy one-step deviations, s_sim that of simulated ones: while
+    an alarm is on, (L1) runs as a simulation, so (L6) judges d against N(0, s_sim²)."""
     lam, clip2, sd_m, forget, exit_ = c
     s, s_sim, thr = w[S], w[S_SIM], w[H]
     z = d / s
@@ -96,7 +101,7 @@ def _evidence(
     a0, a1, a2 = abs(z) / w[Q], abs(m) / sd_m / w[Q + 1], e / w[Q + 2]
     score = _max(_max(a0, a1), a2) / thr
     s2 = s_sim * s_sim
-    if x[ON] == 0.0:  # no alarm to hold or clear
+    if x[ON] == 0.0:  # no alarm to hold or clear; a new one's fault model starts at d
         x[M], x[E], x[G], x[MU], x[VAR] = m, e, 0.0, d, s2
         x[ON] = 1.0 if score > 1.0 else 0.0
         return score, a0, a1, a2
@@ -107,16 +112,20 @@ def _evidence(
     log_ratio = math.log(ratio)
     dm = d - mu
     llr = 0.5 * (dm * dm / fvar - d * d / s2 + log_ratio)
-    # the instant channel alone above h resets the CUSUM (docs/methods.md)
+    # the instant channel alone above h resets the CUSUM; the smoothed channels still
+    # remember a fault that has just ended, so they may raise an alarm but not hold one
     strong = abs(d) / (s_sim * w[Q]) > thr
     g = 0.0 if strong else _max(0.0, x[G] + llr)
-    # the fault model back to "healthy" (KL divergence from N(0, s²) below ½) ends it too
+    # a fault model that has drifted back to "healthy" explains nothing: the alarm also
+    # ends when its Kullback-Leibler divergence from N(0, s²) is below ½ (|μ_f| < s)
     kl = 0.5 * (mu * mu / s2 + ratio - 1.0 - log_ratio)
+    # the fault model: started at the first alarmed sample, then exponential forgetting
     x[MU] = (1 - forget) * mu + forget * d
     x[VAR] = (1 - forget) * var + forget * (dm * dm)
     if g <= exit_ and (strong or kl >= 0.5):  # the alarm holds
         x[M], x[E], x[G] = m, e, g
-    else:  # a cleared alarm's evidence is spent: the EWMAs restart from 0
+    else:  # a cleared alarm's evidence is spent: the EWMAs restart from 0, as at the
+        # start (not from E[z²] = 1: the clipped energy of healthy data is below it)
         x[M], x[E], x[G], x[ON] = 0.0, 0.0, 0.0, 0.0
     return score, a0, a1, a2
 

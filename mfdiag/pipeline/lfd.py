@@ -448,17 +448,17 @@ def lfd_step(p: LFDParams, s: LFDState, u: Array, y: Array) -> tuple[LFDState, L
     s.k += 1
     u = np.ascontiguousarray(u, dtype=np.float64)
     y = np.ascontiguousarray(y, dtype=np.float64)
-    if s.calibration is None and k >= p.skip:
+    warming = s.calibration is None  # calibrating online: no sample of it is diagnosed
+    if warming and k >= p.skip:
         s.warm.append((u, y))
         if len(s.warm) == p.warmup:
             us, ys = (np.array(v) for v in zip(*s.warm, strict=True))
             s.warm = []
             _set(s, calibrate([(us, ys)], replace(p, skip=0), s.systems), s.k)  # ready from k + 1
-            k = -1  # this sample is the warm-up's: not diagnosed
     # (L1)-(L7), every agent; not ready, the lags only take u(k) and y(k)
-    ready = s.model is not None and k >= s.ready_from
+    ready = not warming and k >= s.ready_from
     out, alarm = np.empty((3, s.n_agents)), np.empty(s.n_agents, dtype=bool)
-    model = s.model if s.model is not None else np.empty((s.n_agents, _jit().MODEL))
+    model = s.model if ready and s.model is not None else _jit().IDLE
     _jit().step(s.lanes, model, u, y, ready, s.constants, out, alarm)
     return s, LFDResult(out[0], out[1], alarm, out[2], ready)
 
