@@ -69,7 +69,7 @@ EXTRAPOLATE = 1.0
 
 def clip(v: Array, lo: Array | float, hi: Array | float) -> Array:
     """``np.clip(v, lo, hi)`` (the same values, NaN kept) as two ufunc calls, a third of
-    np.clip's cost on the few-element arrays of a replay step."""
+    np.clip's cost on small arrays (the calibration's simulation, a step at a time)."""
     return np.minimum(np.maximum(v, lo), hi)
 
 
