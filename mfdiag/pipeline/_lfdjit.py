@@ -131,12 +131,12 @@ def _evidence(
 
 
 @njit(inline="always")
-def _push(x: np.ndarray, u: float, y: float) -> None:  # pragma: no cover - compiled
-    """u(k) and x(k) into the lags of a state row."""
+def _push(x: np.ndarray, u: float, x_k: float) -> None:  # pragma: no cover - compiled
+    """u(k) and x(k) of (L2) into the lags of a state row ``x``."""
     for j in range(7, 0, -1):
         x[U_LAGS + j] = x[U_LAGS + j - 1]
     x[U_LAGS] = u
-    x[X_LAGS + 2], x[X_LAGS + 1], x[X_LAGS] = x[X_LAGS + 1], x[X_LAGS], y
+    x[X_LAGS + 2], x[X_LAGS + 1], x[X_LAGS] = x[X_LAGS + 1], x[X_LAGS], x_k
 
 
 @_compiled
