@@ -4,6 +4,7 @@ alarms that follow a fault's level, and the `mfdiag calibrate` command."""
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import os
 import subprocess
@@ -18,6 +19,7 @@ from mfdiag.cli import app
 from mfdiag.datasets.faults import Fault
 from mfdiag.datasets.scenario import Scenario, simulate
 from mfdiag.params import Params, load_params, write_params
+from mfdiag.pipeline import narx
 from mfdiag.pipeline.lfd import (
     LFD,
     TERMS,
@@ -168,6 +170,68 @@ def test_compiled_step_predicts_as_the_calibration_does() -> None:
         assert np.array_equal(o[1], -expected[agents])  # d = y - ŷ with y = 0
 
 
+def test_fit_from_combined_moments_is_the_ridge_fit_of_all_the_data() -> None:
+    """fit on moments combined from segments (Chan et al.'s update) equals the ridge fit
+    on the concatenated, standardised data, even for a term with an offset of 1e6 (raw
+    second moments would lose it); a subset of agents fits as alone."""
+    rng = np.random.default_rng(5)
+    m, k_n, t_n = 4, 300, len(TERMS)
+    rows = rng.standard_normal((m, k_n, t_n))
+    rows[:, :, 0] = 1.0
+    rows[:, :, 3] += 1e6
+    mask = np.zeros(t_n, bool)
+    mask[[0, 1, 3, 5, 9]] = True
+    w_true = rng.standard_normal((m, t_n)) * mask
+    target = (rows * w_true[:, None, :]).sum(axis=-1) + 0.1 * rng.standard_normal((m, k_n))
+    cuts = [0, 70, 71, 200, 300]
+    parts = [narx.moments(rows[:, a:b], target[:, a:b]) for a, b in itertools.pairwise(cuts)]
+    got = narx.fit(narx.combine(parts), mask)
+    for i in range(m):
+        x = rows[i][:, mask]
+        mu, sd = x[:, 1:].mean(axis=0), x[:, 1:].std(axis=0)
+        z = np.column_stack([np.ones(k_n), (x[:, 1:] - mu) / sd])
+        pen = narx.RIDGE * k_n * np.eye(mask.sum())
+        pen[0, 0] = 0.0
+        w = np.linalg.solve(z.T @ z + pen, z.T @ target[i])
+        b = w[1:] / sd
+        np.testing.assert_allclose(got[i, mask][1:], b, rtol=1e-9)
+        # the constant is t̄ - Σ x̄ b: the 1e6 offset cancels there, in either computation
+        scale = float(np.abs(mu * b).sum())
+        assert abs(got[i, 0] - (w[0] - (mu * b).sum())) <= 1e-12 * scale * k_n
+        assert not got[i, ~mask].any()
+    np.testing.assert_allclose(got[:, [1, 5, 9]], w_true[:, [1, 5, 9]], atol=0.05)
+    alone = narx.fit(narx.combine(parts), mask, np.array([2]))
+    assert np.array_equal(alone[0], got[2])
+
+
+def test_compiled_simulation_feeds_back_its_own_prediction() -> None:
+    """The calibration's simulation of (L1): from sample 8 on, x is the model's own ŷ
+    (held one range width beyond the output range), the inputs are the data's; each
+    step is phi and predict of those lags, bit for bit, lanes apart."""
+    jit, rng = _jit(), np.random.default_rng(11)
+    n, k_n = 40, 60
+    u, y = rng.standard_normal((n, k_n)), rng.standard_normal((n, k_n))
+    lo, hi, ylo, yhi = -np.ones(n), np.ones(n), -np.ones(n), np.ones(n)
+    w = rng.standard_normal((n, len(TERMS))) * 0.4
+    model = np.zeros((n, jit.MODEL))
+    model[:, : len(TERMS)] = w
+    model[:, [jit.ULO, jit.UHI, jit.YLO, jit.YHI]] = np.column_stack([lo, hi, ylo, yhi])
+    got = jit.simulate(model, u, y)
+    x = y.copy()  # x(k) = y(k) before sample 8, then ŷ(k)
+    for k in range(8, k_n):
+        u_lags = np.stack([u[:, k - j] for j in range(1, 9)])
+        x_lags = np.stack([x[:, k - j] for j in range(1, 4)])
+        x[:, k] = predict(phi(x_lags, u_lags, lo, hi, ylo, yhi), w)
+    assert np.array_equal(got, y[:, 8:] - x[:, 8:])
+    assert np.abs(x).max() > 3.0  # ŷ beyond ±(1 + one width of 2): the hold is exercised
+    x_lags = np.stack([y[:, 7:-1], y[:, 6:-2], y[:, 5:-3]])
+    u_lags = np.stack([u[:, 8 - j : k_n - j] for j in range(1, 9)])
+    ranges = (lo[:, None], hi[:, None], ylo[:, None], yhi[:, None])
+    one_step = predict(phi(x_lags, u_lags, *ranges), w[:, None, :])
+    assert not np.allclose(got, y[:, 8:] - one_step)  # a simulation, not one-step ahead
+    assert np.array_equal(jit.simulate(model[5:6], u[5:6], y[5:6]), got[5:6])
+
+
 def test_compiled_step_runs_where_numba_cannot_cache() -> None:
     """With no writable cache directory numba would refuse ``cache=True`` at import; the
     step is then compiled in the process instead (here: no cache locator applies)."""
@@ -265,6 +329,32 @@ def test_second_order_plant_gets_output_lags() -> None:
 def test_calibration_rejects_wrong_agent_count(ring_calibration: LFDParams) -> None:
     with pytest.raises(ValueError, match="for 10 agents"):
         LFD(ring_calibration, 3)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("structure", "narx99", "unknown structure 'narx99'"),
+        ("coef", (float("nan"),) * len(TERMS), "coef needs"),
+        ("coef", (0.0,) * 3, "coef needs"),
+        ("scale", 0.0, "must be > 0"),
+        ("threshold", float("nan"), "must be > 0"),
+        ("u_low", 1e9, "low end is above"),
+        ("channel_scale", (1.0, 0.0, 1.0), "three values > 0"),
+        ("channel_scale", (1.0, 1.0), "three values > 0"),
+    ],
+)
+def test_a_damaged_calibration_names_its_first_bad_agent(
+    ring_calibration: LFDParams, field: str, value: object, message: str
+) -> None:
+    """All agents are checked at once; the error names the first bad one and its field,
+    agent 7 here, though agent 9 is damaged too."""
+    entries = list(getattr(ring_calibration, field))
+    entries[7] = entries[9] = value
+    with pytest.raises(ValueError, match=f"agent 7: .*{message}") as err:
+        dataclasses.replace(ring_calibration, **{field: tuple(entries)})
+    assert len(str(err.value).splitlines()) == 1
+    dataclasses.replace(ring_calibration)  # the calibration itself passes
 
 
 def _cli(*args: str) -> tuple[int, str, str]:

@@ -183,3 +183,37 @@ def channels(
         for k in range(k_n):
             _, out[k, 0, i], out[k, 1, i], out[k, 2, i] = _evidence(x, d[k, i], w, c)
     return out
+
+
+@_compiled
+def simulate(mo: np.ndarray, u: np.ndarray, y: np.ndarray) -> np.ndarray:  # pragma: no cover
+    """d = y - ŷ of (L1) run as a simulation (x = ŷ, held as the step holds it) from sample
+    8 (narx.LMAX) on, x starting at y, for M lanes of model rows ``mo`` (M, MODEL) and
+    data u, y (M, K): (M, K - 8). Each lane's ŷ is :func:`_predict`'s, as a step's."""
+    n, k_n = y.shape
+    out = np.empty((n, k_n - 8))
+    x = np.zeros(STATE)
+    for i in range(n):
+        x[:] = 0.0
+        for k in range(k_n):
+            if k < 8:
+                _push(x, u[i, k], y[i, k])
+                continue
+            pred = _predict(x, mo[i])
+            out[i, k - 8] = y[i, k] - pred
+            _push(x, u[i, k], pred)
+    return out
+
+
+@_compiled
+def alarms(
+    mo: np.ndarray, u: np.ndarray, y: np.ndarray, c: tuple[float, ...], ready_from: int
+) -> np.ndarray:  # pragma: no cover - compiled
+    """The alarms (K, N) of :func:`step` over a whole run u, y (K, N) from fresh state, with
+    model rows ``mo``, ready from step ``ready_from`` (as a calibrated stream is)."""
+    k_n, n = u.shape
+    st = np.zeros((n, STATE))
+    out, alarm = np.empty((3, n)), np.empty((k_n, n), dtype=np.bool_)
+    for k in range(k_n):
+        step(st, mo, u[k], y[k], k >= ready_from, c, out, alarm[k])
+    return alarm

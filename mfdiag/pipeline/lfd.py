@@ -64,12 +64,12 @@ from mfdiag.pipeline.narx import (
     STRUCTURES,
     TERMS,
     XMAX,
+    combine,
     fit,
     lag_matrix,
+    moments,
     phi,
     predict,
-    simulate,
-    standardise,
 )
 from mfdiag.pipeline.registry import Detection, Method, Sample, Uncalibrable
 from mfdiag.pipeline.tail import threshold_for
@@ -95,8 +95,6 @@ CHANNEL_QUANTILE = 0.95
 FOLDS = 5
 #: the fewest samples a calibration run needs after ``skip``: two per input lag in each fold
 MIN_SAMPLES = FOLDS * 2 * LMAX
-#: agent-samples per simulation call of the calibration: bounds its memory for many agents
-SIM_CHUNK = 1 << 20
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -165,23 +163,38 @@ class LFDParams:
                 f"{len(getattr(self, short[0]))} for {n} agents (a file from another "
                 "mfdiag version? run mfdiag calibrate again)"
             )
-        for i in range(n):
-            if self.structure[i] not in STRUCTURES:
-                raise ValueError(
-                    f"agent {i}: unknown structure {self.structure[i]!r}; "
-                    f"known: {', '.join(STRUCTURES)}"
-                )
-            if len(self.coef[i]) != len(TERMS) or not all(math.isfinite(v) for v in self.coef[i]):
-                raise ValueError(
-                    f"agent {i}: coef needs {len(TERMS)} finite values, one per term of (L1) "
-                    "(a file from another mfdiag version? run mfdiag calibrate again)"
-                )
-            if not (self.scale[i] > 0 and self.sim_scale[i] > 0 and self.threshold[i] > 0):
-                raise ValueError(f"agent {i}: scale, sim_scale and threshold must be > 0")
-            if not (self.u_low[i] <= self.u_high[i] and self.y_low[i] <= self.y_high[i]):
-                raise ValueError(f"agent {i}: a range's low end is above its high end")
-            if len(self.channel_scale[i]) != 3 or min(self.channel_scale[i]) <= 0:
-                raise ValueError(f"agent {i}: channel_scale needs three values > 0")
+        if n:  # every agent's checks at once; the first failing agent says what failed
+            ok = np.array([s in STRUCTURES and len(c) == len(TERMS) and len(q) == 3
+                           for s, c, q in zip(self.structure, self.coef, self.channel_scale,
+                                              strict=True)])  # fmt: skip
+            if ok.all():
+                coef, q = np.array(self.coef, dtype=float), np.array(self.channel_scale, float)
+                fields = ("scale", "sim_scale", "threshold", "u_low", "u_high", "y_low", "y_high")
+                sc, ss, th, ul, uh, yl, yh = (np.array(getattr(self, k), float) for k in fields)
+                ok = (np.isfinite(coef).all(axis=1) & (sc > 0) & (ss > 0) & (th > 0)
+                      & (ul <= uh) & (yl <= yh) & (q.min(axis=1) > 0))  # fmt: skip
+            for i in np.flatnonzero(~ok)[:1].tolist():
+                self._check_agent(i)
+
+    def _check_agent(self, i: int) -> None:
+        """Raise ValueError saying what is wrong with agent ``i``'s calibration."""
+        if self.structure[i] not in STRUCTURES:
+            raise ValueError(
+                f"agent {i}: unknown structure {self.structure[i]!r}; "
+                f"known: {', '.join(STRUCTURES)}"
+            )
+        if len(self.coef[i]) != len(TERMS) or not all(math.isfinite(v) for v in self.coef[i]):
+            raise ValueError(
+                f"agent {i}: coef needs {len(TERMS)} finite values, one per term of (L1) "
+                "(a file from another mfdiag version? run mfdiag calibrate again)"
+            )
+        if not (self.scale[i] > 0 and self.sim_scale[i] > 0 and self.threshold[i] > 0):
+            raise ValueError(f"agent {i}: scale, sim_scale and threshold must be > 0")
+        if not (self.u_low[i] <= self.u_high[i] and self.y_low[i] <= self.y_high[i]):
+            raise ValueError(f"agent {i}: a range's low end is above its high end")
+        if len(self.channel_scale[i]) != 3 or min(self.channel_scale[i]) <= 0:
+            raise ValueError(f"agent {i}: channel_scale needs three values > 0")
+        raise AssertionError(f"agent {i}: the checks of all agents and of one disagree")
 
     @property
     def calibrated(self) -> bool:
@@ -281,25 +294,21 @@ def _calibrate(
     # w of every structure and fold, fitted on the other folds: (S, FOLDS, M, T)
     names = list(STRUCTURES)
     masks = [np.isin(np.array(TERMS), STRUCTURES[name]) for name in names]
-    # one fold's training data standardised at a time, for all structures (memory)
-    train = (standardise([rows[s] for s in range(len(rows)) if fold[s] != j],
-                         [targets[s] for s in range(len(rows)) if fold[s] != j])
-             for j in range(FOLDS))  # fmt: skip
+    # one pass over the data: each segment's moments, combined per fold
+    seg = [moments(r, t) for r, t in zip(rows, targets, strict=True)]
+    train = (combine([seg[s] for s in range(len(seg)) if fold[s] != j]) for j in range(FOLDS))
     ws = np.stack([np.stack([fit(tr, mask) for mask in masks]) for tr in train], axis=1)
     n_s = len(names)
-    # held-out simulation error of every structure: all structures as one set of agents,
-    # simulated SIM_CHUNK samples at a time (each agent's simulation is its own)
+    # held-out simulation error of every structure: all structures as one set of lanes
+    # (each lane's simulation is its own)
     sims = []
     for j in range(FOLDS):
+        model = np.zeros((n_s, m, _jit().MODEL))
+        model[:, :, : len(TERMS)] = ws[:, j]
+        model[:, :, _jit().ULO : _jit().YHI + 1] = np.column_stack(rng)
         for s in in_fold[j]:
-            w, per = ws[:, j].reshape(n_s * m, -1), max(1, SIM_CHUNK // ys[s].shape[1])
-            parts = []
-            for first in range(0, n_s * m, per):
-                lane = np.arange(first, min(first + per, n_s * m))
-                agent = lane % m
-                r4 = (rng[0][agent], rng[1][agent], rng[2][agent], rng[3][agent])
-                parts.append(simulate(w[lane], ys[s][agent], lags[s][:, agent], r4))
-            sims.append(np.concatenate(parts).reshape(n_s, m, -1))
+            lanes = (model.reshape(n_s * m, -1), np.tile(us[s], (n_s, 1)), np.tile(ys[s], (n_s, 1)))
+            sims.append(_jit().simulate(*lanes).reshape(n_s, m, -1))
     sim = np.concatenate(sims, axis=2)
     errs = (sim * sim).mean(axis=2)  # (S, M)
     best, best_err = np.full(m, -1), np.full(m, np.inf)
@@ -319,7 +328,7 @@ def _calibrate(
         for s in in_fold[j]:
             held[s] = targets[s] - predict(rows[s], fold_w[j][:, None, :])
     coef = np.empty((m, len(TERMS)))
-    everything = standardise(rows, targets)
+    everything = combine(seg)
     for k, mask in enumerate(masks):
         pick = np.flatnonzero(best == k)
         if len(pick):
@@ -336,7 +345,8 @@ def _calibrate(
                             for d in held])  # (K, 3, M)  # fmt: skip
     q = np.maximum(np.quantile(chans, CHANNEL_QUANTILE, axis=0), 1e-12)  # (3, M)
     scores = (chans / q).max(axis=1)  # (K, M)
-    group = [scores[:, g * n : (g + 1) * n].ravel() for g in range(systems)]
+    # each system's scores, (systems, K n): its block of agents, step by step
+    group = scores.reshape(len(scores), systems, n).transpose(1, 0, 2).reshape(systems, -1)
     cal: dict[str, list[Any]] = {
         "structure": [names[k] for k in best.tolist()],
         "coef": [tuple(c) for c in coef.tolist()],
@@ -347,15 +357,17 @@ def _calibrate(
         # the latch lengthens a false alarm beyond the sample that raised it: the rate
         # asked of S is far / D, D the mean false-alarm length of the held-out folds' own
         # models run as the stream does, at a lower threshold (the 99 % quantile of S)
-        "threshold": np.repeat([max(float(np.quantile(v, 0.99)), 1e-9) for v in group],
-                               n).tolist(),
+        "threshold": np.repeat(np.maximum(np.quantile(group, 0.99, axis=1), 1e-9), n).tolist(),
     }  # fmt: skip
     probe = replace(p, skip=0, **_fields(cal))
     alarmed, entries = np.zeros(systems, np.int64), np.zeros(systems, np.int64)
+    stream = lfd_init(probe, m).model  # the stream's model rows, each fold its own w
+    assert stream is not None
     for s, j in enumerate(fold):
-        det = LFD(replace(probe, coef=tuple(tuple(c) for c in fold_w[j].tolist())), m)
-        uk, yk = us[s].T, ys[s].T
-        a = np.array([det.step(uk[k], yk[k]).alarm for k in range(len(uk))])[LMAX:]
+        mo = stream.copy()
+        mo[:, : len(TERMS)] = fold_w[j]
+        uk, yk = (np.ascontiguousarray(v.T) for v in (us[s], ys[s]))
+        a = _jit().alarms(mo, uk, yk, _constants(p), LMAX)[LMAX:]  # as LFD(probe) streams
         a = a.reshape(len(a), systems, n)
         alarmed += a.sum(axis=(0, 2))
         entries += (a[1:] & ~a[:-1]).sum(axis=(0, 2)) + a[0].sum(axis=1)

@@ -3,13 +3,14 @@
     ŷ(k) = wᵀ φ(x(k-1), …, x(k-na), u(k-1), …, u(k-nb))                        (L1)
 
 A polynomial NARX or Hammerstein FIR model (Ljung 1999, System Identification, §5.2):
-the regressors φ, their continuation outside the calibration range, the ridge fit and
-the model run as a simulation.
+the regressors φ, their continuation outside the calibration range and the ridge fit (the
+model run as a simulation is compiled: ``mfdiag.pipeline._lfdjit.simulate``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -22,12 +23,12 @@ __all__ = [
     "TERMS",
     "TERM_INDEX",
     "XMAX",
+    "combine",
     "fit",
     "lag_matrix",
+    "moments",
     "phi",
     "predict",
-    "simulate",
-    "standardise",
 ]
 
 Array = NDArray[np.float64]
@@ -69,7 +70,7 @@ EXTRAPOLATE = 1.0
 
 def clip(v: Array, lo: Array | float, hi: Array | float) -> Array:
     """``np.clip(v, lo, hi)`` (the same values, NaN kept) as two ufunc calls, a third of
-    np.clip's cost on small arrays (the calibration's simulation, a step at a time)."""
+    np.clip's cost on small arrays."""
     return np.minimum(np.maximum(v, lo), hi)
 
 
@@ -81,12 +82,6 @@ def held(v: Array, lo: Array | float, hi: Array | float) -> Array:
     return clip(v, lo - margin, hi + margin)
 
 
-def square(v: Array, lo: Array | float, hi: Array | float) -> Array:
-    """v² inside [lo, hi], continued along its tangent outside: c² + 2c(v - c), c = v clipped."""
-    c = clip(v, lo, hi)
-    return c * c + 2 * c * (v - c)
-
-
 def phi(x_lags: Array, u_lags: Array, lo: Array, hi: Array, ylo: Array, yhi: Array) -> Array:
     """φ of (L1) for every agent (or sample): x_lags (XMAX, …) and u_lags (LMAX, …), row
     j-1 holding lag j, the ranges broadcasting against the rest -> (…, len(TERMS)), the
@@ -94,9 +89,9 @@ def phi(x_lags: Array, u_lags: Array, lo: Array, hi: Array, ylo: Array, yhi: Arr
 
     The nonlinear terms are as written inside the calibration range and continued along
     their tangent at its edge outside it, f(ū, x̄) + ∇f(ū, x̄)·(u - ū, x - x̄) with ū, x̄ the
-    values clipped to the range (v² so is :func:`square`). So (L1) extrapolates linearly
-    with the slope it has at the edge of its data (continuous with its first derivative
-    there)."""
+    values clipped to the range (v² so is c² + 2c(v - c), c = v clipped). So (L1)
+    extrapolates linearly with the slope it has at the edge of its data (continuous with
+    its first derivative there)."""
     x = held(x_lags, ylo, yhi)
     u1, u2 = u_lags[0], u_lags[1]
     a, b, c = clip(u1, lo, hi), clip(u2, lo, hi), clip(x[0], ylo, yhi)
@@ -129,75 +124,62 @@ def predict(rows: Array, w: Array) -> Array:
     return (rows * w).sum(axis=-1)
 
 
-def standardise(xs: Sequence[Array], ts: Sequence[Array]) -> tuple[Array, Array, Array, Array]:
-    """The data of :func:`fit`, prepared once for any number of fits on subsets of its agents
-    and terms: regressor rows (M, K, T) and targets (M, K) per segment, concatenated along
-    K -> (rows standardised, the constant first; targets; each term's mean and spread over
-    time, (M, T - 1)). Every statistic is one agent's and one term's alone, so a fit on a
-    subset is bit for bit the fit of that subset's data prepared on its own."""
-    x, t = np.concatenate(xs, axis=1), np.concatenate(ts, axis=1)
-    # statistics over time along the last, contiguous axis: the same sums for any M
-    xt = np.ascontiguousarray(x[:, :, 1:].transpose(0, 2, 1))
-    mu, sd = xt.mean(axis=-1), xt.std(axis=-1)  # (M, T - 1)
-    sd = np.where(sd > 0, sd, 1.0)
-    m, k_n, _ = x.shape
-    xs_ = np.concatenate([np.ones((m, k_n, 1)), (x[:, :, 1:] - mu[:, None, :]) / sd[:, None, :]],
-                         axis=2)  # fmt: skip
-    return xs_, t, mu, sd
+@dataclass(frozen=True, slots=True)
+class Moments:
+    """What :func:`fit` needs of regressor rows and targets, per agent: the count, and the
+    means and co-moments Σ (v - v̄)(v - v̄)ᵀ of v = (the terms but the constant, the
+    target)."""
+
+    n: int
+    mean: Array
+    """(M, T): T - 1 terms, then the target."""
+    comoment: Array
+    """(M, T, T)."""
+
+
+def moments(rows: Array, target: Array) -> Moments:
+    """The :class:`Moments` of regressor rows (M, K, T) and targets (M, K). Every figure is
+    one agent's alone (the same for any M)."""
+    v = np.concatenate([rows[:, :, 1:], target[:, :, None]], axis=2)
+    mean = v.mean(axis=1)
+    c = v - mean[:, None, :]
+    return Moments(v.shape[1], mean, c.transpose(0, 2, 1) @ c)
+
+
+def combine(parts: Sequence[Moments]) -> Moments:
+    """The :class:`Moments` of several segments' data together, from theirs: the pairwise
+    update of Chan, Golub & LeVeque (1979, "Updating formulae and a pairwise algorithm for
+    computing sample variances", eq. 2.1), C = C_a + C_b + δδᵀ n_a n_b / n with δ the
+    difference of the means, which stays accurate where the data's mean is far from 0 (no
+    raw second moments). So a calibration's folds share one pass over the data."""
+    n, mean, com = parts[0].n, parts[0].mean, parts[0].comoment
+    for p in parts[1:]:
+        total = n + p.n
+        delta = p.mean - mean
+        com = com + p.comoment + (n * p.n / total) * (delta[:, :, None] * delta[:, None, :])
+        mean = mean + delta * (p.n / total)
+        n = total
+    return Moments(n, mean, com)
 
 
 def fit(
-    data: tuple[Array, Array, Array, Array],
-    mask: NDArray[np.bool_],
-    agents: slice | NDArray[np.intp] = slice(None),
+    data: Moments, mask: NDArray[np.bool_], agents: slice | NDArray[np.intp] = slice(None)
 ) -> Array:
     """Ridge least squares of (L1) on the terms in ``mask`` (the constant always among them)
-    for the ``agents`` of ``data`` (:func:`standardise`) at once, on standardised
-    regressors (the constant not penalised). Each agent's fit is its own (a batched
-    solve): the full-length coefficient vectors (len(agents), len(TERMS))."""
-    xs_all, t_all, mu_all, sd_all = data
-    xs_ = xs_all[agents][:, :, mask]
-    t, mu, sd = t_all[agents], mu_all[agents][:, mask[1:]], sd_all[agents][:, mask[1:]]
-    m, k_n, n_t = xs_.shape
-    pen = RIDGE * k_n * np.eye(n_t)
-    pen[0, 0] = 0.0
-    xt_ = xs_.transpose(0, 2, 1)
-    w = np.linalg.solve(xt_ @ xs_ + pen, xt_ @ t[:, :, None])[:, :, 0]
-    b = w[:, 1:] / sd
-    out = np.zeros((m, len(mask)))
-    out[:, mask] = np.concatenate([w[:, :1] - (mu * b).sum(axis=-1, keepdims=True), b], axis=1)
+    for the ``agents`` of ``data`` at once, on standardised regressors z = (x - x̄)/σ_x
+    (the constant not penalised): with Σz = 0 the constant is the target's mean and the
+    rest solves (ZᵀZ + λK I) w = Zᵀt, ZᵀZ and Zᵀt the co-moments scaled by the σ's. Each
+    agent's fit is its own (a batched solve): the full-length coefficient vectors
+    (len(agents), len(TERMS))."""
+    com, mean = data.comoment[agents], data.mean[agents]
+    last = com.shape[-1] - 1  # the target's column
+    sel = np.flatnonzero(mask[1:])  # the terms but the constant
+    sd = np.sqrt(np.diagonal(com, axis1=1, axis2=2)[:, :last] / data.n)[:, sel]
+    sd = np.where(sd > 0, sd, 1.0)
+    gram = com[:, sel][:, :, sel] / (sd[:, :, None] * sd[:, None, :])
+    gram = gram + RIDGE * data.n * np.eye(len(sel))
+    b = np.linalg.solve(gram, (com[:, sel, last] / sd)[:, :, None])[:, :, 0] / sd
+    out = np.zeros((len(com), len(mask)))
+    out[:, 0] = mean[:, last] - (mean[:, sel] * b).sum(axis=-1)
+    out[:, 1 + sel] = b
     return out
-
-
-def simulate(w: Array, y: Array, lags: Array, rng: tuple[Array, Array, Array, Array]) -> Array:
-    """d = y - ŷ of (L1) run as a simulation (x = ŷ) from sample LMAX on, x starting at y,
-    for M agents at once: w (M, T), y (M, K), lags (LMAX, M, K), the ranges (M,) ->
-    (M, K - LMAX). The terms in x of :func:`phi` written out, one time step at a time."""
-    lo, hi, ylo, yhi = (v[:, None] for v in rng)
-    # the terms that do not involve x, for every sample at once
-    t = TERM_INDEX
-    base = w[:, t["1"], None] + w[:, t["ū1²"], None] * square(lags[0], lo, hi)
-    base = base + w[:, t["ū2²"], None] * square(lags[1], lo, hi)
-    for j in range(LMAX):
-        base = base + w[:, t["u1"] + j, None] * lags[j]
-    w1, w2, w3, wux, wxx, wuxx = (
-        w[:, t[name]] for name in ("x1", "x2", "x3", "ū1·x̄1", "x̄1²", "ū1·x̄1²")
-    )
-    ua = clip(lags[0], lo, hi)
-    du = lags[0] - ua
-    ua, du, base = (np.ascontiguousarray(v.T) for v in (ua, du, base))  # (K, M)
-    ylo, yhi = ylo[:, 0], yhi[:, 0]
-    margin = EXTRAPOLATE * (yhi - ylo)
-    xlo, xhi = ylo - margin, yhi + margin
-    # x(k-1), x(k-2), x(k-3), held
-    x1, x2, x3 = (clip(y[:, LMAX - j], xlo, xhi) for j in (1, 2, 3))
-    out = np.empty((y.shape[1] - LMAX, y.shape[0]))
-    for k in range(LMAX, y.shape[1]):
-        a, c, dk = ua[k], clip(x1, ylo, yhi), du[k]
-        dc = x1 - c
-        x = (base[k] + w1 * x1 + w2 * x2 + w3 * x3 + wux * (a * c + c * dk + a * dc)
-             + wxx * (c * c + 2 * c * dc)
-             + wuxx * (a * c * c + c * c * dk + 2 * a * c * dc))  # fmt: skip
-        out[k - LMAX] = x
-        x1, x2, x3 = clip(x, xlo, xhi), x1, x2
-    return y[:, LMAX:] - out.T
