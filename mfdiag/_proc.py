@@ -8,6 +8,7 @@ what the platform's pools do.
 
 from __future__ import annotations
 
+import importlib
 import os
 import signal
 from collections.abc import Callable, Iterator, Sequence
@@ -33,11 +34,14 @@ def die_with_parent() -> None:
 
 
 def run_jobs(
-    fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], workers: int = 1, client: Any = None
-) -> Iterator[tuple[int, Any]]:
+    fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], workers: int = 1, client: Any = None,
+    preload: Sequence[str] = (),
+) -> Iterator[tuple[int, Any]]:  # fmt: skip
     """``(i, fn(*jobs[i]))`` as each job finishes: here, one after the other (``workers``
     <= 1), on a process pool whose workers die with us, or on a Dask ``client``. An error
-    in a job is raised here and cancels the jobs not started."""
+    in a job is raised here and cancels the jobs not started. ``preload``: modules this
+    process imports before a pool forks (ones it needs anyway), which the workers then
+    inherit instead of each importing them."""
     if client is not None:
         from distributed import as_completed as dask_completed
 
@@ -50,6 +54,8 @@ def run_jobs(
         for i, job in enumerate(jobs):
             yield i, fn(*job)
         return
+    for name in preload:
+        importlib.import_module(name)
     with ProcessPoolExecutor(min(workers, len(jobs)), initializer=die_with_parent) as pool:
         pending = {pool.submit(fn, *job): i for i, job in enumerate(jobs)}
         try:

@@ -2,7 +2,7 @@
 
 A task is one data file of the dataset (``data/…/part-TASK.parquet``): its checksum is
 checked against the manifest, its scenarios are replayed from their rows by
-:func:`mfdiag.replay.engine.replay_many` (the code of ``mfdiag replay``, stepping the
+:func:`mfdiag.replay.engine.replay_runs` (the code of ``mfdiag replay``, stepping the
 scenarios side by side where the methods allow it, so a scenario's diagnoses equal the
 replay of its MCAP log bit for bit), and the task writes
 ``estimates/…/part-TASK.parquet`` and a done-marker holding its scenarios' metrics. A rerun
@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -26,15 +26,17 @@ from mfdiag._config import ConfigError, to_dict
 from mfdiag._io import atomic, write_text
 from mfdiag._proc import run_jobs
 from mfdiag.datasets.generate import (
+    PRELOAD,
     GridSpec,
     read_json,
     read_manifest,
     scenario_of,
     sha256_of,
     task_done,
+    task_of,
 )
-from mfdiag.logs import LogStep, Source
-from mfdiag.replay.engine import ReplayOptions, replay_many
+from mfdiag.logs import Source
+from mfdiag.replay.engine import ReplayOptions, Run, replay_runs
 from mfdiag.replay.outputs import Block, estimate_columns
 
 __all__ = ["DamagedDataset", "diagnose_dataset"]
@@ -79,14 +81,15 @@ def run_file(
             "(mfdiag datasets generate resumes and rewrites it); tasks done so far are kept"
         )
     spec = GridSpec(**{**spec_dict, "partition_by": tuple(spec_dict["partition_by"])})
-    table = pq.read_table(path, columns=list(COLUMNS)).combine_chunks()
+    # ParquetFile, not read_table: that imports pyarrow.dataset and pandas (0.7 s a worker)
+    table = pq.ParquetFile(path).read(columns=list(COLUMNS)).combine_chunks()
     ids = table["scenario_id"].chunk(0)
     codes = ids.indices.to_numpy()
     names = ids.dictionary.to_pylist()
     cols = {c: table[c].to_numpy() for c in COLUMNS[1:]}
     starts = np.flatnonzero(np.r_[True, codes[1:] != codes[:-1]])
     ends = np.r_[starts[1:], len(codes)]
-    sids, sources = [], []
+    sids, sources, runs = [], [], []
     for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
         sid = names[codes[a]]
         sc = scenario_of(spec, params[sid])
@@ -94,30 +97,31 @@ def run_file(
         part = {c: v[a:b].reshape(-1, n) for c, v in cols.items()}
         sids.append(sid)
         sources.append(Source(path=path, kind="parquet", n_agents=n, topology=sc.topology,
-                              metadata={}, steps=_steps(part, sc.period_ns),
-                              progress=lambda: (0, 0), has_truth=True))  # fmt: skip
+                              metadata={}, steps=iter(()), progress=lambda: (0, 0),
+                              has_truth=True))  # fmt: skip
+        runs.append(_run(part, sc.period_ns))
     sinks = [_Collect() for _ in sources]
-    est: list[pa.Table] = []
+    est: list[dict[str, Any]] = []
+    est_ids: list[str] = []
     rows: list[dict[str, Any]] = []
-    for sid, source, sink, res in zip(sids, sources, sinks, replay_many(sources, sinks, opts),
-                                      strict=True):  # fmt: skip
+    results = replay_runs(sources, runs, sinks, opts)
+    for sid, source, sink, res in zip(sids, sources, sinks, results, strict=True):
         if res.interrupted:  # never a marker for a task cut short: a rerun redoes it
             raise KeyboardInterrupt
-        blocks = {key: np.concatenate([blk[key] for blk in sink.blocks]) for key in
-                  sink.blocks[0]} if sink.blocks else None  # fmt: skip
-        if blocks is not None:
-            c = estimate_columns(blocks, source.n_agents)
-            c["scenario_id"] = np.full(len(c["k"]), sid)
-            est.append(pa.table(c))
+        if sink.blocks:
+            blocks = {key: np.concatenate([blk[key] for blk in sink.blocks])
+                      for key in sink.blocks[0]}  # fmt: skip
+            est.append(estimate_columns(blocks, source.n_agents))
+            est_ids.append(sid)
         rows.append({"scenario_id": sid, **_flat(res.metrics)})
     rel = Path(entry["path"]).parent.relative_to("data")
     name = Path("estimates", rel, Path(entry["path"]).name)
     files = []
     if est:
-        t = pa.concat_tables(est)
-        order = ["scenario_id", *[f for f in t.column_names if f != "scenario_id"]]
-        t = t.select(order)
-        t = t.set_column(0, "scenario_id", t["scenario_id"].dictionary_encode())
+        # scenario_id dictionary-encoded, its dictionary in the scenarios' order
+        which = np.repeat(np.arange(len(est), dtype=np.int32), [len(c["k"]) for c in est])
+        t = pa.table({"scenario_id": pa.DictionaryArray.from_arrays(which, est_ids),
+                      **{f: np.concatenate([c[f] for c in est]) for f in est[0]}})  # fmt: skip
         (out / name).parent.mkdir(parents=True, exist_ok=True)
         with atomic(out / name) as tmp:
             pq.write_table(t, tmp, compression="zstd", use_dictionary=["scenario_id"],
@@ -129,16 +133,11 @@ def run_file(
     return marker
 
 
-def _steps(part: dict[str, Any], period_ns: int) -> Iterator[LogStep]:
-    """The steps of one scenario's rows (sorted by step, then agent), as its MCAP log's
-    reader gives them."""
-    for k in range(len(part["u"])):
-        step = LogStep(k, k * period_ns, part["u"][k], part["y"][k],
-                       float(part["reference"][k, 0]))  # fmt: skip
-        step.fault, step.faulty, step.output = (
-            part["true_fault"][k], part["faulty"][k], part["true_output"][k]
-        )  # fmt: skip
-        yield step
+def _run(part: dict[str, Any], period_ns: int) -> Run:
+    """One scenario's rows (sorted by step, then agent) as the run its MCAP log holds."""
+    return Run(np.arange(len(part["u"]), dtype=np.int64) * period_ns, part["u"], part["y"],
+               part["reference"][:, 0].astype(np.float64), part["true_output"],
+               part["true_fault"], part["faulty"])  # fmt: skip
 
 
 def _flat(metrics: dict[str, Any]) -> dict[str, Any]:
@@ -178,9 +177,13 @@ def diagnose_dataset(
     manifest = read_manifest(dataset)
     spec_dict, files = manifest["spec"], manifest["files"]
     try:
-        scenarios = _scenario_params(dataset, spec_dict)
+        by_task = _scenario_params(spec_dict)
+        # a job carries its own file's scenarios only: all of them in every job would make
+        # the pickling grow with files × scenarios
+        params = [by_task[task_of(f["path"])] for f in files]
     except (KeyError, TypeError) as exc:
         raise ConfigError(f"{dataset}: not a dataset of mfdiag datasets generate ({exc})") from None
+    scenarios = {sid: p for ps in by_task.values() for sid, p in ps.items()}
     opts_dict = {"detector": opts.detector, "estimator": opts.estimator,
                  "score_from": opts.score_from, "monitor": to_dict(opts.monitor)}  # fmt: skip
     run = {"dataset_spec_hash": manifest["spec_hash"], "options": opts_dict}
@@ -198,24 +201,22 @@ def diagnose_dataset(
         write_text(run_file_path, json.dumps({**run, "digest": digest}, indent=2) + "\n")
     for tmp in out.rglob("*.tmp"):  # leftovers of an interrupted run
         tmp.unlink()
-    todo = [
-        f for f in files if not task_done(out, out / "tasks" / f"{_task(f)}.json", ("metrics",))
-    ]
-    done = len(files) - len(todo)
-    jobs = [(dataset, f, spec_dict, scenarios, opts, out) for f in todo]
-    for _ in run_jobs(run_file, jobs, workers, client):
+    jobs = [(dataset, f, spec_dict, ps, opts, out) for f, ps in zip(files, params, strict=True)
+            if not task_done(out, out / "tasks" / f"{_task(f)}.json", ("metrics",))]  # fmt: skip
+    done = len(files) - len(jobs)
+    for _ in run_jobs(run_file, jobs, workers, client, preload=PRELOAD):
         done += 1
         if on_task is not None:
             on_task(done, len(files))
     return _finish(out, files, scenarios, opts, manifest)
 
 
-def _scenario_params(dataset: Path, spec_dict: dict[str, Any]) -> dict[str, dict[str, Any]]:
-    """Each scenario's grid point by id, as the spec's tasks hold it."""
+def _scenario_params(spec_dict: dict[str, Any]) -> dict[str, dict[str, dict[str, Any]]]:
+    """Each generate task's scenarios (their grid points by id), by task id."""
     from mfdiag.datasets.generate import tasks
 
     spec = GridSpec(**{**spec_dict, "partition_by": tuple(spec_dict["partition_by"])})
-    return {p["id"]: p for t in tasks(spec) for p in t.params}
+    return {t.id: {p["id"]: p for p in t.params} for t in tasks(spec)}
 
 
 def _finish(

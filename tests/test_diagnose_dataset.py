@@ -126,7 +126,7 @@ def test_an_interrupted_run_resumes_to_the_same_bytes(
 
     import mfdiag.batch_diagnose as bd
 
-    real, calls = bd.replay_many, []
+    real, calls = bd.replay_runs, []
 
     def cut(*args: object, **kw: object) -> object:
         res = real(*args, **kw)  # type: ignore[arg-type]
@@ -134,7 +134,7 @@ def test_an_interrupted_run_resumes_to_the_same_bytes(
         return [dataclasses.replace(r, interrupted=i == 1 and len(calls) == 2)
                 for i, r in enumerate(res)]  # fmt: skip
 
-    monkeypatch.setattr(bd, "replay_many", cut)
+    monkeypatch.setattr(bd, "replay_runs", cut)
     with pytest.raises(KeyboardInterrupt):
         diagnose_dataset(dataset, tmp_path / "cut", workers=1)
     monkeypatch.undo()

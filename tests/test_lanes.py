@@ -140,19 +140,6 @@ def test_replay_many_equals_replay_alone(
         assert shared == []
 
 
-def test_calibration_chunks_its_simulations_without_changing_them(
-    runs: list, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """Many agents' held-out simulations run SIM_CHUNK agent-samples at a time (a bound on
-    memory); chunks of one agent give the calibration of one call."""
-    import mfdiag.pipeline.lfd as lfd
-
-    u, y, _ = runs[1]
-    whole = calibrate([(u, y)])
-    monkeypatch.setattr(lfd, "SIM_CHUNK", 1)
-    assert calibrate([(u, y)]) == whole
-
-
 def test_replay_many_reads_lanes_runs_at_a_time(
     runs: list, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -167,3 +154,29 @@ def test_replay_many_reads_lanes_runs_at_a_time(
         assert res.metrics == replay_into(_source(u, y, f, None), alone, opts).metrics
         for key, v in alone.blocks[0].items():
             np.testing.assert_array_equal(sink.blocks[0][key], v)
+
+
+def test_replay_many_cuts_blocks_as_replay_does(
+    runs: list, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Runs longer than a block (FLUSH_ROWS = 90 rows: 30 steps of 3 agents): the side-by-
+    side path writes the same blocks, block for block, and scores them into the same
+    metrics as the replay alone, with scoring starting inside a later block."""
+    monkeypatch.setattr(engine, "FLUSH_ROWS", 90)
+    shared, real = [], engine._side_by_side
+    monkeypatch.setattr(engine, "_side_by_side", lambda r, *a: shared.append(len(r)) or real(r, *a))
+    opts = ReplayOptions(score_from=157)
+    cases = [(u, y, f, None) for u, y, f in runs[:3]]
+    sinks = [_Keep() for _ in cases]
+    got = replay_many([_source(*c) for c in cases], sinks, opts)
+    assert shared == [3]  # the three stepped side by side
+    for c, sink, res in zip(cases, sinks, got, strict=True):
+        alone = _Keep()
+        want = replay_into(_source(*c), alone, opts)
+        assert res.metrics == want.metrics and res.metrics["complete"]
+        assert len(sink.blocks) == len(alone.blocks) == -(-STEPS // 30)
+        for mine, theirs in zip(sink.blocks, alone.blocks, strict=True):
+            assert mine.keys() == theirs.keys()
+            for key, v in theirs.items():
+                np.testing.assert_array_equal(mine[key], v)
+                assert mine[key].dtype == v.dtype

@@ -55,6 +55,9 @@ TOP_KEYS = {"name", "n_steps", "seeds", "partition_by", "batch_size", "axes", "t
 #: bytes of memory per run, step and agent in a task (tables, loop state, output columns)
 BYTES_PER_SAMPLE = 160
 MAX_SCENARIOS = 10_000_000
+#: imported before a process pool forks (``run_jobs``): pyarrow imports pandas at its first
+#: conversion (0.4 s a process), and the parent needs it for its own Parquet file anyway
+PRELOAD = ("pyarrow.parquet", "pandas")
 
 
 @dataclass(frozen=True)
@@ -254,6 +257,16 @@ def tasks(spec: GridSpec) -> list[Task]:
     return out
 
 
+def part_name(task_id: str) -> str:
+    """The name of a data file of task ``task_id`` (one per partition it has rows in)."""
+    return f"part-{task_id}.parquet"
+
+
+def task_of(path: str) -> str:
+    """The id of the task that wrote the data file ``path`` (:func:`part_name`)."""
+    return Path(path).name.removeprefix("part-").removesuffix(".parquet")
+
+
 def run_task(spec_dict: dict[str, Any], task: Task, out: Path, mcap: bool) -> dict[str, Any]:
     """Simulate one task's batch and write its files; returns its manifest rows."""
     import pyarrow as pa
@@ -302,13 +315,13 @@ def run_task(spec_dict: dict[str, Any], task: Task, out: Path, mcap: bool) -> di
                 "true_fault": arr["fault"][idx].ravel(),
                 "faulty": arr["faulty"][idx].ravel(),
                 "true_output": arr["o"][idx].ravel(),
-                **{
-                    key: np.full(m * k_n * n, value)
+                **{  # pa.repeat: a text column 40× faster than from np.full's unicode array
+                    key: pa.repeat(pa.scalar(value), m * k_n * n)
                     for key, value in zip(spec.partition_by, values, strict=True)
                 },
             }
         )
-        name = rel / f"part-{task.id}.parquet"
+        name = rel / part_name(task.id)
         # dictionary-encode the ids only: trying it on the float columns costs time for nothing
         with atomic(out / name) as tmp:
             pq.write_table(table, tmp, compression="zstd", use_dictionary=["scenario_id"],
@@ -387,7 +400,7 @@ def _execute(todo: list[Task], sd: dict[str, Any], out: Path, mcap: bool, worker
              client: Any) -> Iterable[int]:  # fmt: skip
     """Run the tasks; yields the number of scenarios of each task as it completes."""
     jobs = [(sd, t, out, mcap) for t in todo]
-    for _, marker in run_jobs(run_task, jobs, workers, client):
+    for _, marker in run_jobs(run_task, jobs, workers, client, preload=PRELOAD):
         yield len(marker["scenarios"])
 
 

@@ -198,6 +198,8 @@ class MonitorTrace:
     """δ(k), shape (n_steps,)."""
     alarm: NDArray[np.bool_]
     fault_estimate: Array
+    ready: NDArray[np.bool_]
+    """Whether the detector was ready, shape (n_steps,)."""
 
 
 def run_monitor(monitor: Monitor, u: Array, y: Array) -> MonitorTrace:
@@ -208,12 +210,10 @@ def run_monitor(monitor: Monitor, u: Array, y: Array) -> MonitorTrace:
     est = np.empty_like(res)
     alarm = np.empty(res.shape, dtype=bool)
     delta = np.empty(n_steps)
+    ready = np.empty(n_steps, dtype=bool)
     for k in range(n_steps):
         out = monitor.step(k, u[k], y[k])
-        res[k], est[k], alarm[k], delta[k] = (
-            out.residual,
-            out.fault_estimate,
-            out.alarm,
-            out.threshold,
-        )
-    return MonitorTrace(res, delta, alarm, est)
+        res[k], est[k], alarm[k], delta[k], ready[k] = (
+            out.residual, out.fault_estimate, out.alarm, out.threshold, out.ready
+        )  # fmt: skip
+    return MonitorTrace(res, delta, alarm, est, ready)

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
 from mfdiag import __version__
 from mfdiag._config import to_dict
@@ -31,7 +32,9 @@ from mfdiag.pipeline.monitor import (
     Monitor,
     MonitorParams,
     MonitorResult,
+    MonitorTrace,
     lanes,
+    run_monitor,
 )
 from mfdiag.pipeline.registry import Uncalibrable, get
 from mfdiag.replay.metrics import StreamScore
@@ -45,7 +48,10 @@ __all__ = [
     "replay_all",
     "replay_into",
     "replay_many",
+    "replay_runs",
 ]
+
+Array = NDArray[np.float64]
 
 #: rows (steps × agents) per output block
 FLUSH_ROWS = 65536
@@ -147,14 +153,27 @@ class _Block:
 
     def score(self, score: StreamScore, truth: bool, start: int) -> None:
         """Add the rows with k >= ``start`` to ``score``."""
-        i, m = int(np.searchsorted(self.k[: self.rows], start)), self.rows
-        if i >= m:
-            return
-        faulty = self.faulty[i:m] if truth else None
-        score.update(int(self.k[i]), self.alarm[i:m], self.ready[i:m], faulty)
-        if truth:
-            score.update_estimate(self.fault_estimate[i:m], self.fault[i:m])
-        score.update_tracking(self.output[i:m], self.reference[i:m])
+        m = self.rows
+        _score_rows(score, truth, start, self.k[:m], self.alarm[:m], self.ready[:m],
+                    self.fault_estimate[:m], self.output[:m], self.reference[:m],
+                    self.fault[:m], self.faulty[:m])  # fmt: skip
+
+
+def _score_rows(
+    score: StreamScore, truth: bool, start: int, k: NDArray[np.int64], alarm: NDArray[np.bool_],
+    ready: NDArray[np.bool_], estimate: Array, output: Array, reference: Array,
+    fault: Array | None, faulty: NDArray[np.bool_] | None,
+) -> None:  # fmt: skip
+    """Add consecutive rows (steps) with k >= ``start`` to ``score``: the truth (``fault``,
+    ``faulty``) counts where ``truth``."""
+    i, m = int(np.searchsorted(k, start)), len(k)
+    if i >= m:
+        return
+    score.update(int(k[i]), alarm[i:m], ready[i:m], faulty[i:m] if truth and faulty is not None
+                 else None)  # fmt: skip
+    if truth and fault is not None:
+        score.update_estimate(estimate[i:m], fault[i:m])
+    score.update_tracking(output[i:m], reference[i:m])
 
 
 class _Pacer:
@@ -240,30 +259,9 @@ def replay_into(
     on_progress: Callable[[int], None] | None = None,
 ) -> ReplayResult:
     """:func:`replay` with the blocks going to ``outputs`` and no metrics.json."""
-    return _replay_into(source, outputs, options or ReplayOptions(), on_progress, None)
-
-
-def _replay_into(
-    source: Source,
-    outputs: Sink,
-    opts: ReplayOptions,
-    on_progress: Callable[[int], None] | None,
-    results: Iterator[MonitorResult] | None,
-) -> ReplayResult:
-    """The replay loop; ``results``, if given, are the monitor's results for the source's
-    steps, already computed (:func:`replay_many`)."""
+    opts = options or ReplayOptions()
     n = source.n_agents
-    if results is None:
-        monitor = Monitor(opts.monitor_params, source.topology)
-
-        def result(step: LogStep) -> MonitorResult:
-            return monitor.step(step.k - opts.start, step.u, step.y)
-    else:
-        done_ahead = results
-
-        def result(step: LogStep) -> MonitorResult:
-            return next(done_ahead)
-
+    monitor = Monitor(opts.monitor_params, source.topology)
     score = StreamScore(n)
     block = _Block(max(1, FLUSH_ROWS // n), n)
 
@@ -291,7 +289,7 @@ def _replay_into(
                 if pacer is not None:
                     pacer.wait(step.t_ns)
                 try:
-                    res = result(step)
+                    res = monitor.step(step.k - opts.start, step.u, step.y)
                 except ValueError as exc:  # e.g. an online calibration the data cannot support
                     raise LogError(f"{source.path}: step {step.k}: {exc}", EXIT_BAD_INPUT) from None
                 # one dot product (~1 µs): NaN and ±inf in either, or absurd sizes, show
@@ -324,7 +322,18 @@ def _replay_into(
             "mapping's topics and fields are in the log and that --start is before its end",
             EXIT_BAD_INPUT,
         )
-    metrics = {
+    metrics = _metrics(source, opts, calibration(opts.monitor_params), score, done, error,
+                       interrupted)  # fmt: skip
+    return ReplayResult(metrics, done, error, interrupted, files)
+
+
+def _metrics(
+    source: Source, opts: ReplayOptions, cal: dict[str, str], score: StreamScore, done: int,
+    error: LogError | None, interrupted: bool,
+) -> dict[str, Any]:  # fmt: skip
+    """The content of metrics.json (docs/files.md); ``cal``: :func:`calibration`."""
+    n = source.n_agents
+    return {
         "mfdiag_version": __version__,
         "log": str(source.path),
         "steps": done,
@@ -336,7 +345,7 @@ def _replay_into(
         "topology": source.topology_source,
         "integrity": source.integrity,
         "unaligned_messages": source.unaligned(),
-        "calibration": calibration(opts.monitor_params),
+        "calibration": cal,
         "detector": opts.detector,
         "estimator": opts.estimator,
         "methods": _merge(
@@ -350,7 +359,6 @@ def _replay_into(
         ),
         "tracking_rmse": _round(score.tracking_rmse()),
     }
-    return ReplayResult(metrics, done, error, interrupted, files)
 
 
 def replay_many(
@@ -368,26 +376,83 @@ def replay_many(
     :func:`replay` does.
     """
     opts = options or ReplayOptions()
-    results: list[ReplayResult | None] = [None] * len(sources)
-    plain = bool(opts.start or opts.end is not None or opts.rate) or not lanes(opts.monitor_params)
-    if plain or len(sources) < 2:
+    if _plain(opts) or len(sources) < 2:
         return [replay_into(s, o, opts) for s, o in zip(sources, outputs, strict=True)]
+    results: list[ReplayResult] = []
     for first in range(0, len(sources), LANES):  # at most LANES runs' steps held at once
         part = range(first, min(first + LANES, len(sources)))
-        read = {r: _read(sources[r]) for r in part}
-        groups: dict[tuple[int, int], list[int]] = {}
-        for r, (steps, error) in read.items():
-            if error is None and steps and all(st.k == k for k, st in enumerate(steps)):
-                groups.setdefault((sources[r].n_agents, len(steps)), []).append(r)
-        for runs in groups.values():
-            for r, res in _lanes([read[r][0] for r in runs], sources[runs[0]], opts, runs):
-                again = dataclasses.replace(sources[r], steps=iter(read[r][0]))
-                results[r] = _replay_into(again, outputs[r], opts, None, iter(res))
-        for r in part:
-            if results[r] is None:  # alone, as replay would: the same steps, then the error
-                again = dataclasses.replace(sources[r], steps=_again(*read[r]))
-                results[r] = _replay_into(again, outputs[r], opts, None, None)
-    return [r for r in results if r is not None]
+        read = [_read(sources[r]) for r in part]
+        runs = [_run_of(steps, sources[r].has_truth) if error is None else None
+                for r, (steps, error) in zip(part, read, strict=True)]  # fmt: skip
+        again = [dataclasses.replace(sources[r], steps=_again(*read[i]))
+                 for i, r in enumerate(part)]  # fmt: skip
+        results += _replay_runs(again, runs, [outputs[r] for r in part], opts)
+    return results
+
+
+@dataclass(frozen=True, slots=True)
+class Run:
+    """A whole run's steps k = 0 … T-1 as arrays: what :func:`replay_runs` diagnoses."""
+
+    t_ns: NDArray[np.int64]
+    u: Array
+    """(T, n), as ``y``."""
+    y: Array
+    reference: Array
+    """(T,), NaN where the log has none."""
+    output: Array
+    """(T, n): the true output where known, else y (what tracking is scored on)."""
+    fault: Array | None = None
+    """(T, n), NaN where only ``faulty`` is known; None without truth, as ``faulty``."""
+    faulty: NDArray[np.bool_] | None = None
+
+    def steps(self) -> Iterator[LogStep]:
+        """The run as a reader gives it."""
+        for k in range(len(self.t_ns)):
+            st = LogStep(k, int(self.t_ns[k]), self.u[k], self.y[k], float(self.reference[k]))
+            st.output = self.output[k]
+            if self.faulty is not None and self.fault is not None:
+                st.fault, st.faulty = self.fault[k], self.faulty[k]
+            yield st
+
+
+def replay_runs(
+    sources: Sequence[Source], runs: Sequence[Run], outputs: Sequence[Sink],
+    options: ReplayOptions | None = None,
+) -> list[ReplayResult]:  # fmt: skip
+    """:func:`replay_many` of runs already in memory as arrays (a dataset's scenarios):
+    ``sources`` say what each run is (their ``steps`` are not read)."""
+    opts = options or ReplayOptions()
+    again = [dataclasses.replace(s, steps=r.steps()) for s, r in zip(sources, runs, strict=True)]
+    if _plain(opts):
+        return [replay_into(s, o, opts) for s, o in zip(again, outputs, strict=True)]
+    return _replay_runs(again, list(runs), outputs, opts)
+
+
+def _plain(opts: ReplayOptions) -> bool:
+    """Whether runs must be replayed one by one (a window, pacing, or methods that read
+    the graph)."""
+    return bool(opts.start or opts.end is not None or opts.rate) or not lanes(opts.monitor_params)
+
+
+def _replay_runs(
+    sources: Sequence[Source], runs: Sequence[Run | None], outputs: Sequence[Sink],
+    opts: ReplayOptions,
+) -> list[ReplayResult]:  # fmt: skip
+    """Runs of equal size side by side, the rest (None, or left out) alone from their
+    sources' steps."""
+    results: list[ReplayResult | None] = [None] * len(sources)
+    groups: dict[tuple[int, int], list[int]] = {}
+    for r, run in enumerate(runs):
+        if run is not None and len(run.t_ns):
+            groups.setdefault((sources[r].n_agents, len(run.t_ns)), []).append(r)
+    cal = calibration(opts.monitor_params)
+    for ids in groups.values():
+        side = {r: run for r in ids if (run := runs[r]) is not None}
+        for r, cols, trace in _lanes(list(side.values()), sources[ids[0]], opts, ids):
+            results[r] = _emit(sources[r], side[r], trace, cols, outputs[r], opts, cal)
+    return [res if res is not None else replay_into(sources[r], outputs[r], opts)
+            for r, res in enumerate(results)]  # fmt: skip
 
 
 def _read(source: Source) -> tuple[list[LogStep], LogError | None]:
@@ -405,19 +470,43 @@ def _again(steps: list[LogStep], error: LogError | None) -> Iterator[LogStep]:
         raise error
 
 
+def _run_of(steps: list[LogStep], truth: bool) -> Run | None:
+    """The steps as a :class:`Run`, or None if they are not k = 0, 1, … or carry the truth
+    on some steps only (such a log is replayed alone)."""
+    if not steps or any(st.k != k for k, st in enumerate(steps)):
+        return None
+    has = [st.faulty is not None for st in steps]
+    if truth and not all(has):
+        return None
+    u, y = np.array([st.u for st in steps]), np.array([st.y for st in steps])
+    output = np.array([st.y if st.output is None else st.output for st in steps])
+    fault = faulty = None
+    if truth:
+        nan = np.full(u.shape[1], np.nan)
+        fault = np.array([nan if st.fault is None else st.fault for st in steps])
+        faulty = np.array([st.faulty for st in steps], dtype=bool)
+    t_ns = np.array([st.t_ns for st in steps], np.int64)
+    reference = np.array([st.reference for st in steps], np.float64)
+    return Run(t_ns, u, y, reference, output, fault, faulty)
+
+
 def _lanes(
-    steps: list[list[LogStep]], first: Source, opts: ReplayOptions, ids: list[int]
-) -> list[tuple[int, list[MonitorResult]]]:
-    """The monitor's results for runs of equal length side by side, by run id; runs whose
-    calibration fails or whose diagnosis is not finite are left out (replayed alone)."""
+    runs: list[Run], first: Source, opts: ReplayOptions, ids: list[int]
+) -> list[tuple[int, slice, MonitorTrace]]:
+    """The monitor's trace of runs of equal size side by side: (run id, its agents' columns,
+    the trace); runs whose calibration fails or whose diagnosis is not finite are left out
+    (replayed alone)."""
+    n = first.n_agents
     while len(ids) > 1:
         try:
-            return list(zip(ids, _side_by_side(steps, first, opts), strict=True))
+            trace = _side_by_side(runs, first, opts)
         except _LeaveOut as exc:
             keep = [i for i in range(len(ids)) if i not in exc.runs]
-            steps, ids = [steps[i] for i in keep], [ids[i] for i in keep]
+            runs, ids = [runs[i] for i in keep], [ids[i] for i in keep]
+            continue
         except ValueError:  # a failure not tied to one run: every run alone
             return []
+        return [(r, slice(i * n, (i + 1) * n), trace) for i, r in enumerate(ids)]
     return []
 
 
@@ -430,28 +519,49 @@ class _LeaveOut(Exception):
 _HUGE = 1e150
 
 
-def _side_by_side(
-    steps: list[list[LogStep]], first: Source, opts: ReplayOptions
-) -> list[list[MonitorResult]]:
-    n, runs = first.n_agents, len(steps)
-    monitor = Monitor(opts.monitor_params, first.topology, runs=runs)
-    out: list[list[MonitorResult]] = [[] for _ in range(runs)]
-    cuts = [slice(r * n, (r + 1) * n) for r in range(runs)]
-    for k in range(len(steps[0])):
-        u = np.concatenate([s[k].u for s in steps])
-        y = np.concatenate([s[k].y for s in steps])
-        try:
-            res = monitor.step(k, u, y)
-        except Uncalibrable as exc:
-            raise _LeaveOut(set(exc.systems)) from None
-        size = np.maximum(np.abs(res.residual), np.abs(res.fault_estimate))
-        bad = ~(size <= _HUGE)  # NaN too
-        if bad.any():
-            raise _LeaveOut({int(i) // n for i in np.flatnonzero(bad)})
-        for r, c in enumerate(cuts):
-            out[r].append(MonitorResult(k, res.residual[c], res.threshold, res.alarm[c],
-                                        res.fault_estimate[c], res.ready))  # fmt: skip
-    return out
+def _side_by_side(runs: list[Run], first: Source, opts: ReplayOptions) -> MonitorTrace:
+    n = first.n_agents
+    monitor = Monitor(opts.monitor_params, first.topology, runs=len(runs))
+    u = np.concatenate([r.u for r in runs], axis=1)
+    y = np.concatenate([r.y for r in runs], axis=1)
+    try:
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            trace = run_monitor(monitor, u, y)
+    except Uncalibrable as exc:
+        raise _LeaveOut(set(exc.systems)) from None
+    size = np.maximum(np.abs(trace.residual), np.abs(trace.fault_estimate))
+    bad = ~(size <= _HUGE).all(axis=0)  # NaN too
+    if bad.any():
+        raise _LeaveOut({int(i) // n for i in np.flatnonzero(bad)})
+    return trace
+
+
+def _emit(
+    source: Source, run: Run, trace: MonitorTrace, cols: slice, outputs: Sink,
+    opts: ReplayOptions, cal: dict[str, str],
+) -> ReplayResult:  # fmt: skip
+    """What :func:`replay_into` makes of a run, from its columns of a trace: the same
+    blocks (``FLUSH_ROWS`` rows each), scores and metrics."""
+    n, steps = source.n_agents, len(run.t_ns)
+    score, cap = StreamScore(n), max(1, FLUSH_ROWS // n)
+    try:
+        for i in range(0, steps, cap):
+            rows = slice(i, min(i + cap, steps))
+            k = np.arange(rows.start, rows.stop, dtype=np.int64)
+            alarm, ready = trace.alarm[rows, cols].copy(), trace.ready[rows].copy()
+            estimate = trace.fault_estimate[rows, cols].copy()
+            fault = None if run.fault is None else run.fault[rows]
+            faulty = None if run.faulty is None else run.faulty[rows]
+            _score_rows(score, source.has_truth, opts.score_from, k, alarm, ready, estimate,
+                        run.output[rows], run.reference[rows], fault, faulty)  # fmt: skip
+            outputs.write({"k": k, "t_ns": run.t_ns[rows].copy(),
+                           "threshold": trace.threshold[rows].copy(), "ready": ready,
+                           "residual": trace.residual[rows, cols].copy(), "alarm": alarm,
+                           "fault_estimate": estimate})  # fmt: skip
+    finally:
+        files = outputs.close()
+    metrics = _metrics(source, opts, cal, score, steps, None, False)
+    return ReplayResult(metrics, steps, None, False, files)
 
 
 def calibration(params: MonitorParams) -> dict[str, str]:
