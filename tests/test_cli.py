@@ -121,6 +121,36 @@ def test_bad_input_is_one_line_and_an_exit_code(
         assert len(est) == 3 * m["steps"]
 
 
+def test_a_stop_inside_a_finalizer_is_delivered_again(capsys: pytest.CaptureFixture[str]) -> None:
+    """A KeyboardInterrupt raised while a finalizer runs would end the finalizer only and
+    be printed as ignored; the command's hook delivers it again, quietly."""
+    import sys
+
+    from mfdiag.cli import _unraisable
+
+    class Dies:
+        def __del__(self) -> None:
+            raise KeyboardInterrupt
+
+    import signal
+
+    from mfdiag.cli import _stop
+
+    old, sys.unraisablehook = sys.unraisablehook, _unraisable
+    old_term = signal.signal(signal.SIGTERM, _stop)  # as main() sets it
+    reached = 0
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            Dies()  # finalised at once: its KeyboardInterrupt is unraisable
+            while reached < 10**8:  # the stop comes back here
+                reached += 1
+    finally:
+        sys.unraisablehook = old
+        signal.signal(signal.SIGTERM, old_term)
+    assert reached < 10**8 - 1
+    assert capsys.readouterr().err == ""
+
+
 @pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
 def test_ctrl_c_on_follow_exits_130_with_valid_outputs(tmp_path: Path, signame: str) -> None:
     """A real SIGINT (or SIGTERM, handled alike) to `mfdiag replay --follow` of a log that

@@ -21,6 +21,7 @@ from mfdiag.pipeline.monitor import Monitor, MonitorParams, lanes
 from mfdiag.pipeline.topology import Topology
 from mfdiag.replay import engine
 from mfdiag.replay.engine import ReplayOptions, replay_into, replay_many
+from mfdiag.replay.metrics import StreamScore
 
 PAPER = Scenario.paper()
 STEPS = 260
@@ -180,3 +181,35 @@ def test_replay_many_cuts_blocks_as_replay_does(
             for key, v in theirs.items():
                 np.testing.assert_array_equal(mine[key], v)
                 assert mine[key].dtype == v.dtype
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_a_score_of_runs_side_by_side_splits_into_their_own(n: int) -> None:
+    """StreamScore of four runs' columns at once, two blocks, split by ``part``: each run's
+    figures equal, bit for bit, those of a score of its columns alone (its reference
+    missing on one step), for one agent a run and three."""
+    rng = np.random.default_rng(2)
+    b, runs_n = 50, 4
+    alarm, faulty = rng.random((2, b, runs_n * n)) < np.array([[[0.3]], [[0.4]]])
+    ready = np.arange(b) >= 5
+    est, fault, out = rng.standard_normal((3, b, runs_n * n))
+    ref = rng.standard_normal((b, runs_n))
+    ref[7] = np.nan
+    together = StreamScore(runs_n * n)
+    for rows in (slice(0, 20), slice(20, b)):
+        together.update(rows.start, alarm[rows], ready[rows], faulty[rows])
+        together.update_estimate(est[rows], fault[rows])
+        together.update_tracking(out[rows], np.repeat(ref[rows], n, axis=1))
+    for r in range(runs_n):
+        c = slice(r * n, (r + 1) * n)
+        alone = StreamScore(n)
+        for rows in (slice(0, 20), slice(20, b)):
+            alone.update(rows.start, alarm[rows, c], ready[rows], faulty[rows, c])
+            alone.update_estimate(est[rows, c], fault[rows, c])
+            alone.update_tracking(out[rows, c], ref[rows, r])
+        part = together.part(c)
+        assert part.detection() == alone.detection() and part.truth
+        assert part.detection()["fault_episodes"] > 0
+        figures = (part.estimation_rmse(), part.fault_rms(), part.tracking_rmse())
+        assert figures == (alone.estimation_rmse(), alone.fault_rms(), alone.tracking_rmse())
+        assert alone.track_count.sum() == (b - 1) * n  # the step without a reference

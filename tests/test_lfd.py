@@ -31,7 +31,7 @@ from mfdiag.pipeline.lfd import (
 )
 from mfdiag.pipeline.monitor import Monitor, MonitorParams, run_monitor
 from mfdiag.pipeline.narx import phi, predict
-from mfdiag.pipeline.tail import threshold_for
+from mfdiag.pipeline.tail import threshold_for, thresholds_for
 from mfdiag.pipeline.topology import Topology
 from mfdiag.replay.metrics import first_alarm_steps, rmse
 from mfdiag.score import load_suite
@@ -60,6 +60,20 @@ def test_threshold_known_values() -> None:
     assert threshold_for(x, 1e-6) == pytest.approx(-np.log(1e-6), rel=0.1)
     with pytest.raises(ValueError, match="at least 20"):
         threshold_for(x[:5], 0.01)
+
+
+def test_thresholds_of_many_rows_are_each_rows_own() -> None:
+    """thresholds_for, many systems' scores at once: each row's threshold is
+    threshold_for's of the row alone, bit for bit, on both branches (an empirical quantile
+    where the rate is resolved, the tail fit where it is not) and for a row without
+    enough excesses."""
+    rng = np.random.default_rng(8)
+    rows = rng.exponential(1.0, (5, 1500))
+    rows[4, :] = 1.0  # no excess over its 98 % quantile: the largest value
+    rates = np.array([0.01, 1e-5, 0.02, 1e-4, 1e-5])  # 1500 × rate >= 10 for the first and third
+    got = thresholds_for(rows, rates)
+    assert got.tolist() == [threshold_for(r, q) for r, q in zip(rows, rates, strict=True)]
+    assert got[4] == 1.0 and got[1] > got[0]
 
 
 def test_calibration_round_trip(ring_calibration: LFDParams, tmp_path: Path) -> None:

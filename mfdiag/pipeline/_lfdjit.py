@@ -217,3 +217,17 @@ def alarms(
     for k in range(k_n):
         step(st, mo, u[k], y[k], k >= ready_from, c, out, alarm[k])
     return alarm
+
+
+def load() -> None:
+    """Load (or compile) every function's machine code now, on one tiny input each, with
+    the argument types of their real calls: so no loading happens mid-stream (the online
+    calibration used to load three of them at its step, a pause of about 30 ms, and the
+    moment a Ctrl-C could land inside LLVM's finalizers)."""
+    c = (0.2, 16.0, 0.3, 0.3, 4.0)
+    st, mo = np.zeros((1, STATE)), np.zeros((1, MODEL))
+    u = np.zeros((1, 9))
+    step(st, IDLE, u[:, 0], u[:, 0], False, c, np.empty((3, 1)), np.empty(1, dtype=np.bool_))
+    channels(np.zeros((2, 1)), np.ones(1), c)
+    simulate(mo, u, u)
+    alarms(mo, np.zeros((2, 1)), np.zeros((2, 1)), c, 8)

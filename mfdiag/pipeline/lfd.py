@@ -72,7 +72,7 @@ from mfdiag.pipeline.narx import (
     predict,
 )
 from mfdiag.pipeline.registry import Detection, Method, Sample, Uncalibrable
-from mfdiag.pipeline.tail import threshold_for
+from mfdiag.pipeline.tail import thresholds_for
 
 __all__ = [
     "LFD",
@@ -371,10 +371,8 @@ def _calibrate(
         a = a.reshape(len(a), systems, n)
         alarmed += a.sum(axis=(0, 2))
         entries += (a[1:] & ~a[:-1]).sum(axis=(0, 2)) + a[0].sum(axis=1)
-    h = np.array([
-        max(threshold_for(v, p.far / (max(al / en, 1.0) if en else 1.0)), 1e-9)
-        for v, al, en in zip(group, alarmed.tolist(), entries.tolist(), strict=True)
-    ]).repeat(n)  # fmt: skip
+    length = np.where(entries > 0, alarmed / np.maximum(entries, 1), 1.0)
+    h = np.maximum(thresholds_for(group, p.far / np.maximum(length, 1.0)), 1e-9).repeat(n)
     # no channel alarms on a deviation below the resolution: its level in units of d is
     # h q_c s (the energy's h q_3 s²), held at or above the floor
     level = np.stack([floor / s_, floor / s_, (floor / s_) ** 2]) / h
@@ -415,9 +413,11 @@ class LFDState:
 
 @cache
 def _jit() -> Any:
-    """The compiled recursions, imported (with numba) at first use, not with mfdiag."""
+    """The compiled recursions, imported (with numba) and loaded at first use, not with
+    mfdiag."""
     from mfdiag.pipeline import _lfdjit
 
+    _lfdjit.load()
     return _lfdjit
 
 

@@ -11,7 +11,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["threshold_for"]
+__all__ = ["threshold_for", "thresholds_for"]
 
 Array = NDArray[np.float64]
 
@@ -43,15 +43,30 @@ def threshold_for(values: Array, rate: float) -> float:
     >>> round(threshold_for(x, 0.01), 1), round(threshold_for(x, 1e-5), 1)
     (4.5, 11.5)
     """
-    v = np.sort(np.asarray(values, dtype=np.float64))
-    n = len(v)
+    return float(thresholds_for(np.asarray(values, dtype=np.float64)[None], np.array([rate]))[0])
+
+
+def thresholds_for(values: Array, rates: Array) -> Array:
+    """:func:`threshold_for` of each row of ``values`` (G, n) at its rate in ``rates``
+    (G,), the sorting and the initial thresholds done for all rows at once; each row's
+    figure is that of the row alone, bit for bit (a calibration of many systems)."""
+    v = np.sort(values, axis=1)
+    n = v.shape[1]
     if n < 20:
         raise ValueError(f"need at least 20 samples to set a threshold, got {n}")
-    if n * rate >= 10:
-        return float(np.quantile(v, 1.0 - rate))
-    t = float(np.quantile(v, 0.98 if n >= 1000 else 0.9))
-    exc = v[v > t] - t
-    n_t = len(exc)
-    if n_t < 5 or float(exc.max()) <= 0:
-        return float(v[-1])
-    return t - float(exc.mean()) * math.log(rate * n / n_t)
+    out = np.empty(len(v))
+    empirical = n * rates >= 10
+    for g in np.flatnonzero(empirical).tolist():
+        out[g] = np.quantile(v[g], 1.0 - rates[g])
+    tail = np.flatnonzero(~empirical)
+    if not len(tail):
+        return out
+    t = np.quantile(v[tail], 0.98 if n >= 1000 else 0.9, axis=1)
+    for g, t_g in zip(tail.tolist(), t.tolist(), strict=True):
+        exc = v[g][v[g] > t_g] - t_g
+        n_t = len(exc)
+        if n_t < 5 or float(exc.max()) <= 0:
+            out[g] = v[g, -1]
+        else:
+            out[g] = t_g - float(exc.mean()) * math.log(rates[g] * n / n_t)
+    return out

@@ -441,18 +441,22 @@ def _replay_runs(
 ) -> list[ReplayResult]:  # fmt: skip
     """Runs of equal size side by side, the rest (None, or left out) alone from their
     sources' steps."""
-    results: list[ReplayResult | None] = [None] * len(sources)
-    groups: dict[tuple[int, int], list[int]] = {}
+    results: dict[int, ReplayResult] = {}
+    groups: dict[tuple[int, int, bool], list[int]] = {}
     for r, run in enumerate(runs):
         if run is not None and len(run.t_ns):
-            groups.setdefault((sources[r].n_agents, len(run.t_ns)), []).append(r)
+            key = (sources[r].n_agents, len(run.t_ns), sources[r].has_truth)
+            groups.setdefault(key, []).append(r)
     cal = calibration(opts.monitor_params)
     for ids in groups.values():
         side = {r: run for r in ids if (run := runs[r]) is not None}
-        for r, cols, trace in _lanes(list(side.values()), sources[ids[0]], opts, ids):
-            results[r] = _emit(sources[r], side[r], trace, cols, outputs[r], opts, cal)
-    return [res if res is not None else replay_into(sources[r], outputs[r], opts)
-            for r, res in enumerate(results)]  # fmt: skip
+        shared = _lanes(list(side.values()), sources[ids[0]], opts, ids)
+        if shared is not None:
+            kept, trace = shared
+            results.update(_emit([sources[r] for r in kept], [side[r] for r in kept], trace,
+                                 [outputs[r] for r in kept], opts, cal, kept))  # fmt: skip
+    return [results[r] if r in results else replay_into(sources[r], outputs[r], opts)
+            for r in range(len(sources))]  # fmt: skip
 
 
 def _read(source: Source) -> tuple[list[LogStep], LogError | None]:
@@ -492,22 +496,19 @@ def _run_of(steps: list[LogStep], truth: bool) -> Run | None:
 
 def _lanes(
     runs: list[Run], first: Source, opts: ReplayOptions, ids: list[int]
-) -> list[tuple[int, slice, MonitorTrace]]:
-    """The monitor's trace of runs of equal size side by side: (run id, its agents' columns,
-    the trace); runs whose calibration fails or whose diagnosis is not finite are left out
-    (replayed alone)."""
-    n = first.n_agents
+) -> tuple[list[int], MonitorTrace] | None:
+    """The monitor's trace of runs of equal size side by side, and the ids of the runs in
+    it (run i's agents are its columns i·n …); runs whose calibration fails or whose
+    diagnosis is not finite are left out (replayed alone). None: no two runs share."""
     while len(ids) > 1:
         try:
-            trace = _side_by_side(runs, first, opts)
+            return ids, _side_by_side(runs, first, opts)
         except _LeaveOut as exc:
             keep = [i for i in range(len(ids)) if i not in exc.runs]
             runs, ids = [runs[i] for i in keep], [ids[i] for i in keep]
-            continue
         except ValueError:  # a failure not tied to one run: every run alone
-            return []
-        return [(r, slice(i * n, (i + 1) * n), trace) for i, r in enumerate(ids)]
-    return []
+            return None
+    return None
 
 
 class _LeaveOut(Exception):
@@ -537,31 +538,42 @@ def _side_by_side(runs: list[Run], first: Source, opts: ReplayOptions) -> Monito
 
 
 def _emit(
-    source: Source, run: Run, trace: MonitorTrace, cols: slice, outputs: Sink,
-    opts: ReplayOptions, cal: dict[str, str],
-) -> ReplayResult:  # fmt: skip
-    """What :func:`replay_into` makes of a run, from its columns of a trace: the same
-    blocks (``FLUSH_ROWS`` rows each), scores and metrics."""
-    n, steps = source.n_agents, len(run.t_ns)
-    score, cap = StreamScore(n), max(1, FLUSH_ROWS // n)
+    sources: list[Source], runs: list[Run], trace: MonitorTrace, outputs: list[Sink],
+    opts: ReplayOptions, cal: dict[str, str], ids: list[int],
+) -> dict[int, ReplayResult]:  # fmt: skip
+    """What :func:`replay_into` makes of each run (``ids``) from its columns of the runs'
+    trace: the same blocks (``FLUSH_ROWS`` rows of one run each) and the same scores, all
+    runs scored as one set of agents (:meth:`StreamScore.part` splits them)."""
+    n, steps = sources[0].n_agents, len(runs[0].t_ns)
+    truth = sources[0].has_truth
+    cols = [slice(i * n, (i + 1) * n) for i in range(len(runs))]
+    output = np.concatenate([r.output for r in runs], axis=1)
+    reference = np.repeat(np.stack([r.reference for r in runs], axis=1), n, axis=1)
+    fault = faulty = None
+    if truth:
+        fault = np.concatenate([r.fault for r in runs], axis=1)
+        faulty = np.concatenate([r.faulty for r in runs], axis=1)
+    score, cap = StreamScore(n * len(runs)), max(1, FLUSH_ROWS // n)
     try:
         for i in range(0, steps, cap):
             rows = slice(i, min(i + cap, steps))
             k = np.arange(rows.start, rows.stop, dtype=np.int64)
-            alarm, ready = trace.alarm[rows, cols].copy(), trace.ready[rows].copy()
-            estimate = trace.fault_estimate[rows, cols].copy()
-            fault = None if run.fault is None else run.fault[rows]
-            faulty = None if run.faulty is None else run.faulty[rows]
-            _score_rows(score, source.has_truth, opts.score_from, k, alarm, ready, estimate,
-                        run.output[rows], run.reference[rows], fault, faulty)  # fmt: skip
-            outputs.write({"k": k, "t_ns": run.t_ns[rows].copy(),
-                           "threshold": trace.threshold[rows].copy(), "ready": ready,
-                           "residual": trace.residual[rows, cols].copy(), "alarm": alarm,
-                           "fault_estimate": estimate})  # fmt: skip
+            _score_rows(score, truth, opts.score_from, k, trace.alarm[rows], trace.ready[rows],
+                        trace.fault_estimate[rows], output[rows], reference[rows],
+                        None if fault is None else fault[rows],
+                        None if faulty is None else faulty[rows])  # fmt: skip
+            for run, out, c in zip(runs, outputs, cols, strict=True):
+                out.write({"k": k, "t_ns": run.t_ns[rows].copy(),
+                           "threshold": trace.threshold[rows].copy(),
+                           "ready": trace.ready[rows].copy(),
+                           "residual": trace.residual[rows, c].copy(),
+                           "alarm": trace.alarm[rows, c].copy(),
+                           "fault_estimate": trace.fault_estimate[rows, c].copy()})  # fmt: skip
     finally:
-        files = outputs.close()
-    metrics = _metrics(source, opts, cal, score, steps, None, False)
-    return ReplayResult(metrics, steps, None, False, files)
+        files = [out.close() for out in outputs]
+    return {r: ReplayResult(_metrics(src, opts, cal, score.part(c), steps, None, False), steps,
+                            None, False, f)
+            for r, src, c, f in zip(ids, sources, cols, files, strict=True)}  # fmt: skip
 
 
 def calibration(params: MonitorParams) -> dict[str, str]:

@@ -72,11 +72,23 @@ class StreamScore:
         self.first_onset = np.full(n, -1, dtype=np.int64)
         self.first_alarm = np.full(n, -1, dtype=np.int64)
         self.truth = False
-        self.est_sq = 0.0
-        self.fault_sq = 0.0
-        self.est_count = 0
-        self.track_sq = 0.0
-        self.track_count = 0
+        # sums of squares per agent, each summed over time along a contiguous axis
+        # (:func:`_over_time`), so an agent's sums do not depend on which agents are scored
+        # with it (:meth:`part`)
+        self.est_sq = np.zeros(n)
+        self.fault_sq = np.zeros(n)
+        self.est_count = np.zeros(n, dtype=np.int64)
+        self.track_sq = np.zeros(n)
+        self.track_count = np.zeros(n, dtype=np.int64)
+
+    def part(self, agents: slice) -> StreamScore:
+        """The figures of some of the agents alone: what a score of those agents' columns
+        only would hold, bit for bit (a dataset's scenarios scored side by side)."""
+        out = StreamScore.__new__(StreamScore)
+        for name, value in vars(self).items():
+            setattr(out, name, value[agents].copy() if isinstance(value, np.ndarray) else value)
+        out.n = len(out.alarms)
+        return out
 
     def update(
         self,
@@ -129,17 +141,20 @@ class StreamScore:
                 self.delay_sum[a] += k0 + int(hits[j]) - self.episode_start[a]
 
     def update_estimate(self, estimate: NDArray[np.float64], fault: NDArray[np.float64]) -> None:
+        """Estimates against the true fault, both ``(B, N)``."""
         d = estimate - fault
-        self.est_sq += float(np.sum(d * d))
-        self.fault_sq += float(np.sum(fault * fault))
-        self.est_count += d.size
+        self.est_sq += _over_time(d * d)
+        self.fault_sq += _over_time(fault * fault)
+        self.est_count += len(d)
 
     def update_tracking(self, output: NDArray[np.float64], reference: NDArray[np.float64]) -> None:
-        """Outputs ``(B, N)`` against the reference ``(B,)``; steps without one are skipped."""
-        has = np.isfinite(reference)
-        d = output[has] - reference[has, None]
-        self.track_sq += float(np.sum(d * d))
-        self.track_count += d.size
+        """Outputs ``(B, N)`` against the reference, ``(B,)`` or one per agent ``(B, N)``;
+        samples without one are skipped."""
+        ref = reference if reference.ndim == 2 else reference[:, None]
+        has = np.broadcast_to(np.isfinite(ref), output.shape)
+        d = np.where(has, output - ref, 0.0)  # adding 0 leaves a sum as it was
+        self.track_sq += _over_time(d * d)
+        self.track_count += has.sum(axis=0)
 
     def detection(self) -> dict[str, Any]:
         """The detector's figures (docs/metrics.md); None where undefined."""
@@ -163,14 +178,25 @@ class StreamScore:
         return out
 
     def estimation_rmse(self) -> float | None:
-        return float(np.sqrt(self.est_sq / self.est_count)) if self.est_count else None
+        return _root_mean(self.est_sq, self.est_count)
 
     def fault_rms(self) -> float | None:
         """RMS of the true fault over the same samples: the RMSE of estimating zero."""
-        return float(np.sqrt(self.fault_sq / self.est_count)) if self.est_count else None
+        return _root_mean(self.fault_sq, self.est_count)
 
     def tracking_rmse(self) -> float | None:
-        return float(np.sqrt(self.track_sq / self.track_count)) if self.track_count else None
+        return _root_mean(self.track_sq, self.track_count)
+
+
+def _over_time(v: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Per agent, the sum over the steps of ``v`` (B, N): each agent's values summed as
+    one contiguous run (numpy's pairwise sum), whatever N is."""
+    return np.ascontiguousarray(v.T).sum(axis=1)
+
+
+def _root_mean(sq: NDArray[np.float64], count: NDArray[np.int64]) -> float | None:
+    total = int(count.sum())
+    return float(np.sqrt(sq.sum() / total)) if total else None
 
 
 def _ratio(a: int, b: int) -> float | None:
