@@ -563,7 +563,7 @@ def _emit(
                         None if fault is None else fault[rows],
                         None if faulty is None else faulty[rows])  # fmt: skip
             for run, out, c in zip(runs, outputs, cols, strict=True):
-                out.write({"k": k, "t_ns": run.t_ns[rows].copy(),
+                out.write({"k": k.copy(), "t_ns": run.t_ns[rows].copy(),
                            "threshold": trace.threshold[rows].copy(),
                            "ready": trace.ready[rows].copy(),
                            "residual": trace.residual[rows, c].copy(),
