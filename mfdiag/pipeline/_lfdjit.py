@@ -18,6 +18,8 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from mfdiag.pipeline.narx import EXTRAPOLATE, LMAX
+
 
 def _compiled(f: Callable[..., Any]) -> Any:
     """``numba.njit``, its machine code cached where numba finds a writable place
@@ -64,7 +66,7 @@ def _predict(x: np.ndarray, w: np.ndarray) -> float:  # pragma: no cover - compi
     narx.phi, summed as numpy sums 17 values (eight running sums, combined pairwise,
     then the last)."""
     ulo, uhi, ylo, yhi = w[ULO], w[UHI], w[YLO], w[YHI]
-    margin = 1.0 * (yhi - ylo)  # narx.EXTRAPOLATE
+    margin = EXTRAPOLATE * (yhi - ylo)
     xlo, xhi = ylo - margin, yhi + margin
     x1, x2 = _clip(x[X_LAGS], xlo, xhi), _clip(x[X_LAGS + 1], xlo, xhi)
     x3 = _clip(x[X_LAGS + 2], xlo, xhi)
@@ -133,7 +135,7 @@ def _evidence(
 @njit(inline="always")
 def _push(x: np.ndarray, u: float, x_k: float) -> None:  # pragma: no cover - compiled
     """u(k) and x(k) of (L2) into the lags of a state row ``x``."""
-    for j in range(7, 0, -1):
+    for j in range(LMAX - 1, 0, -1):
         x[U_LAGS + j] = x[U_LAGS + j - 1]
     x[U_LAGS] = u
     x[X_LAGS + 2], x[X_LAGS + 1], x[X_LAGS] = x[X_LAGS + 1], x[X_LAGS], x_k
@@ -188,19 +190,19 @@ def channels(
 @_compiled
 def simulate(mo: np.ndarray, u: np.ndarray, y: np.ndarray) -> np.ndarray:  # pragma: no cover
     """d = y - ŷ of (L1) run as a simulation (x = ŷ, held as the step holds it) from sample
-    8 (narx.LMAX) on, x starting at y, for M lanes of model rows ``mo`` (M, MODEL) and
-    data u, y (M, K): (M, K - 8). Each lane's ŷ is :func:`_predict`'s, as a step's."""
+    LMAX on, x starting at y, for M lanes of model rows ``mo`` (M, MODEL) and data u, y
+    (M, K): (M, K - LMAX). Each lane's ŷ is :func:`_predict`'s, as a step's."""
     n, k_n = y.shape
-    out = np.empty((n, k_n - 8))
+    out = np.empty((n, k_n - LMAX))
     x = np.zeros(STATE)
     for i in range(n):
         x[:] = 0.0
         for k in range(k_n):
-            if k < 8:
+            if k < LMAX:
                 _push(x, u[i, k], y[i, k])
                 continue
             pred = _predict(x, mo[i])
-            out[i, k - 8] = y[i, k] - pred
+            out[i, k - LMAX] = y[i, k] - pred
             _push(x, u[i, k], pred)
     return out
 
@@ -222,12 +224,12 @@ def alarms(
 def load() -> None:
     """Load (or compile) every function's machine code now, on one tiny input each, with
     the argument types of their real calls: so no loading happens mid-stream (the online
-    calibration used to load three of them at its step, a pause of about 30 ms, and the
-    moment a Ctrl-C could land inside LLVM's finalizers)."""
+    calibration used to load three of them at its step, about 10 ms each from the cache
+    in a scratch timing, and a Ctrl-C could land inside LLVM's finalizers there)."""
     c = (0.2, 16.0, 0.3, 0.3, 4.0)
     st, mo = np.zeros((1, STATE)), np.zeros((1, MODEL))
-    u = np.zeros((1, 9))
+    u = np.zeros((1, LMAX + 1))
     step(st, IDLE, u[:, 0], u[:, 0], False, c, np.empty((3, 1)), np.empty(1, dtype=np.bool_))
     channels(np.zeros((2, 1)), np.ones(1), c)
     simulate(mo, u, u)
-    alarms(mo, np.zeros((2, 1)), np.zeros((2, 1)), c, 8)
+    alarms(mo, np.zeros((2, 1)), np.zeros((2, 1)), c, LMAX)

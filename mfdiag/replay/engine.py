@@ -442,14 +442,14 @@ def _replay_runs(
     """Runs of equal size side by side, the rest (None, or left out) alone from their
     sources' steps."""
     results: dict[int, ReplayResult] = {}
-    groups: dict[tuple[int, int, bool], list[int]] = {}
+    groups: dict[tuple[int, int, bool], dict[int, Run]] = {}  # by size: run id -> run
     for r, run in enumerate(runs):
         if run is not None and len(run.t_ns):
             key = (sources[r].n_agents, len(run.t_ns), sources[r].has_truth)
-            groups.setdefault(key, []).append(r)
+            groups.setdefault(key, {})[r] = run
     cal = calibration(opts.monitor_params)
-    for ids in groups.values():
-        side = {r: run for r in ids if (run := runs[r]) is not None}
+    for side in groups.values():
+        ids = list(side)
         shared = _lanes(list(side.values()), sources[ids[0]], opts, ids)
         if shared is not None:
             kept, trace = shared
