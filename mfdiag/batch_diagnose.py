@@ -74,6 +74,8 @@ def run_file(
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    from mfdiag import _arrow
+
     path = dataset / entry["path"]
     if sha256_of(path) != entry["sha256"]:
         raise DamagedDataset(
@@ -84,9 +86,9 @@ def run_file(
     # ParquetFile, not read_table: that imports pyarrow.dataset and pandas (0.7 s a worker)
     table = pq.ParquetFile(path).read(columns=list(COLUMNS)).combine_chunks()
     ids = table["scenario_id"].chunk(0)
-    codes = ids.indices.to_numpy()
+    codes = _arrow.numpy(ids.indices)
     names = ids.dictionary.to_pylist()
-    cols = {c: table[c].to_numpy() for c in COLUMNS[1:]}
+    cols = {c: _arrow.numpy(table[c]) for c in COLUMNS[1:]}
     starts = np.flatnonzero(np.r_[True, codes[1:] != codes[:-1]])
     ends = np.r_[starts[1:], len(codes)]
     sids, sources, runs = [], [], []
@@ -120,8 +122,9 @@ def run_file(
     if est:
         # scenario_id dictionary-encoded, its dictionary in the scenarios' order
         which = np.repeat(np.arange(len(est), dtype=np.int32), [len(c["k"]) for c in est])
-        t = pa.table({"scenario_id": pa.DictionaryArray.from_arrays(which, est_ids),
-                      **{f: np.concatenate([c[f] for c in est]) for f in est[0]}})  # fmt: skip
+        ids = pa.DictionaryArray.from_arrays(_arrow.array(which), _arrow.text(est_ids))
+        t = _arrow.table({"scenario_id": ids,
+                          **{f: np.concatenate([c[f] for c in est]) for f in est[0]}})  # fmt: skip
         (out / name).parent.mkdir(parents=True, exist_ok=True)
         with atomic(out / name) as tmp:
             pq.write_table(t, tmp, compression="zstd", use_dictionary=["scenario_id"],
@@ -226,8 +229,9 @@ def _finish(
     opts: ReplayOptions,
     manifest: dict[str, Any],
 ) -> dict[str, Any]:
-    import pyarrow as pa
     import pyarrow.parquet as pq
+
+    from mfdiag import _arrow
 
     rows = sorted(
         (r for f in files for r in read_json(out / "tasks" / f"{_task(f)}.json",
@@ -238,7 +242,7 @@ def _finish(
     table = [{**{a: _axis(a, scenarios[r["scenario_id"]][a]) for a in (*axes, "seed")}, **r}
              for r in rows]  # fmt: skip
     with atomic(out / "metrics.parquet") as tmp:
-        pq.write_table(pa.Table.from_pylist(table), tmp, write_page_checksum=True)
+        pq.write_table(_arrow.table_of_rows(table), tmp, write_page_checksum=True)
     card = {
         "mfdiag_version": __version__,
         "dataset_spec_hash": manifest["spec_hash"],

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -143,3 +145,22 @@ def test_an_interrupted_run_resumes_to_the_same_bytes(
     diagnose_dataset(dataset, tmp_path / "cut", workers=1)
     diagnose_dataset(dataset, tmp_path / "whole", workers=1)
     assert _tree(tmp_path / "cut") == _tree(tmp_path / "whole")
+
+
+def test_dataset_jobs_do_not_import_pandas(tmp_path: Path) -> None:
+    """pyarrow imports pandas at its first conversion; generate and diagnose convert with
+    mfdiag._arrow, so neither imports it (0.4 s a process)."""
+    (tmp_path / "grid.toml").write_text(GRID)
+    code = f"""
+import sys
+from pathlib import Path
+from mfdiag.batch_diagnose import diagnose_dataset
+from mfdiag.datasets.generate import generate, load_spec
+d = Path({str(tmp_path)!r})
+generate(load_spec(d / "grid.toml"), d / "ds", workers=1)
+diagnose_dataset(d / "ds", d / "diag", workers=1)
+print("pandas" in sys.modules)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False"]
+    assert (tmp_path / "diag" / "metrics.parquet").is_file()

@@ -20,7 +20,7 @@ from mfdiag.pipeline.lfd import LFDParams, calibrate
 from mfdiag.pipeline.monitor import Monitor, MonitorParams, lanes
 from mfdiag.pipeline.topology import Topology
 from mfdiag.replay import engine
-from mfdiag.replay.engine import ReplayOptions, replay_into, replay_many
+from mfdiag.replay.engine import ReplayOptions, replay_all, replay_into, replay_many
 from mfdiag.replay.metrics import StreamScore
 
 PAPER = Scenario.paper()
@@ -213,3 +213,20 @@ def test_a_score_of_runs_side_by_side_splits_into_their_own(n: int) -> None:
         figures = (part.estimation_rmse(), part.fault_rms(), part.tracking_rmse())
         assert figures == (alone.estimation_rmse(), alone.fault_rms(), alone.tracking_rmse())
         assert alone.track_count.sum() == (b - 1) * n  # the step without a reference
+
+
+def test_replay_all_interrupted_side_by_side_leaves_no_tmp_file(
+    runs: list, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A Ctrl-C while the runs are stepped side by side propagates, and no output of the
+    runs is left half-written under a .tmp name (score's work directory stays clean)."""
+
+    def stop(*args: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(engine, "_side_by_side", stop)
+    outs = [tmp_path / f"r{i}" for i in range(3)]
+    with pytest.raises(KeyboardInterrupt):
+        replay_all([_source(u, y, f, None) for u, y, f in runs[:3]], outs, ReplayOptions())
+    assert all(out.is_dir() for out in outs)  # the writers had opened their files
+    assert not list(tmp_path.rglob("*.tmp")) and not list(tmp_path.rglob("*.parquet"))

@@ -55,9 +55,9 @@ TOP_KEYS = {"name", "n_steps", "seeds", "partition_by", "batch_size", "axes", "t
 #: bytes of memory per run, step and agent in a task (tables, loop state, output columns)
 BYTES_PER_SAMPLE = 160
 MAX_SCENARIOS = 10_000_000
-#: imported before a process pool forks (``run_jobs``): pyarrow imports pandas at its first
-#: conversion (0.4 s a process), and the parent needs it for its own Parquet file anyway
-PRELOAD = ("pyarrow.parquet", "pandas")
+#: imported before a process pool forks (``run_jobs``), which the parent needs anyway; no
+#: process imports pandas: the tables are built from their buffers (mfdiag._arrow)
+PRELOAD = ("pyarrow.parquet",)
 
 
 @dataclass(frozen=True)
@@ -272,6 +272,8 @@ def run_task(spec_dict: dict[str, Any], task: Task, out: Path, mcap: bool) -> di
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    from mfdiag import _arrow
+
     spec = GridSpec(**{**spec_dict, "partition_by": tuple(spec_dict["partition_by"])})
     scs = [scenario_of(spec, p) for p in task.params]
     loop = BatchLoop(scs, task.params[0]["controller"])
@@ -301,11 +303,11 @@ def run_task(spec_dict: dict[str, Any], task: Task, out: Path, mcap: bool) -> di
         )
         (out / rel).mkdir(parents=True, exist_ok=True)
         m = len(idx)
-        table = pa.table(
+        table = _arrow.table(
             {
                 "scenario_id": pa.DictionaryArray.from_arrays(
-                    np.repeat(np.arange(m, dtype=np.int32), k_n * n),
-                    pa.array([task.params[i]["id"] for i in idx]),
+                    _arrow.array(np.repeat(np.arange(m, dtype=np.int32), k_n * n)),
+                    _arrow.text([task.params[i]["id"] for i in idx]),
                 ),
                 "k": np.tile(np.repeat(np.arange(k_n, dtype=np.int32), n), m),
                 "agent": np.tile(np.arange(n, dtype=np.int32), m * k_n),
@@ -315,8 +317,8 @@ def run_task(spec_dict: dict[str, Any], task: Task, out: Path, mcap: bool) -> di
                 "true_fault": arr["fault"][idx].ravel(),
                 "faulty": arr["faulty"][idx].ravel(),
                 "true_output": arr["o"][idx].ravel(),
-                **{  # pa.repeat: a text column 40× faster than from np.full's unicode array
-                    key: pa.repeat(pa.scalar(value), m * k_n * n)
+                **{  # not from np.full: a unicode array made a text column 40× slower
+                    key: _arrow.repeat(value, m * k_n * n)
                     for key, value in zip(spec.partition_by, values, strict=True)
                 },
             }
@@ -442,8 +444,9 @@ def task_done(out: Path, marker: Path, required: tuple[str, ...] = ()) -> bool:
 
 
 def _finish(spec: GridSpec, out: Path) -> dict[str, Any]:
-    import pyarrow as pa
     import pyarrow.parquet as pq
+
+    from mfdiag import _arrow
 
     markers = [read_json(out / "tasks" / f"{t.id}.json", "a task marker") for t in tasks(spec)]
     scenarios = sorted((s for m in markers for s in m["scenarios"]), key=lambda s: s["id"])
@@ -460,7 +463,7 @@ def _finish(spec: GridSpec, out: Path) -> dict[str, Any]:
             {k: s.get(k) for k in ("id", "status", "rows", "file")} for s in scenarios
         ],
     }
-    table = pa.Table.from_pylist(
+    table = _arrow.table_of_rows(
         [
             {k: (str(v) if k == "fault_agent" else v) for k, v in s.items() if k != "file"}
             for s in scenarios

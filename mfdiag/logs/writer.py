@@ -161,7 +161,7 @@ class LogWriter:
                 self._flush_parquet()
 
     def _flush_parquet(self) -> None:
-        import pyarrow as pa
+        from mfdiag import _arrow
 
         if not self._rows or self._pq is None:
             return
@@ -178,7 +178,7 @@ class LogWriter:
             "faulty": np.concatenate([s.faulty for s in rows]),
             "true_output": np.concatenate([s.o for s in rows]),
         }
-        self._pq.write_table(pa.table(cols, schema=self._schema))
+        self._pq.write_table(_arrow.table(cols, self._schema))
         self._rows = []
 
     def close(self) -> None:

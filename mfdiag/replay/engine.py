@@ -228,11 +228,18 @@ def replay_all(
     sources: Sequence[Source], outs: Sequence[Path], options: ReplayOptions | None = None
 ) -> list[ReplayResult]:
     """:func:`replay` of every source into its directory, through :func:`replay_many` (runs
-    side by side where the methods allow it), the outputs written in this process."""
+    side by side where the methods allow it), the outputs written in this process. A
+    Ctrl-C propagates, its runs not yet written leaving no ``.tmp`` file behind (those done
+    are complete, without metrics.json)."""
     opts = options or ReplayOptions()
     sinks = [DiagnosisWriter(out, s.n_agents, opts.detector, _meta(s, opts))
              for s, out in zip(sources, outs, strict=True)]  # fmt: skip
-    results = replay_many(sources, sinks, opts)
+    try:
+        results = replay_many(sources, sinks, opts)
+    except BaseException:
+        for sink in sinks:
+            sink.abort()
+        raise
     return [_with_metrics(r, out) for r, out in zip(results, outs, strict=True)]
 
 

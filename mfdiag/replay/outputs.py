@@ -147,12 +147,12 @@ class DiagnosisWriter:
 
     def write(self, b: Block) -> None:
         """Write one block: a Parquet row group, its MCAP messages and its alarm events."""
-        import pyarrow as pa
+        from mfdiag import _arrow
 
         m = len(b["k"])
         if not m:
             return
-        self.est_pq.write_table(pa.table(estimate_columns(b, self.n), schema=self.est_schema))
+        self.est_pq.write_table(_arrow.table(estimate_columns(b, self.n), self.est_schema))
         # an event wherever an agent's alarm flag changes
         alarm = b["alarm"]
         rows, agents = np.nonzero(alarm != np.vstack([self._alarm_prev, alarm[:-1]]))
@@ -162,12 +162,12 @@ class DiagnosisWriter:
                 "k": b["k"][rows],
                 "t_ns": b["t_ns"][rows],
                 "agent": agents.astype(np.int32),
-                "event": np.where(alarm[rows, agents], "raised", "cleared"),
+                "event": _arrow.text(np.where(alarm[rows, agents], "raised", "cleared").tolist()),
                 "residual": b["residual"][rows, agents],
                 "threshold": b["threshold"][rows],
-                "method": np.full(len(rows), self.method),
+                "method": _arrow.repeat(self.method, len(rows)),
             }
-            self.alarm_pq.write_table(pa.table(ev, schema=self.alarm_schema))
+            self.alarm_pq.write_table(_arrow.table(ev, self.alarm_schema))
         # MCAP: one diagnosis message per step, then that step's alarm episode messages
         ks, ts = b["k"].tolist(), b["t_ns"].tolist()
         thr, rdy = b["threshold"].tolist(), b["ready"].tolist()
@@ -247,6 +247,16 @@ class DiagnosisWriter:
         for name in DIAGNOSIS_FILES:
             os.replace(self.tmp[name], self.out / name)
         return tuple(self.out / name for name in DIAGNOSIS_FILES)
+
+    def abort(self) -> None:
+        """Close without finishing, if not closed yet: remove the ``.tmp`` files."""
+        if self.mcap_file.closed:
+            return
+        self.est_pq.close()
+        self.alarm_pq.close()
+        self.mcap_file.close()
+        for path in self.tmp.values():
+            path.unlink(missing_ok=True)
 
 
 class BackgroundWriter:
