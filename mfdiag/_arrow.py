@@ -114,6 +114,10 @@ def _column(values: list[Any]) -> pa.Array:
     kinds = set(map(type, values)) - {type(None)}
     if not kinds <= {bool, int, float, str} or (bool in kinds and len(kinds) > 1):
         return pa.array(values)
+    # ints beyond int64, or beside floats beyond 2⁵³ (not exact as doubles): as pyarrow says
+    top = 2**53 if float in kinds else 2**63
+    if int in kinds and not all(-top <= v < top for v in values if type(v) is int):
+        return pa.array(values)
     valid = np.fromiter((v is not None for v in values), bool, len(values))
     if not kinds:
         return pa.nulls(len(values))
@@ -121,7 +125,7 @@ def _column(values: list[Any]) -> pa.Array:
         return text(values)
     if kinds == {bool}:
         return array(np.array([bool(v) for v in values]), valid)
-    if kinds == {int} and all(-(2**63) <= v < 2**63 for v in values if v is not None):
+    if kinds == {int}:
         return array(np.array([0 if v is None else v for v in values], np.int64), valid)
     if kinds <= {int, float}:
         return array(np.array([0.0 if v is None else v for v in values], np.float64), valid)

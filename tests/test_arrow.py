@@ -9,6 +9,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from mfdiag import _arrow
 
@@ -62,3 +64,24 @@ def test_table_of_rows_equals_from_pylist(tmp_path: Path) -> None:
     schema = pa.schema([pa.field("k", pa.int64()), pa.field("v", pa.float64())])
     t = _arrow.table({"k": np.arange(3, dtype=np.int32), "v": np.ones(3)}, schema)
     assert t.schema == schema  # cast to the schema's type where numpy's differs
+
+
+_VALUE = st.one_of(
+    st.none(), st.booleans(), st.integers(-(2**70), 2**70), st.floats(allow_nan=False),
+    st.text(max_size=4),
+)  # fmt: skip
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.dictionaries(st.sampled_from("abc"), _VALUE, min_size=1), max_size=6))
+def test_table_of_rows_is_from_pylist_or_refuses_as_it_does(rows: list[dict]) -> None:
+    """Any rows of None, bool, int (beyond int64 too), float and str: the same table as
+    from_pylist, or the same refusal (text beside numbers, bool beside int)."""
+    try:
+        want = pa.Table.from_pylist(rows)
+    except (pa.ArrowInvalid, pa.ArrowTypeError, OverflowError) as exc:
+        with pytest.raises(type(exc)):
+            _arrow.table_of_rows(rows)
+        return
+    got = _arrow.table_of_rows(rows)
+    assert got.schema == want.schema and got.equals(want)

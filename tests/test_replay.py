@@ -185,11 +185,13 @@ def _episodes(flags: np.ndarray, off: int) -> list[tuple[int, int, bool]]:
     return [(a, k, raised) for _, a, k, raised in sorted(said)]
 
 
-def test_alarm_episodes_do_not_depend_on_blocks(tmp_path: Path) -> None:
-    """A flickering alarm written in one block or in blocks of 7 steps: the same
-    foxglove.Log messages, each at the step it is said."""
+@pytest.mark.parametrize("n", [4, 60])
+def test_alarm_episodes_do_not_depend_on_blocks(tmp_path: Path, n: int) -> None:
+    """Flickering alarms written in one block or in blocks of 7 steps: the same
+    foxglove.Log messages, each at the step it is said (60 agents: many clears pending
+    at once, looked at oldest first)."""
     rng = np.random.default_rng(3)
-    m, n = 120, 4
+    m = 120
     alarm = rng.random((m, n)) < np.linspace(0.05, 0.6, n)
     b = {"k": np.arange(m), "t_ns": np.arange(m) * 10, "threshold": np.ones(m),
          "ready": np.ones(m, bool), "residual": rng.normal(size=(m, n)), "alarm": alarm,

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections import OrderedDict
 from pathlib import Path
 from typing import IO, Any
 
@@ -143,7 +144,8 @@ class DiagnosisWriter:
         self.mcap = w
         self._alarm_prev = np.zeros(n, dtype=bool)
         self.off_delay = OFF_DELAY
-        self._clearing: dict[int, tuple[int, int, float, float]] = {}
+        # agent -> (k, t_ns, |r|, threshold) of its last clear, in the order of k
+        self._clearing: OrderedDict[int, tuple[int, int, float, float]] = OrderedDict()
 
     def write(self, b: Block) -> None:
         """Write one block: a Parquet row group, its MCAP messages and its alarm events."""
@@ -196,19 +198,27 @@ class DiagnosisWriter:
         steps (ISA-18.2's off-delay), so a flickering alarm is one episode, not a message
         per threshold crossing (alarms.parquet keeps every crossing)."""
         out: dict[int, list[dict[str, Any]]] = {}
-        pending = self._clearing  # agent -> (k, t_ns, |r|, threshold) of its last clear
+        pending = self._clearing
 
         def expire(upto: int) -> None:  # episodes off for off_delay steps at row ``upto``
-            for a, (k0, t0, r0, th0) in sorted(pending.items()):
+            # the clears are in the order of k, so of their expiry: the oldest first, until
+            # one that has not expired (each clear looked at once: a fleet of flickering
+            # alarms stays linear)
+            while pending:
+                a, (k0, t0, r0, th0) = next(iter(pending.items()))
                 row = k0 + self.off_delay - 1 - ks[0]  # its off_delay-th step off
-                if row <= upto:
-                    del pending[a]
-                    out.setdefault(max(row, 0), []).append(
-                        self._log(k0, t0, a, False, r0, th0, self.off_delay)
-                    )
+                if row > upto:
+                    return
+                del pending[a]
+                out.setdefault(max(row, 0), []).append(
+                    self._log(k0, t0, a, False, r0, th0, self.off_delay)
+                )
 
-        for r, a in zip(rows, agents, strict=True):
-            expire(r - 1 if al[r][a] else r)
+        last = -1
+        for r, a in zip(rows, agents, strict=True):  # row by row
+            if r != last:  # a clear due at row r may still be taken back by a rise at r
+                expire(r - 1)
+                last = r
             if al[r][a]:
                 if pending.pop(a, None) is None:  # a new episode (not one flickering back)
                     out.setdefault(r, []).append(
@@ -216,6 +226,7 @@ class DiagnosisWriter:
                     )
             else:
                 pending[a] = (ks[r], ts[r], abs(res[r][a]), thr[r])
+                pending.move_to_end(a)  # the newest clear last
         expire(len(ks) - 1)
         for row in out.values():  # several agents in one row: in agent order
             row.sort(key=lambda log: int(log["message"].split(":")[0].split()[1]))
