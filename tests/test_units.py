@@ -62,3 +62,62 @@ def test_the_estimator_gets_this_steps_input_increment() -> None:
     mon.step(2, np.ones(3), np.full(3, theta0))  # y follows: Q(2) = 0, F̂ stays 0
     res = mon.step(3, np.ones(3), np.full(3, theta0))
     np.testing.assert_allclose(res.fault_estimate, 0.0, atol=1e-12)
+
+
+def _score_by_definition(alarm: np.ndarray, ready: np.ndarray, faulty: np.ndarray) -> dict:
+    """docs/metrics.md's detection figures, sample by sample and episode by episode."""
+    r = ready[:, None]
+    delays: list[list[int]] = [[] for _ in range(alarm.shape[1])]
+    first_alarm, episodes = [], 0
+    for a in range(alarm.shape[1]):
+        k, steps = 0, len(alarm)
+        while k < steps:
+            if not faulty[k, a]:
+                k += 1
+                continue
+            start = k
+            while k < steps and faulty[k, a]:
+                k += 1
+            episodes += 1
+            hit = np.flatnonzero(alarm[start:k, a])
+            if len(hit):
+                delays[a].append(int(hit[0]))
+        onset = np.flatnonzero(faulty[:, a])
+        late = np.flatnonzero(alarm[:, a])
+        late = late[late >= onset[0]] if len(onset) else late[:0]
+        first_alarm.append(int(late[0]) if len(late) else None)
+    every = [d for ds in delays for d in ds]
+    return {
+        "false_alarm_rate": round(float((alarm & ~faulty & r).sum() / (~faulty & r).sum()), 6),
+        "missed_detection_rate": round(float((faulty & ~alarm & r).sum() / (faulty & r).sum()), 6),
+        "fault_episodes": episodes,
+        "detected_episodes": len(every),
+        "detection_delay_steps": round(sum(every) / len(every), 4) if every else None,
+        "detection_delay_steps_per_agent": [
+            round(sum(d) / len(d), 4) if d else None for d in delays
+        ],
+        "first_alarm_step": first_alarm,
+        "alarm_samples": int(alarm.sum()),
+    }
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_detection_figures_follow_their_definition_in_any_blocks(seed: int) -> None:
+    """StreamScore fed random flickering alarms and fault episodes of 7 agents in random
+    blocks gives docs/metrics.md's figures, counted sample by sample."""
+    rng = np.random.default_rng(seed)
+    steps, n = int(rng.integers(5, 90)), 7
+    faulty = rng.random((steps, n)) < rng.uniform(0.1, 0.9, n)
+    faulty[:, 0] = False  # an agent never faulty
+    alarm = rng.random((steps, n)) < rng.uniform(0.05, 0.7, n)
+    ready = np.arange(steps) >= rng.integers(0, 4)
+    alarm &= ready[:, None]  # a detector not ready raises none
+    faulty[-1, 1] = True  # some healthy and some faulty samples are ready
+    faulty[-1, 2] = False
+    sc = StreamScore(n)
+    cuts = np.unique(np.r_[0, rng.integers(0, steps, 3), steps])
+    for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+        sc.update(int(a), alarm[a:b], ready[a:b], faulty[a:b])
+    got = sc.detection()
+    for key, want in _score_by_definition(alarm, ready, faulty).items():
+        assert got[key] == want, key
