@@ -463,6 +463,34 @@ def test_csv_log_matches_parquet(logdir: Path, full: dict, tmp_path: Path) -> No
     assert (got["alarm"] == full["estimates"]["alarm"]).all()
 
 
+@pytest.mark.parametrize("kind", ["parquet", "csv"])
+def test_steps_straddling_reads_replay_the_same(
+    logdir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, kind: str
+) -> None:
+    """Record batches of 7 rows, CSV blocks of 200 bytes: most steps of 3 agents straddle
+    two reads (the reader carries the last time's rows over), and the replay is the one
+    of whole reads, step for step."""
+    from mfdiag.logs import tidy
+
+    path, mapping = logdir / "log.parquet", None
+    if kind == "csv":
+        path, mapping = tmp_path / "log.csv", Mapping(time_column="t", time_unit="s")
+        df = pd.read_parquet(logdir / "log.parquet")
+        df[["t_ns", "agent", "u", "y"]].rename(columns={"t_ns": "t"}).assign(
+            t=lambda d: d.t / 1e9
+        ).to_csv(path, index=False)
+    whole = replay(open_log(path, mapping), tmp_path / "whole", PAPER)
+    monkeypatch.setattr(tidy, "BATCH_ROWS", 7)
+    monkeypatch.setattr(tidy, "CSV_BLOCK", 200)
+    cut = replay(open_log(path, mapping), tmp_path / "cut", PAPER)
+    assert cut.error is None and cut.steps == whole.steps == 400
+    assert cut.metrics == whole.metrics
+    for name in ("estimates", "alarms"):
+        pd.testing.assert_frame_equal(
+            _read(tmp_path / "cut")[name], _read(tmp_path / "whole")[name]
+        )
+
+
 # ----- follow, Ctrl-C, pacing -----------------------------------------------------------
 def test_follow_a_growing_log(full: dict, tmp_path: Path) -> None:
     sc = Scenario.paper()

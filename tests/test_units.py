@@ -3,6 +3,7 @@ index that before only the pinned golden outputs caught."""
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -116,8 +117,8 @@ def test_detection_figures_follow_their_definition_in_any_blocks(seed: int) -> N
     faulty[-1, 2] = False
     sc = StreamScore(n)
     cuts = np.unique(np.r_[0, rng.integers(0, steps, 3), steps])
-    for a, b in zip(cuts[:-1], cuts[1:], strict=True):
-        sc.update(int(a), alarm[a:b], ready[a:b], faulty[a:b])
+    for a, b in itertools.pairwise(cuts.tolist()):
+        sc.update(a, alarm[a:b], ready[a:b], faulty[a:b])
     got = sc.detection()
     for key, want in _score_by_definition(alarm, ready, faulty).items():
         assert got[key] == want, key

@@ -22,6 +22,10 @@ Array = NDArray[np.float64]
 
 # ----- Parquet and CSV --------------------------------------------------------------------
 _NATIVE_TRUTH = {"true_fault": "fault", "faulty": "faulty", "true_output": "output"}
+#: rows of a Parquet record batch, and bytes of a CSV block, read at a time (a step's rows
+#: may straddle two: the last time's rows are carried into the next)
+BATCH_ROWS = 65536
+CSV_BLOCK = 1 << 20
 
 
 def open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) -> Source:
@@ -37,7 +41,7 @@ def open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) -> 
             schema = pf.schema_arrow
             total = pf.metadata.num_rows
             raw_meta = (schema.metadata or {}).get(b"mfdiag")
-            batches: Iterator[Any] = pf.iter_batches(batch_size=65536)
+            batches: Iterator[Any] = pf.iter_batches(batch_size=BATCH_ROWS)
         else:
             import pyarrow.csv as pcsv
 
@@ -45,7 +49,9 @@ def open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) -> 
             # a row is whole only once its newline is written: read up to the last one,
             # and say at the end that the log was cut inside a row (never a short number)
             whole_to = _last_newline(path, total)
-            reader = pcsv.open_csv(_Prefix(path, whole_to))
+            reader = pcsv.open_csv(
+                _Prefix(path, whole_to), read_options=pcsv.ReadOptions(block_size=CSV_BLOCK)
+            )
             schema = reader.schema
             raw_meta = None
             batches = iter(reader)
