@@ -2,12 +2,14 @@
 
 pyarrow imports pandas (0.4 s) at its first conversion of any Python or numpy value
 (``pa.array``, ``pa.scalar``, ``Array.to_numpy``, ``Table.from_pylist``), whether or not
-the result has anything to do with pandas. The dataset jobs convert only the plain types
-below, so they build the arrays from the buffers of Arrow's columnar format (a validity
-bitmap, then the values; text: int32 offsets, then the UTF-8 bytes; booleans: one bit
-each, least significant first) and no process of theirs imports pandas. The arrays are
-the ones ``pa.array`` makes from the same values (tests compare them), so the files
-written are the same bytes. Anything else goes through pyarrow's own conversion.
+the result has anything to do with pandas. The dataset jobs, the writers of logs and
+diagnoses and the tidy reader convert only the plain types below, so they build the
+arrays from the buffers of Arrow's columnar format (a validity bitmap, then the values;
+text: int32 offsets, then the UTF-8 bytes; booleans: one bit each, least significant
+first) and none of them imports pandas. The arrays are the ones ``pa.array`` makes from
+the same values (tests compare them), so the files written are the same bytes. Anything
+else (a foreign log's text or timestamp column, nulls) goes through pyarrow's own
+conversion.
 """
 
 from __future__ import annotations

@@ -147,20 +147,29 @@ def test_an_interrupted_run_resumes_to_the_same_bytes(
     assert _tree(tmp_path / "cut") == _tree(tmp_path / "whole")
 
 
-def test_dataset_jobs_do_not_import_pandas(tmp_path: Path) -> None:
-    """pyarrow imports pandas at its first conversion; generate and diagnose convert with
-    mfdiag._arrow, so neither imports it (0.4 s a process)."""
+def test_no_pandas_in_dataset_jobs_or_a_parquet_replay(tmp_path: Path) -> None:
+    """pyarrow imports pandas at its first conversion; generate, diagnose and the replay of
+    one of mfdiag's Parquet logs convert with mfdiag._arrow, so none imports it (0.4 s a
+    process)."""
     (tmp_path / "grid.toml").write_text(GRID)
     code = f"""
-import sys
+import dataclasses, sys
 from pathlib import Path
 from mfdiag.batch_diagnose import diagnose_dataset
 from mfdiag.datasets.generate import generate, load_spec
+from mfdiag.datasets.scenario import Scenario, closed_loop
+from mfdiag.logs import LogWriter, open_log
+from mfdiag.replay.engine import replay
 d = Path({str(tmp_path)!r})
 generate(load_spec(d / "grid.toml"), d / "ds", workers=1)
 diagnose_dataset(d / "ds", d / "diag", workers=1)
-print("pandas" in sys.modules)
+sc = dataclasses.replace(Scenario.paper(), n_steps=250)
+w = LogWriter(d / "log", sc.log_meta("mf-dsmc"))
+for s in closed_loop(sc):
+    w.write(s)
+w.close()
+print(replay(open_log(d / "log" / "log.parquet"), d / "rep").steps, "pandas" in sys.modules)
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.split() == ["False"]
+    assert out.stdout.split() == ["250", "False"]
     assert (tmp_path / "diag" / "metrics.parquet").is_file()

@@ -31,6 +31,8 @@ CSV_BLOCK = 1 << 20
 def open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) -> Source:
     import pyarrow as pa
 
+    from mfdiag import _arrow  # imports pyarrow: not with mfdiag
+
     try:
         if kind == "parquet":
             import pyarrow.parquet as pq
@@ -101,8 +103,8 @@ def open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) -> 
     first = _first_batch(path, batches, kind)
     if first is None:
         raise LogError(f"{path}: the log has no rows", EXIT_BAD_INPUT)
-    t0 = first.column(cols["time"]).to_numpy(zero_copy_only=False)
-    a0 = first.column(cols["agent"]).to_numpy(zero_copy_only=False)
+    t0 = _arrow.numpy(first.column(cols["time"]))
+    a0 = _arrow.numpy(first.column(cols["agent"]))
     labels = _natural_order(np.unique(a0[t0 == t0[0]]))
     if mapping.agent_labels:  # the mapping's order; the log must have exactly these
         given = [str(v) for v in labels.tolist()]
@@ -175,6 +177,8 @@ def _tidy_steps(
     """
     import pyarrow as pa
 
+    from mfdiag import _arrow
+
     carry: dict[str, NDArray[Any]] | None = None
     row0, k, t_last = 0, 0, None  # file row of carry's first row; next step; last time
     it = iter(batches)
@@ -188,9 +192,7 @@ def _tidy_steps(
         if batch is None and carry is None:
             return
         if batch is not None:
-            part = {
-                c: batch.column(name).to_numpy(zero_copy_only=False) for c, name in cols.items()
-            }
+            part = {c: _arrow.numpy(batch.column(name)) for c, name in cols.items()}
             if part["time"].dtype.kind == "f" or scale != 1:
                 part["time"] = np.round(part["time"].astype(np.float64) * scale)
             part["time"] = part["time"].astype(np.int64)
