@@ -221,6 +221,19 @@ def test_version_and_python_m() -> None:
     assert res.returncode == 0 and res.stdout.strip() == f"mfdiag {__version__}"
 
 
+def test_the_cli_loads_no_heavy_library_until_a_command_needs_it() -> None:
+    """`import mfdiag.cli` (every command's start, --help's whole work) loads neither scipy
+    (with the first graph), pyarrow, pandas nor numba (with the first LFD monitor)."""
+    import subprocess
+    import sys
+
+    code = "import sys, mfdiag.cli; print(*sorted(m for m in sys.modules if m in %r))"
+    heavy = ("scipy", "pyarrow", "pandas", "numba")
+    res = subprocess.run([sys.executable, "-c", code % (heavy,)], capture_output=True,
+                         text=True, check=True)  # fmt: skip
+    assert res.stdout.split() == []
+
+
 def test_methods_lists_the_registry() -> None:
     """``mfdiag methods --json``: every registered method with role and parameters, the
     tuning bounds where a parameter is a knob; the choices of --detector come from it."""

@@ -14,12 +14,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Any, TypeAlias
+from typing import TYPE_CHECKING, Any, TypeAlias
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
-from scipy.sparse.csgraph import breadth_first_order
 
 from mfdiag._config import ConfigError, check_keys
 
@@ -32,7 +30,10 @@ RANDOM_PAIRS_MAX = 50_000_000
 #: the most agents a topology table may declare (a monitor holds ~100 arrays of N)
 MAX_AGENTS = 1_000_000
 RANDOM_MAX_AGENTS = 10_000
-Operator: TypeAlias = sp.csr_array | NDArray[np.float64]
+if TYPE_CHECKING:  # scipy loads with the first graph, not with mfdiag (0.3 s)
+    import scipy.sparse as sp
+
+Operator: TypeAlias = "sp.csr_array | NDArray[np.float64]"
 
 
 def step_operator(m: sp.csr_array) -> Operator:
@@ -71,6 +72,8 @@ class Topology:
     laplacian_pinned: sp.csr_array = field(init=False)
 
     def __init__(self, adjacency: ArrayLike | sp.sparray, pinning: ArrayLike) -> None:
+        import scipy.sparse as sp
+
         a = sp.csr_array(adjacency, dtype=np.float64)
         a.eliminate_zeros()
         b = np.asarray(pinning, dtype=np.float64)
@@ -104,6 +107,8 @@ class Topology:
     @property
     def laplacian(self) -> sp.csr_array:
         """``L = D - A`` (16)."""
+        import scipy.sparse as sp
+
         return sp.csr_array(sp.diags_array(self.degree) - self.adjacency)
 
     @property
@@ -117,6 +122,8 @@ class Topology:
         In (31) and (50) every agent's own measured output plays the leader, so every
         agent is "pinned" with weight 1 (see docs/paper.md, decision D6).
         """
+        import scipy.sparse as sp
+
         return sp.csr_array(sp.diags_array(self.degree + 1.0) - self.adjacency)
 
     def distributed_error(
@@ -131,6 +138,8 @@ class Topology:
     @cached_property
     def _lb_t(self) -> Operator:
         """``L_Bᵀ`` as a step operator (cached: topologies are immutable)."""
+        import scipy.sparse as sp
+
         return step_operator(sp.csr_array(self.laplacian_pinned.T))
 
     @cached_property
@@ -149,6 +158,8 @@ class Topology:
     # ----- files ---------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         """The ``edges`` form of :meth:`from_dict`: ``[i, j, a_ij]`` for each ``a_ij > 0``."""
+        import scipy.sparse as sp
+
         a = sp.coo_array(self.adjacency)
         edges = [[int(i), int(j), float(w)] for i, j, w in zip(a.row, a.col, a.data, strict=True)]
         return {"n_agents": self.n_agents, "edges": edges, "pinning": self.pinning.tolist()}
@@ -167,6 +178,8 @@ class Topology:
         >>> Topology.from_dict({"laplacian": [[3, -1, -1], [-1, 2, -1], [-1, -1, 2]]}).pinning
         array([1., 0., 0.])
         """
+        import scipy.sparse as sp
+
         forms = {
             "preset": {"preset", "n", "pinned", "pin_every", "p", "seed"},
             "adjacency": {"adjacency", "pinning"},
@@ -235,6 +248,8 @@ class Topology:
         >>> Topology.from_csv(str(f), ("west",), ("west", "east")).pinning.tolist()
         [1.0, 0.0]
         """
+        import scipy.sparse as sp
+
         try:
             with open(path, encoding="utf-8") as fh:
                 rows = [line.strip() for line in fh if line.strip()]
@@ -360,6 +375,8 @@ class Topology:
     def _undirected(
         cls, n: int, a: NDArray[np.int_], b: NDArray[np.int_], pinned: tuple[int, ...]
     ) -> Topology:
+        import scipy.sparse as sp
+
         rows, cols = np.r_[a, b], np.r_[b, a]
         adj = sp.csr_array((np.ones(len(rows)), (rows, cols)), shape=(n, n))
         if any(not 0 <= i < n for i in pinned) or not pinned:
@@ -392,6 +409,9 @@ def _check_spanning_tree(a: sp.csr_array, b: NDArray[np.float64]) -> None:
     Information flows j -> i when a_ij > 0, so search the transposed adjacency from a
     virtual root joined to every pinned agent.
     """
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import breadth_first_order
+
     n = a.shape[0]
     root = n
     at = sp.csr_array(a.T)
@@ -418,6 +438,8 @@ def _pinned_radius(t: Topology) -> float:
     """ρ(D⁻¹ L_B): dense eigenvalues up to 400 agents, else ARPACK's largest-magnitude one
     (of the symmetric D^-1/2 L_B D^-1/2 on an undirected graph); the bound 2 if it does
     not converge."""
+    import scipy.sparse as sp
+
     d = t.diagonal_pinned
     lb = sp.csr_array(t.laplacian_pinned)
     symmetric = (abs(t.adjacency - t.adjacency.T) > 0).nnz == 0
