@@ -115,8 +115,9 @@ class Assembler:
                 if not self.tol:
                     raise LogError(
                         f"{self.where(self.t)}: missing samples {self._missing()} before the "
-                        "next step; every step needs every agent's u and y (per-agent "
-                        "clocks? --tolerance SECONDS groups a step's messages)"
+                        "next step; every step needs each mapped field, u and y of every "
+                        "agent and the truth if mapped (per-agent clocks? --tolerance "
+                        "SECONDS groups a step's messages)"
                     )
                 self._drop()
             self.t = t
