@@ -7,9 +7,9 @@ diagnoses and the tidy reader convert only the plain types below, so they build 
 arrays from the buffers of Arrow's columnar format (a validity bitmap, then the values;
 text: int32 offsets, then the UTF-8 bytes; booleans: one bit each, least significant
 first) and none of them imports pandas. The arrays are the ones ``pa.array`` makes from
-the same values (tests compare them), so the files written are the same bytes. Anything
-else (a foreign log's text or timestamp column, nulls) goes through pyarrow's own
-conversion.
+the same values (tests compare them), so the files written are the same bytes; text
+columns are read through ``to_pylist``. Anything else (a foreign log's timestamp column,
+nulls) goes through pyarrow's own conversion.
 """
 
 from __future__ import annotations
@@ -80,10 +80,13 @@ def repeat(value: Any, n: int) -> pa.Array:
 
 def numpy(a: pa.Array | pa.ChunkedArray) -> NDArray[Any]:
     """A float64, int64, int32 or bool column without nulls as numpy (a view of its buffer,
-    but for booleans); others through ``to_numpy``."""
+    but for booleans), a text one as an object array of str (as ``to_numpy`` gives it);
+    others through ``to_numpy``."""
     if isinstance(a, pa.ChunkedArray):
         a = a.combine_chunks()
     if a.null_count == 0:
+        if a.type in (pa.string(), pa.large_string()):
+            return np.array(a.to_pylist(), dtype=object)
         if a.type == pa.bool_():
             raw = np.frombuffer(a.buffers()[1], dtype=np.uint8)
             return np.unpackbits(raw, count=a.offset + len(a), bitorder="little")[

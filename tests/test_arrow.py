@@ -44,6 +44,9 @@ def test_nulls_text_and_repeats() -> None:
     for value in ("bias", 0.01, 3, True, 0.0):
         got, want = _arrow.repeat(value, 7), pa.repeat(pa.scalar(value), 7)
         assert got.equals(want) and got.type == want.type
+    for text in (pa.array(["robot10", "robot9", ""]), pa.array(["a", "b"], pa.large_string())):
+        got = _arrow.numpy(text.slice(1))
+        assert got.dtype == object and got.tolist() == text.slice(1).to_numpy(False).tolist()
     chunked = pa.chunked_array([pa.array([1.0, 2.0]), pa.array([3.0])])
     np.testing.assert_array_equal(_arrow.numpy(chunked), [1.0, 2.0, 3.0])
     assert _arrow.numpy(pa.array([1.0, None])).tolist()[0] == 1.0  # nulls: pyarrow's path
