@@ -132,13 +132,16 @@ def test_pinned_radius_dense_and_sparse_agree() -> None:
         dense = float(np.abs(np.linalg.eigvals(t.laplacian_pinned.toarray()
                                                / t.diagonal_pinned[:, None])).max())  # fmt: skip
         assert sparse == pytest.approx(dense, rel=1e-6) and sparse <= 2.0 + 1e-12
-    rng = np.random.default_rng(0)  # a directed ring (i hears i-1) with random chords
-    a = np.roll(np.eye(450), -1, axis=1) + (rng.random((450, 450)) < 0.01)
-    np.fill_diagonal(a, 0.0)
-    directed = Topology(sp.csr_array(a), np.eye(450)[0])
-    ref = np.abs(np.linalg.eigvals(directed.laplacian_pinned.toarray()
-                                   / directed.diagonal_pinned[:, None])).max()  # fmt: skip
-    assert tp._pinned_radius(directed) == pytest.approx(ref, rel=1e-6)
+    for seed in range(4):  # directed rings (i hears i-1) with random chords
+        rng = np.random.default_rng(seed)
+        a = np.roll(np.eye(450), -1, axis=1) + (rng.random((450, 450)) < 0.01)
+        np.fill_diagonal(a, 0.0)
+        directed = Topology(sp.csr_array(a), np.eye(450)[0])
+        ref = np.abs(np.linalg.eigvals(directed.laplacian_pinned.toarray()
+                                       / directed.diagonal_pinned[:, None])).max()  # fmt: skip
+        got = tp._pinned_radius(directed)
+        assert got == pytest.approx(ref, rel=1e-6)
+        assert tp._pinned_radius(directed) == got  # a fixed start: the same ρ each time
     assert Topology.ring(10).pinned_radius > 1.97 and Topology.paper().pinned_radius == (
         pytest.approx(1.5)
     )

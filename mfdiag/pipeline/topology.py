@@ -435,9 +435,20 @@ def _check_spanning_tree(a: sp.csr_array, b: NDArray[np.float64]) -> None:
 
 
 def _pinned_radius(t: Topology) -> float:
-    """ρ(D⁻¹ L_B): dense eigenvalues up to 400 agents, else ARPACK's largest-magnitude one
-    (of the symmetric D^-1/2 L_B D^-1/2 on an undirected graph); the bound 2 if it does
-    not converge."""
+    """ρ(D⁻¹ L_B): dense eigenvalues up to 400 agents, else ARPACK's (of the symmetric
+    D^-1/2 L_B D^-1/2 on an undirected graph); the bound 2 (Gershgorin) if it does not
+    converge.
+
+    ARPACK starts from a fixed vector, so a graph gets the same ρ in every run (scipy's
+    default start is random: the default reach, and so a dataset's bytes, would vary).
+    On a directed graph it finds 6 eigenvalues of largest magnitude, not 1: with one,
+    the iteration often settled on a smaller one, 0.7 % low (on 2 and 16 of 20 random
+    starts for two of the four 450-agent graphs of tests/test_topology.py, a scratch
+    run). Its tolerance, 1e-6, is what the reach needs: at 0 (machine precision) the
+    clustered spectrum of a long ring or line took minutes (ring of 10,000: 420 s against
+    11 s, a scratch timing)."""
+    import inspect
+
     import scipy.sparse as sp
 
     d = t.diagonal_pinned
@@ -452,13 +463,18 @@ def _pinned_radius(t: Topology) -> float:
         return float(np.abs(np.linalg.eigvals(dense / d[:, None])).max())
     from scipy.sparse.linalg import ArpackNoConvergence, eigs, eigsh
 
+    kw: dict[str, Any] = dict(
+        which="LM", v0=np.random.default_rng(0).uniform(-1.0, 1.0, n), tol=1e-6,
+        ncv=min(n - 1, 48), return_eigenvectors=False,
+    )  # fmt: skip
+    if "rng" in inspect.signature(eigs).parameters:  # where scipy has it: restarts too
+        kw["rng"] = 0
     try:
         if symmetric:
             s = sp.diags_array(1.0 / np.sqrt(d))
-            m = sp.csr_array(s @ lb @ s)
-            return float(np.abs(eigsh(m, k=1, which="LM", return_eigenvectors=False)).max())
+            return float(np.abs(eigsh(sp.csr_array(s @ lb @ s), k=1, **kw)).max())
         m = sp.csr_array(sp.diags_array(1.0 / d) @ lb)
-        return float(np.abs(eigs(m, k=1, which="LM", return_eigenvectors=False)).max())
+        return float(np.abs(eigs(m, k=6, **kw)).max())
     except ArpackNoConvergence:
         return 2.0
 
