@@ -21,7 +21,7 @@ import numpy as np
 import pyarrow as pa
 from numpy.typing import NDArray
 
-__all__ = ["array", "numpy", "repeat", "table", "table_of_rows", "text"]
+__all__ = ["array", "labels", "numpy", "repeat", "table", "table_of_rows", "text"]
 
 _TYPES: dict[np.dtype[Any], pa.DataType] = {
     np.dtype(np.float64): pa.float64(),
@@ -57,6 +57,13 @@ def text(values: Sequence[str | None]) -> pa.Array:
     mask = None if valid.all() else _bits(valid)
     buffers = [mask, pa.py_buffer(offsets.astype(np.int32)), pa.py_buffer(b"".join(data))]
     return pa.Array.from_buffers(pa.string(), len(data), buffers)
+
+
+def labels(names: Sequence[str], counts: Sequence[int] | int) -> pa.DictionaryArray:
+    """``names[i]`` repeated ``counts[i]`` times (or each ``counts`` times), a
+    dictionary-encoded text column whose dictionary is ``names`` in their order."""
+    codes = np.repeat(np.arange(len(names), dtype=np.int32), counts)
+    return pa.DictionaryArray.from_arrays(array(codes), text(names))
 
 
 def repeat(value: Any, n: int) -> pa.Array:

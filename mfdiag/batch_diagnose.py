@@ -71,7 +71,6 @@ def run_file(
     params: dict[str, dict[str, Any]], opts: ReplayOptions, out: Path,
 ) -> dict[str, Any]:  # fmt: skip
     """Diagnose every scenario of one data file; writes its estimates and its marker."""
-    import pyarrow as pa
     import pyarrow.parquet as pq
 
     from mfdiag import _arrow
@@ -121,8 +120,7 @@ def run_file(
     files = []
     if est:
         # scenario_id dictionary-encoded, its dictionary in the scenarios' order
-        which = np.repeat(np.arange(len(est), dtype=np.int32), [len(c["k"]) for c in est])
-        ids = pa.DictionaryArray.from_arrays(_arrow.array(which), _arrow.text(est_ids))
+        ids = _arrow.labels(est_ids, [len(c["k"]) for c in est])
         t = _arrow.table({"scenario_id": ids,
                           **{f: np.concatenate([c[f] for c in est]) for f in est[0]}})  # fmt: skip
         (out / name).parent.mkdir(parents=True, exist_ok=True)

@@ -47,6 +47,10 @@ def test_nulls_text_and_repeats() -> None:
     for text in (pa.array(["robot10", "robot9", ""]), pa.array(["a", "b"], pa.large_string())):
         got = _arrow.numpy(text.slice(1))
         assert got.dtype == object and got.tolist() == text.slice(1).to_numpy(False).tolist()
+    for counts in (3, [2, 0, 1]):  # a dictionary column in the names' order
+        got = _arrow.labels(["b", "a", "c"], counts)
+        names = np.repeat(["b", "a", "c"], counts).tolist()
+        assert got.to_pylist() == names and got.dictionary.to_pylist() == ["b", "a", "c"]
     chunked = pa.chunked_array([pa.array([1.0, 2.0]), pa.array([3.0])])
     np.testing.assert_array_equal(_arrow.numpy(chunked), [1.0, 2.0, 3.0])
     assert _arrow.numpy(pa.array([1.0, None])).tolist()[0] == 1.0  # nulls: pyarrow's path

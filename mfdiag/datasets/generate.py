@@ -269,7 +269,6 @@ def task_of(path: str) -> str:
 
 def run_task(spec_dict: dict[str, Any], task: Task, out: Path, mcap: bool) -> dict[str, Any]:
     """Simulate one task's batch and write its files; returns its manifest rows."""
-    import pyarrow as pa
     import pyarrow.parquet as pq
 
     from mfdiag import _arrow
@@ -305,10 +304,7 @@ def run_task(spec_dict: dict[str, Any], task: Task, out: Path, mcap: bool) -> di
         m = len(idx)
         table = _arrow.table(
             {
-                "scenario_id": pa.DictionaryArray.from_arrays(
-                    _arrow.array(np.repeat(np.arange(m, dtype=np.int32), k_n * n)),
-                    _arrow.text([task.params[i]["id"] for i in idx]),
-                ),
+                "scenario_id": _arrow.labels([task.params[i]["id"] for i in idx], k_n * n),
                 "k": np.tile(np.repeat(np.arange(k_n, dtype=np.int32), n), m),
                 "agent": np.tile(np.arange(n, dtype=np.int32), m * k_n),
                 "u": arr["u"][idx].ravel(),

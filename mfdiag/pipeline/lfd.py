@@ -286,9 +286,8 @@ def _calibrate(
     u_all = np.concatenate(us, axis=1)
     rng = (u_all.min(axis=1), u_all.max(axis=1), y_all.min(axis=1), y_all.max(axis=1))
     lo, hi, ylo, yhi = (v[:, None] for v in rng)
-    lags = [lag_matrix(v) for v in us]  # (LMAX, M, K)
-    rows = [phi(lag_matrix(v)[:XMAX, :, LMAX:], lg[:, :, LMAX:], lo, hi, ylo, yhi)
-            for v, lg in zip(ys, lags, strict=True)]  # (M, K - LMAX, T)  # fmt: skip
+    rows = [phi(lag_matrix(y)[:XMAX, :, LMAX:], lag_matrix(u)[:, :, LMAX:], lo, hi, ylo, yhi)
+            for u, y in zip(us, ys, strict=True)]  # (M, K - LMAX, T)  # fmt: skip
     targets = [v[:, LMAX:] for v in ys]
     in_fold = [[s for s, f in enumerate(fold) if f == j] for j in range(FOLDS)]
     # w of every structure and fold, fitted on the other folds: (S, FOLDS, M, T)
