@@ -13,6 +13,7 @@ closed loop that diverges, or a point the stage refuses (λ4 ≥ 2 λ5), scores 
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import time
@@ -204,7 +205,7 @@ def _cmaes(
     budget: int,
     seed: int,
     workers: int,
-    context: tuple[Any, ...],
+    context: tuple[str, Runs, Params],
     progress: Callable[[int, int, str], None] | None = None,
 ) -> tuple[list[float], list[float]]:
     """CMA-ES (Hansen's ``cma``) in the unit cube; candidates evaluated over ``workers``."""
@@ -213,7 +214,7 @@ def _cmaes(
     history: list[float] = []
     best_x, best_f = list(x0), math.inf
     pool = (
-        ProcessPoolExecutor(workers, initializer=_init, initargs=(*context, True))
+        ProcessPoolExecutor(workers, initializer=functools.partial(_init, *context, True))
         if workers > 1
         else None
     )

@@ -402,11 +402,26 @@ def test_calibrate_command(tmp_path: Path) -> None:
         assert code == 0, err
         metrics = json.loads((tmp_path / "rep" / "metrics.json").read_text())
         assert metrics["calibration"] == {flags[1] if flags else "lfd": "file"}
+        # a log of the calibration never leaves its range (its first transient, which the
+        # calibration skips, is not counted)
+        assert metrics["envelope"]["outside_samples"] == [0, 0, 0]
+        assert "range of the calibration data" not in err
+    # the paper's faults take u and y past it, with alarms there: replay says so
+    code, _, err = _cli("simulate", "--out", str(tmp_path / "f"))
+    assert code == 0, err
+    code, text, err = _cli("replay", str(tmp_path / "f" / "log.mcap"), "--params", str(out),
+                           "--json", "--out", str(tmp_path / "frep"))  # fmt: skip
+    assert code == 0, err
+    env = json.loads(text)["envelope"]
+    assert min(env["outside_samples"]) > 0 and 0 < min(env["max_beyond"]) < 1
+    near = sum(env["alarm_samples_outside"])
+    assert near > 0 and f"note: {near} of the " in err and "range of the calibration data" in err
     # without a calibration file the default calibrates online, and replay says so
     code, text, err = _cli("replay", str(tmp_path / "h101" / "log.mcap"), "--json",
                            "--out", str(tmp_path / "online"))  # fmt: skip
     assert code == 0, err
     assert json.loads(text)["calibration"] == {"lfd": "online"}
+    assert json.loads(text)["envelope"] is None
     assert "lfd calibrated online" in err and "mfdiag calibrate" in err
 
 

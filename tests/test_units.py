@@ -122,3 +122,51 @@ def test_detection_figures_follow_their_definition_in_any_blocks(seed: int) -> N
     got = sc.detection()
     for key, want in _score_by_definition(alarm, ready, faulty).items():
         assert got[key] == want, key
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_envelope_figures_follow_their_definition_in_any_blocks(seed: int) -> None:
+    """StreamScore's envelope (docs/metrics.md) fed random u, y and alarms of 6 agents in
+    random blocks, one agent with a range of zero width, gives the figures counted sample by
+    sample: outside where ready and u or y is past its range, the farthest excursion in
+    range widths, and the alarms at most ``window`` steps after a step outside."""
+    rng = np.random.default_rng(seed)
+    steps, n, window = int(rng.integers(5, 80)), 6, int(rng.integers(0, 9))
+    lo, hi = rng.uniform(-1, 0, (2, n)), rng.uniform(0, 1, (2, n))
+    lo[:, 5] = hi[:, 5] = 0.25  # a constant calibration: any change is outside
+    u, y = rng.uniform(-1.3, 1.3, (2, steps, n))
+    u[:, 5] = y[:, 5] = 0.25
+    u[rng.random(steps) < 0.2, 5] = 0.5
+    alarm = rng.random((steps, n)) < 0.3
+    ready = np.arange(steps) >= rng.integers(0, 4)
+    alarm &= ready[:, None]
+    sc = StreamScore(n)
+    sc.set_envelope(lo[0], hi[0], lo[1], hi[1], window)
+    cuts = np.unique(np.r_[0, rng.integers(0, steps, 3), steps])
+    for a, b in itertools.pairwise(cuts.tolist()):
+        sc.update_envelope(a, u[a:b], y[a:b], alarm[a:b], ready[a:b])
+    got = sc.envelope()
+    assert got is not None
+
+    def widths(d: float, width: float) -> float:  # how far past the range, in its widths
+        return 0.0 if d <= 0 else (d / width if width else math.inf)
+
+    outside, beyond, near = [], [], []
+    for i in range(n):
+        past = []
+        for k in range(steps):
+            g = max(widths(max(lo[j, i] - v[k, i], v[k, i] - hi[j, i]), hi[j, i] - lo[j, i])
+                    for j, v in enumerate((u, y)))  # fmt: skip
+            past.append(bool(ready[k] and g > 0))
+            beyond.append((i, g if ready[k] else 0.0))
+        outside.append(sum(past))
+        near.append(sum(bool(alarm[k, i] and any(past[max(0, k - window) : k + 1]))
+                        for k in range(steps)))  # fmt: skip
+    assert got["outside_samples"] == outside
+    assert got["alarm_samples_outside"] == near
+    assert got["window_steps"] == window
+    for i in range(n):
+        want = max(g for a, g in beyond if a == i)
+        assert got["max_beyond"][i] == (round(want, 4) if math.isfinite(want) else None)
+    assert got["max_beyond"][5] is None or outside[5] == 0  # a zero-width range: null
+    assert StreamScore(n).envelope() is None  # no calibration range: no envelope

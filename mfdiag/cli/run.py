@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
@@ -243,6 +243,9 @@ def replay(
             '"calibration"); calibrate on fault-free logs (mfdiag calibrate) and pass --params',
             err=True,
         )
+    near = _envelope_note(result.metrics)
+    if near and not quiet:
+        typer.echo(f"mfdiag replay: note: {near}", err=True)
     if result.metrics["unaligned_messages"]:
         typer.echo(
             f"mfdiag replay: note: {result.metrics['unaligned_messages']} messages dropped: "
@@ -264,6 +267,29 @@ def replay(
             f"interrupted after {result.steps} steps; outputs in {out} are complete up to there",
             EXIT_INTERRUPTED,
         )
+
+
+def _envelope_note(metrics: dict[str, Any]) -> str | None:
+    """What replay says when alarms came where an agent's u or y was beyond the range of
+    the calibration data (metrics.json ``envelope``), or None."""
+    env = metrics.get("envelope")
+    if not env or not any(env["alarm_samples_outside"]):
+        return None
+    near = env["alarm_samples_outside"]
+    agents = [i for i, v in enumerate(near) if v]
+    labels = metrics["agent_labels"]
+    widths = [env["max_beyond"][i] for i in agents]
+    far = "a range of zero width" if None in widths else f"{max(widths):.2g} range widths"
+    return (
+        f"{sum(near)} of the {metrics['methods'][metrics['detector']]['alarm_samples']} alarm "
+        f"samples came at most {env['window_steps']} steps after an agent's u or y was beyond "
+        f"the range of the calibration data (agent{'s' if len(agents) > 1 else ''} "
+        f"{', '.join(str(labels[i]) for i in agents[:5])}{', …' if len(agents) > 5 else ''}; "
+        f"up to {far} beyond): there the data model extrapolates, and the data cannot tell "
+        "a fault from operation the calibration never saw; if it was normal, calibrate on "
+        "logs that cover it "
+        '(metrics.json: "envelope")'
+    )
 
 
 @app.command()

@@ -36,6 +36,7 @@ from mfdiag.pipeline.monitor import (
     lanes,
     run_monitor,
 )
+from mfdiag.pipeline.narx import LMAX
 from mfdiag.pipeline.registry import Uncalibrable, get
 from mfdiag.replay.metrics import StreamScore
 from mfdiag.replay.outputs import BackgroundWriter, Block, DiagnosisWriter
@@ -126,6 +127,8 @@ class _Block:
         self.residual = np.empty((cap, n))
         self.alarm = np.empty((cap, n), bool)
         self.fault_estimate = np.empty((cap, n))
+        self.u = np.empty((cap, n))
+        self.y = np.empty((cap, n))
         self.output = np.empty((cap, n))  # true output where known, else y
         self.fault = np.empty((cap, n))
         self.faulty = np.empty((cap, n), bool)
@@ -139,6 +142,7 @@ class _Block:
             res.residual, res.alarm, res.fault_estimate
         )  # fmt: skip
         self.reference[i] = step.reference
+        self.u[i], self.y[i] = step.u, step.y
         self.output[i] = step.y if step.output is None else step.output
         if step.faulty is not None:  # a mapping may give faulty alone: the true fault is
             self.faulty[i] = step.faulty  # then NaN, as the tidy reader's
@@ -156,16 +160,17 @@ class _Block:
         m = self.rows
         _score_rows(score, truth, start, self.k[:m], self.alarm[:m], self.ready[:m],
                     self.fault_estimate[:m], self.output[:m], self.reference[:m],
-                    self.fault[:m], self.faulty[:m])  # fmt: skip
+                    self.fault[:m], self.faulty[:m], self.u[:m], self.y[:m])  # fmt: skip
 
 
 def _score_rows(
     score: StreamScore, truth: bool, start: int, k: NDArray[np.int64], alarm: NDArray[np.bool_],
     ready: NDArray[np.bool_], estimate: Array, output: Array, reference: Array,
-    fault: Array | None, faulty: NDArray[np.bool_] | None,
+    fault: Array | None, faulty: NDArray[np.bool_] | None, u: Array, y: Array,
 ) -> None:  # fmt: skip
     """Add consecutive rows (steps) with k >= ``start`` to ``score``: the truth (``fault``,
-    ``faulty``) counts where ``truth``."""
+    ``faulty``) counts where ``truth``; the inputs ``u`` and outputs ``y`` against the
+    calibration's range (:func:`_envelope`)."""
     i, m = int(np.searchsorted(k, start)), len(k)
     if i >= m:
         return
@@ -174,6 +179,18 @@ def _score_rows(
     if truth and fault is not None:
         score.update_estimate(estimate[i:m], fault[i:m])
     score.update_tracking(output[i:m], reference[i:m])
+    score.update_envelope(int(k[i]), u[i:m], y[i:m], alarm[i:m], ready[i:m])
+
+
+def _envelope(score: StreamScore, params: MonitorParams, runs: int) -> StreamScore:
+    """``score`` told the range of u and y in the calibration data where there is one: LFD's
+    (``mfdiag calibrate`` writes it whatever the methods), repeated for ``runs`` side by
+    side; an alarm near it counts when the agent was outside at most ``LMAX`` steps before
+    (the longest input lag of (L1))."""
+    lfd = params.lfd.tiled(runs)
+    if lfd.calibrated and len(lfd.u_low) == score.n:  # another system's: no envelope
+        score.set_envelope(lfd.u_low, lfd.u_high, lfd.y_low, lfd.y_high, LMAX)
+    return score
 
 
 class _Pacer:
@@ -269,7 +286,7 @@ def replay_into(
     opts = options or ReplayOptions()
     n = source.n_agents
     monitor = Monitor(opts.monitor_params, source.topology)
-    score = StreamScore(n)
+    score = _envelope(StreamScore(n), opts.monitor_params, 1)
     block = _Block(max(1, FLUSH_ROWS // n), n)
 
     def flush() -> None:
@@ -353,6 +370,7 @@ def _metrics(
         "integrity": source.integrity,
         "unaligned_messages": source.unaligned(),
         "calibration": cal,
+        "envelope": score.envelope(),
         "detector": opts.detector,
         "estimator": opts.estimator,
         "methods": _merge(
@@ -560,7 +578,10 @@ def _emit(
     if truth:
         fault = np.concatenate([r.fault for r in runs], axis=1)
         faulty = np.concatenate([r.faulty for r in runs], axis=1)
-    score, cap = StreamScore(n * len(runs)), max(1, FLUSH_ROWS // n)
+    u = np.concatenate([r.u for r in runs], axis=1)
+    y = np.concatenate([r.y for r in runs], axis=1)
+    score = _envelope(StreamScore(n * len(runs)), opts.monitor_params, len(runs))
+    cap = max(1, FLUSH_ROWS // n)
     try:
         for i in range(0, steps, cap):
             rows = slice(i, min(i + cap, steps))
@@ -568,7 +589,7 @@ def _emit(
             _score_rows(score, truth, opts.score_from, k, trace.alarm[rows], trace.ready[rows],
                         trace.fault_estimate[rows], output[rows], reference[rows],
                         None if fault is None else fault[rows],
-                        None if faulty is None else faulty[rows])  # fmt: skip
+                        None if faulty is None else faulty[rows], u[rows], y[rows])  # fmt: skip
             for run, out, c in zip(runs, outputs, cols, strict=True):
                 out.write({"k": k.copy(), "t_ns": run.t_ns[rows].copy(),
                            "threshold": trace.threshold[rows].copy(),

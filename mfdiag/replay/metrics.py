@@ -7,6 +7,7 @@ accumulates the same figures one step at a time, in memory that does not grow wi
 from __future__ import annotations
 
 import itertools
+import math
 from typing import Any
 
 import numpy as np
@@ -80,6 +81,14 @@ class StreamScore:
         self.est_count = np.zeros(n, dtype=np.int64)
         self.track_sq = np.zeros(n)
         self.track_count = np.zeros(n, dtype=np.int64)
+        # the calibration data's range of u and y per agent (set_envelope), and what the
+        # log did beyond it
+        self.window = -1  # -1: no envelope
+        self.u_low = self.u_high = self.y_low = self.y_high = np.zeros(n)
+        self.outside = np.zeros(n, dtype=np.int64)
+        self.beyond = np.zeros(n)
+        self.alarms_outside = np.zeros(n, dtype=np.int64)
+        self.last_outside = np.full(n, _NEVER, dtype=np.int64)
 
     def part(self, agents: slice) -> StreamScore:
         """The figures of some of the agents alone: what a score of those agents' columns
@@ -126,6 +135,7 @@ class StreamScore:
         bounds = [*starts.tolist(), None]
         segments = [(0, bounds[0]), *itertools.pairwise(bounds)]
         for i, (lo, hi) in enumerate(segments):
+            assert lo is not None  # only the last segment has no end, never one without start
             if i > 0:  # a new episode opens at row lo
                 self.episodes[a] += 1
                 self.episode_start[a] = k0 + lo
@@ -155,6 +165,51 @@ class StreamScore:
         d = np.where(has, output - ref, 0.0)  # adding 0 leaves a sum as it was
         self.track_sq += _over_time(d * d)
         self.track_count += has.sum(axis=0)
+
+    def set_envelope(self, u_low: Any, u_high: Any, y_low: Any, y_high: Any, window: int) -> None:
+        """Per agent, the range of u and y in the calibration data; an alarm sample counts
+        as near the edge when the agent was outside at most ``window`` steps before it."""
+        self.u_low, self.u_high, self.y_low, self.y_high = (
+            np.array(v, dtype=np.float64) for v in (u_low, u_high, y_low, y_high)
+        )  # fmt: skip
+        self.window = window
+
+    def update_envelope(
+        self, k0: int, u: NDArray[np.float64], y: NDArray[np.float64],
+        alarm: NDArray[np.bool_], ready: NDArray[np.bool_],
+    ) -> None:  # fmt: skip
+        """Steps ``k0 …``: inputs, outputs and alarms ``(B, N)`` against the envelope, where
+        the detector is ready (``(B,)``: a run's first transient, which a calibration
+        skips too, does not count)."""
+        if self.window < 0:
+            return
+        gap = np.maximum.reduce([
+            _beyond(self.u_low - u, self.u_high - self.u_low),
+            _beyond(u - self.u_high, self.u_high - self.u_low),
+            _beyond(self.y_low - y, self.y_high - self.y_low),
+            _beyond(y - self.y_high, self.y_high - self.y_low),
+        ])  # fmt: skip
+        gap = np.where(ready[:, None], gap, 0.0)
+        out = gap > 0
+        self.outside += out.sum(axis=0)
+        self.beyond = np.maximum(self.beyond, gap.max(axis=0))
+        ks = np.arange(k0, k0 + len(u))[:, None]
+        last = np.maximum.accumulate(np.where(out, ks, _NEVER), axis=0)
+        last = np.maximum(last, self.last_outside)
+        self.alarms_outside += (alarm & (ks - last <= self.window)).sum(axis=0)
+        self.last_outside = last[-1].copy()
+
+    def envelope(self) -> dict[str, Any] | None:
+        """What the log did beyond the calibration data's range (docs/metrics.md); None
+        without one."""
+        if self.window < 0:
+            return None
+        return {
+            "outside_samples": self.outside.tolist(),
+            "max_beyond": [round(v, 4) if math.isfinite(v) else None for v in self.beyond.tolist()],
+            "alarm_samples_outside": self.alarms_outside.tolist(),
+            "window_steps": self.window,
+        }
 
     def detection(self) -> dict[str, Any]:
         """The detector's figures (docs/metrics.md); None where undefined."""
@@ -192,6 +247,17 @@ def _over_time(v: NDArray[np.float64]) -> NDArray[np.float64]:
     """Per agent, the sum over the steps of ``v`` (B, N): each agent's values summed as
     one contiguous run (numpy's pairwise sum), whatever N is."""
     return np.ascontiguousarray(v.T).sum(axis=1)
+
+
+#: the step of an agent that was never outside its envelope
+_NEVER = np.iinfo(np.int64).min // 2
+
+
+def _beyond(d: NDArray[np.float64], width: NDArray[np.float64]) -> NDArray[np.float64]:
+    """How far past an edge a value is, ``d`` > 0, in widths of its range (inf for a range
+    of zero width); 0 inside."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(d > 0, d / width, 0.0)
 
 
 def _root_mean(sq: NDArray[np.float64], count: NDArray[np.int64]) -> float | None:

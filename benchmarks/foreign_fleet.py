@@ -1,0 +1,179 @@
+"""A fleet mfdiag did not simulate, in logs mfdiag did not write: calibrate on fault-free runs,
+then diagnose held-out healthy and faulty runs (docs/methods.md, "Outside the calibration
+range").
+
+The logs are written here with the plain ``mcap`` writer: five agents on a ring, agent 0
+hearing the leader, one JSON topic per robot (``/robotI/state``: ``cmd``, ``meas``,
+``fault_flag``) and ``/leader`` (``position``), 20 Hz with up to 2 ms of clock jitter per
+step (mapped with ``--tolerance 0.005``). Each agent is a Hammerstein plant mfdiag has no
+model of: v = g_i tanh(u) (a saturating actuator), x(k+1) = 0.85 x(k) + 0.1 x(k-1) +
+0.25 v(k-2), y = x + 0.05 x² + noise (σ = 0.01), under a PI consensus controller. The gains
+g_i are one system's (the same in every run); each run draws its own reference (three
+sines of random amplitude, frequency and phase, plus a square wave), so runs cover
+different ranges of u and y. Faulty runs: one of six faults on agent 2 from step 1500.
+
+Run: python benchmarks/foreign_fleet.py [--steps 3000] [--out DIR]. Prints, for a
+calibration on 2 runs and on 5, each method's false-alarm rate on 8 held-out healthy runs
+and its missed-detection rate and delay on the 6 faulty runs, and LFD's alarm samples
+that came near a step beyond the calibration's range (metrics.json ``envelope``). Prints
+figures; asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+N, AGENT, ONSET = 5, 2, 1500
+FAULTS = ("act_bias", "act_loss", "sens_bias", "sens_drift", "stuck", "intermittent")
+METHODS = ("lfd", "kf", "mf-dsmo-cal")
+CALIBRATIONS = {"2 runs": (1, 2), "5 runs": (1, 2, 3, 4, 5)}
+HELD_OUT = tuple(range(10, 18))
+
+
+def write_log(path: Path, seed: int, steps: int, fault: str | None = None) -> None:
+    """One run of the fleet into an MCAP file, as another program would write it."""
+    from mcap.writer import Writer
+
+    rng = np.random.default_rng(seed)
+    gain = 1.0 + 0.2 * np.random.default_rng(99).standard_normal(N)  # the system's own
+    adj = np.zeros((N, N))
+    for i in range(N):
+        adj[i, (i - 1) % N] = adj[i, (i + 1) % N] = 1.0
+    pin = np.eye(N)[0]
+    x, v = np.zeros((N, 3)), np.zeros((N, 3))
+    integ, meas, stuck = np.zeros(N), np.zeros(N), math.nan
+    amp, freq, phase = rng.uniform(0.5, 1.5, 3), rng.uniform(0.002, 0.01, 3), rng.uniform(0, 6, 3)
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        schema = w.register_schema("State", "jsonschema", b'{"type": "object"}')
+        robots = [w.register_channel(f"/robot{i}/state", "json", schema) for i in range(N)]
+        leader = w.register_channel("/leader", "json", schema)
+        for k in range(steps):
+            ref = float(np.sum(amp * np.sin(2 * math.pi * freq * k + phase)))
+            ref += 0.5 * ((k // 400) % 2)
+            e = adj @ meas - adj.sum(axis=1) * meas + pin * (ref - meas)
+            integ = np.clip(integ + 0.05 * e, -5, 5)
+            u = np.clip(0.8 * e + integ, -3, 3)
+            on = fault is not None and k >= ONSET
+            active = on and (fault != "intermittent" or (k // 100) % 2 == 0)
+            u_eff = u.copy()
+            if active and fault == "act_bias":
+                u_eff[AGENT] += 0.4
+            if active and fault == "act_loss":
+                u_eff[AGENT] *= 0.5
+            v = np.roll(v, 1, axis=1)
+            v[:, 0] = gain * np.tanh(u_eff)
+            x_next = 0.85 * x[:, 0] + 0.1 * x[:, 1] + 0.25 * v[:, 2]
+            x = np.roll(x, 1, axis=1)
+            x[:, 0] = x_next
+            meas = x[:, 0] + 0.05 * x[:, 0] ** 2 + 0.01 * rng.standard_normal(N)
+            if active and fault in ("sens_bias", "intermittent"):
+                meas[AGENT] += 0.3
+            if active and fault == "sens_drift":
+                meas[AGENT] += 0.002 * (k - ONSET)
+            if on and fault == "stuck":
+                stuck = meas[AGENT] if math.isnan(stuck) else stuck
+                meas[AGENT] = stuck
+            t = 1_700_000_000_000_000_000 + k * 50_000_000 + int(rng.integers(0, 2_000_000))
+            for i in range(N):
+                flag = bool(i == AGENT and (active or (on and fault == "stuck")))
+                msg = {"cmd": float(u[i]), "meas": float(meas[i]), "fault_flag": flag}
+                w.add_message(robots[i], t, json.dumps(msg).encode(), t)
+            w.add_message(leader, t, json.dumps({"position": ref}).encode(), t)
+        w.finish()
+
+
+def mapping_text() -> str:
+    topics = [f'"/robot{i}/state' for i in range(N)]
+    lap = [[(2.0 + (i == 0)) if i == j else (-1.0 if abs(i - j) in (1, N - 1) else 0.0)
+            for j in range(N)] for i in range(N)]  # fmt: skip
+    return f"""agents = {N}
+[mcap]
+u = [{", ".join(t + ':cmd"' for t in topics)}]
+y = [{", ".join(t + ':meas"' for t in topics)}]
+faulty = [{", ".join(t + ':fault_flag"' for t in topics)}]
+reference = "/leader:position"
+tolerance = 0.005
+[topology]
+laplacian = {lap}
+"""
+
+
+def mfdiag(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "mfdiag", *args], capture_output=True,
+                          text=True, check=True)  # fmt: skip
+
+
+def replay(log: Path, mapping: Path, calib: Path, method: str, out: Path) -> dict:
+    res = mfdiag("replay", str(log), "--mapping", str(mapping), "--params", str(calib),
+                 "--detector", method, "--estimator", "lfd", "--out", str(out), "--quiet",
+                 "--json")  # fmt: skip
+    return json.loads(res.stdout)
+
+
+def _mean(values: list[float | None]) -> str:
+    got = [v for v in values if v is not None]
+    if not got:
+        return "-"
+    return f"{statistics.mean(got):.4f} [{min(got):.4f}-{max(got):.4f}]"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+    d = args.out or Path(tempfile.mkdtemp(prefix="mfdiag-foreign-"))
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "mapping.toml").write_text(mapping_text())
+    seeds = sorted({s for c in CALIBRATIONS.values() for s in c} | set(HELD_OUT))
+    for s in seeds:
+        write_log(d / f"healthy{s}.mcap", s, args.steps)
+    for j, kind in enumerate(FAULTS):
+        write_log(d / f"{kind}.mcap", 20 + j, args.steps, kind)
+    print(f"{N} agents, {args.steps} steps a run; held-out healthy runs: seeds {HELD_OUT[0]}-"
+          f"{HELD_OUT[-1]}; faulty runs: seeds 20-25, agent {AGENT} from step {ONSET}")  # fmt: skip
+    for label, cal_seeds in CALIBRATIONS.items():
+        calib = d / f"calib-{len(cal_seeds)}.toml"
+        mfdiag("calibrate", *(str(d / f"healthy{s}.mcap") for s in cal_seeds), "--mapping",
+               str(d / "mapping.toml"), "--out", str(calib), "--far", "0.001")  # fmt: skip
+        print(f"\ncalibrated on {label} (seeds {', '.join(map(str, cal_seeds))}), far 0.001")
+        print("| method | false-alarm rate, held-out healthy (mean [range]) | LFD alarm samples "
+              "near the range's edge / all |")  # fmt: skip
+        print("|---|---|---|")
+        for method in METHODS:
+            far, near, alarms = [], 0, 0
+            for s in HELD_OUT:
+                m = replay(d / f"healthy{s}.mcap", d / "mapping.toml", calib, method, d / "r")
+                far.append(m["methods"][method]["false_alarm_rate"])
+                near += sum(m["envelope"]["alarm_samples_outside"])
+                alarms += m["methods"][method]["alarm_samples"]
+            print(f"| {method} | {_mean(far)} | {near} / {alarms} |")
+        print("\n| fault on agent 2 | " + " | ".join(f"{m}: missed / delay / false alarms"
+                                                  for m in METHODS) + " |")  # fmt: skip
+        print("|---|" + "---|" * len(METHODS))
+        for kind in FAULTS:
+            cells = []
+            for method in METHODS:
+                f = replay(d / f"{kind}.mcap", d / "mapping.toml", calib, method,
+                           d / "r")["methods"][method]  # fmt: skip
+                delay = f["detection_delay_steps"]
+                cells.append(f"{f['missed_detection_rate']:.3f} / "
+                             f"{'-' if delay is None else f'{delay:g}'} / "
+                             f"{f['false_alarm_rate']:.4f}")  # fmt: skip
+            print(f"| {kind} | " + " | ".join(cells) + " |")
+    print(f"\n(logs in {d})")
+
+
+if __name__ == "__main__":
+    main()
