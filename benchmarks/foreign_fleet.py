@@ -12,11 +12,13 @@ g_i are one system's (the same in every run); each run draws its own reference (
 sines of random amplitude, frequency and phase, plus a square wave), so runs cover
 different ranges of u and y. Faulty runs: one of six faults on agent 2 from step 1500.
 
-Run: python benchmarks/foreign_fleet.py [--steps 3000] [--out DIR]. Prints, for a
-calibration on 2 runs and on 5, each method's false-alarm rate on 8 held-out healthy runs
-and its missed-detection rate and delay on the 6 faulty runs, and LFD's alarm samples
-that came near a step beyond the calibration's range (metrics.json ``envelope``). Prints
-figures; asserts nothing.
+Run: python benchmarks/foreign_fleet.py [--steps 3000] [--lose 0.01] [--out DIR]. Prints,
+for a calibration on 2 runs and on 5, each method's false-alarm rate on 8 held-out healthy
+runs and its missed-detection rate and delay on the 6 faulty runs, and the alarm samples
+that came near a step beyond the calibration's range (metrics.json ``envelope``); then
+LFD's figures (5-run calibration) on copies of the same logs with a fraction ``--lose`` of
+the robots' messages removed at random, as a lossy link would (docs/files.md: lost
+messages are filled). Prints figures; asserts nothing.
 """
 
 from __future__ import annotations
@@ -93,6 +95,26 @@ def write_log(path: Path, seed: int, steps: int, fault: str | None = None) -> No
         w.finish()
 
 
+def lose(src: Path, dst: Path, fraction: float, seed: int) -> None:
+    """A copy of the log ``src`` without a random ``fraction`` of the robots' messages."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    rng = np.random.default_rng(seed)
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        w = Writer(g)
+        w.start()
+        schema = w.register_schema("State", "jsonschema", b'{"type": "object"}')
+        channels: dict[str, int] = {}
+        for _, ch, m in make_reader(f).iter_messages(log_time_order=False):
+            if ch.topic not in channels:
+                channels[ch.topic] = w.register_channel(ch.topic, "json", schema)
+            if ch.topic.startswith("/robot") and rng.random() < fraction:
+                continue
+            w.add_message(channels[ch.topic], m.log_time, m.data, m.publish_time)
+        w.finish()
+
+
 def mapping_text() -> str:
     topics = [f'"/robot{i}/state' for i in range(N)]
     lap = [[(2.0 + (i == 0)) if i == j else (-1.0 if abs(i - j) in (1, N - 1) else 0.0)
@@ -131,6 +153,7 @@ def _mean(values: list[float | None]) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--lose", type=float, default=0.01, help="fraction of messages lost")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     d = args.out or Path(tempfile.mkdtemp(prefix="mfdiag-foreign-"))
@@ -148,7 +171,7 @@ def main() -> None:
         mfdiag("calibrate", *(str(d / f"healthy{s}.mcap") for s in cal_seeds), "--mapping",
                str(d / "mapping.toml"), "--out", str(calib), "--far", "0.001")  # fmt: skip
         print(f"\ncalibrated on {label} (seeds {', '.join(map(str, cal_seeds))}), far 0.001")
-        print("| method | false-alarm rate, held-out healthy (mean [range]) | LFD alarm samples "
+        print("| method | false-alarm rate, held-out healthy (mean [range]) | alarm samples "
               "near the range's edge / all |")  # fmt: skip
         print("|---|---|---|")
         for method in METHODS:
@@ -172,6 +195,19 @@ def main() -> None:
                              f"{'-' if delay is None else f'{delay:g}'} / "
                              f"{f['false_alarm_rate']:.4f}")  # fmt: skip
             print(f"| {kind} | " + " | ".join(cells) + " |")
+    calib = d / f"calib-{len(CALIBRATIONS['5 runs'])}.toml"
+    print(f"\nLFD, calibrated on 5 runs, with {args.lose:.0%} of the robots' messages lost")
+    print("| log | steps | filled / dropped messages | false-alarm rate | missed | delay |")
+    print("|---|---|---|---|---|---|")
+    for j, name in enumerate([f"healthy{s}" for s in HELD_OUT] + list(FAULTS)):
+        lossy = d / f"lossy-{name}.mcap"
+        lose(d / f"{name}.mcap", lossy, args.lose, seed=j)
+        m = replay(lossy, d / "mapping.toml", calib, "lfd", d / "r")
+        f = m["methods"]["lfd"]
+        delay, missed = f["detection_delay_steps"], f["missed_detection_rate"]
+        print(f"| {name} | {m['steps']} | {m['filled_messages']} / {m['unaligned_messages']} | "
+              f"{f['false_alarm_rate']:.4f} | {'-' if missed is None else f'{missed:.3f}'} | "
+              f"{'-' if delay is None else f'{delay:g}'} |")  # fmt: skip
     print(f"\n(logs in {d})")
 
 

@@ -38,10 +38,11 @@ class CalibrationError(Exception):
 
 
 def read_healthy(
-    path: Path, mapping: Mapping | None = None, dropped: list[int] | None = None
+    path: Path, mapping: Mapping | None = None, dropped: list[tuple[int, int]] | None = None
 ) -> tuple[np.ndarray, np.ndarray, Topology]:
     """(u, y) of shape (K, N) of a fault-free log and its graph; raises CalibrationError
-    otherwise. ``dropped`` gets the log's unaligned message count (MCAP with a tolerance)."""
+    otherwise. ``dropped`` gets the log's counts of unaligned and of filled messages (MCAP
+    with a tolerance)."""
     us, ys = [], []
     try:
         source = open_log(path, mapping)
@@ -56,7 +57,7 @@ def read_healthy(
                 us.append(step.u)
                 ys.append(step.y)
             if dropped is not None:
-                dropped.append(source.unaligned())
+                dropped.append((source.unaligned(), source.filled()))
         finally:
             close = getattr(source.steps, "close", None)
             if close is not None:
@@ -95,7 +96,7 @@ def calibrate_logs(
     """``settings`` (default: MonitorParams()) with LFD, the Kalman filter and the
     calibrated MF-DSMO's level calibrated on ``paths`` (on the first log's graph), and a
     summary. ``progress(i, logs, name)`` before reading log i."""
-    dropped: list[int] = []
+    dropped: list[tuple[int, int]] = []
     runs, graphs = [], []
     for i, p in enumerate(paths):
         if progress is not None:
@@ -123,6 +124,7 @@ def calibrate_logs(
         "threshold": round(cal.lfd.threshold[0], 6),
         "kf_gate": round(cal.kf.gate, 6),
         "mf_dsmo_cal_level": round(cal.mf_dsmo_cal.level, 6),
-        "unaligned_messages": sum(dropped),
+        "unaligned_messages": sum(d for d, _ in dropped),
+        "filled_messages": sum(f for _, f in dropped),
     }
     return cal, summary

@@ -197,21 +197,42 @@ def test_header_stamp_aligns_what_log_time_cannot(
     assert np.all(np.abs(t_ns - np.arange(400) * PERIOD_NS) <= 50_000)  # stamps, not log time
 
 
-def test_a_missing_sample_drops_its_step_and_is_counted(
+def test_lost_messages_are_filled_in_time_and_counted(
     run: dict[str, np.ndarray], tmp_path: Path
 ) -> None:
-    """Agent 1's message of step 50 is lost: exactly (exit 4, "missing samples") without a
-    tolerance; with one, the two other messages of step 50 are dropped and counted and
-    the other 399 steps are diagnosed."""
+    """Lost messages: agent 1's of step 50; agent 0's of step 120 and agent 2's of 121; agent
+    2's of steps 200-202; agent 1's of 300-305, longer than MAX_WAIT = 4 steps. Without a
+    tolerance: exit 4 ("missing samples"). With one, each lost u and y is interpolated in
+    time between the agent's samples before and after; steps 300 and 301 waited too long
+    and are dropped (their four messages counted); every other value is the log's."""
+    from mfdiag.logs.assemble import MAX_WAIT
+
+    assert MAX_WAIT == 4
+    lost = {(50, 1), (120, 0), (121, 2), *((k, 2) for k in range(200, 203)),
+            *((k, 1) for k in range(300, 306))}  # fmt: skip
     log = tmp_path / "gap.mcap"
-    _write(log, run, fleet=False, jitter_ns=50_000, skip=frozenset({(50, 1)}))
+    _write(log, run, fleet=False, jitter_ns=50_000, skip=frozenset(lost))
     res = replay(open_log(log, Mapping(**AGENTS)), tmp_path / "strict", PAIR)
     assert res.error is not None and res.error.exit_code == 4 and res.steps == 0
-    res = replay(open_log(log, Mapping(**AGENTS, tolerance=1e-4)), tmp_path / "tol", PAIR)
-    assert res.error is None and res.steps == 399
-    assert res.metrics["unaligned_messages"] == 2
-    t_ns = pd.read_parquet(tmp_path / "tol" / "estimates.parquet")["t_ns"].unique()
-    assert len(t_ns) == 399 and not np.any((t_ns >= 50 * PERIOD_NS) & (t_ns < 51 * PERIOD_NS))
+    mapping = Mapping(**AGENTS, tolerance=1e-4)
+    steps = list(open_log(log, mapping).steps)
+    kept = [k for k in range(400) if k not in (300, 301)]
+    assert len(steps) == len(kept)
+    t = {k: st.t_ns for k, st in zip(kept, steps, strict=True)}
+    for k, st in zip(kept, steps, strict=True):
+        for i in range(3):
+            if (k, i) not in lost:
+                assert (st.u[i], st.y[i]) == (run["u"][k, i], run["y"][k, i])
+                continue
+            k0 = max(j for j in kept if j < k and (j, i) not in lost)
+            k1 = min(j for j in kept if j > k and (j, i) not in lost)
+            w = (t[k] - t[k0]) / (t[k1] - t[k0])
+            for f in ("u", "y"):
+                v0, v1 = run[f][k0, i], run[f][k1, i]
+                np.testing.assert_allclose(getattr(st, f)[i], v0 + (v1 - v0) * w, rtol=1e-12)
+    res = replay(open_log(log, mapping), tmp_path / "tol", PAIR)
+    assert res.error is None and res.steps == 398
+    assert (res.metrics["unaligned_messages"], res.metrics["filled_messages"]) == (4, 10)
 
 
 def test_a_tolerance_of_half_the_period_is_refused(
@@ -264,7 +285,7 @@ def test_mcap_truth_fields_score_as_truth_columns(tmp_path: Path) -> None:
 
 def test_cli_time_field_and_mapping_file(run: dict[str, np.ndarray], tmp_path: Path) -> None:
     """`--time-field` and `--tolerance` on the command line, and the same keys in a mapping
-    file, replay alike; a lost message is a note on stderr, exit 0."""
+    file, replay alike; a lost message, filled, is a note on stderr, exit 0."""
     from typer.testing import CliRunner
 
     from mfdiag.cli import app
@@ -278,8 +299,9 @@ def test_cli_time_field_and_mapping_file(run: dict[str, np.ndarray], tmp_path: P
     res = CliRunner().invoke(app, ["replay", str(log), "--out", str(tmp_path / "a"),
                                    *fields, *opts])  # fmt: skip
     assert res.exit_code == 0, res.output
-    assert json.loads(res.stdout)["unaligned_messages"] == 2
-    assert "2 messages dropped" in res.stderr
+    got = json.loads(res.stdout)
+    assert (got["unaligned_messages"], got["filled_messages"], got["steps"]) == (0, 1, 60)
+    assert "1 lost message was filled" in res.stderr
     mapping = tmp_path / "mapping.toml"
     mapping.write_text(
         '[mcap]\nu = ["/robot0/io:u", "/robot1/io:u", "/robot2/io:u"]\n'
@@ -335,3 +357,60 @@ def test_a_repeated_message_within_the_tolerance_opens_a_new_step(
     assert res.error is None and res.steps == 400 and res.metrics["unaligned_messages"] == 1
     replay(open_log(_parquet(tmp_path / "log.parquet", run)), tmp_path / "pq", PAIR)
     _same_diagnoses(tmp_path / "t", tmp_path / "pq")
+
+
+def test_a_lost_message_at_either_end_of_the_log_drops_its_step(
+    run: dict[str, np.ndarray], tmp_path: Path
+) -> None:
+    """Agent 1's message of step 0 (nothing before it to interpolate from) and agent 2's of
+    the last step (nothing after it): both steps are dropped and their messages counted;
+    the fill's rule keeps a flag's and a text's value before, rounds a step counter and
+    fills arrays element by element."""
+    from mfdiag.logs.assemble import _between
+
+    k_n = 30
+    log = _json_log(tmp_path / "ends.mcap", (
+        (i, k * PERIOD_NS + i, k * PERIOD_NS, {"u": float(run["u"][k, i]),
+                                                "y": float(run["y"][k, i])})
+        for k in range(k_n) for i in range(3) if (k, i) not in {(0, 1), (k_n - 1, 2)}
+    ))  # fmt: skip
+    res = replay(open_log(log, Mapping(**AGENTS, tolerance=1e-6)), tmp_path / "t", PAIR)
+    assert res.error is None and res.steps == k_n - 2
+    assert (res.metrics["unaligned_messages"], res.metrics["filled_messages"]) == (4, 0)
+    assert _between(True, False, 0.5, False) is True and _between("a", "b", 0.9, False) == "a"
+    assert _between(4, 6, 0.4, True) == 5 and _between(4, 6, 0.25, False) == 4.5
+    assert _between([0.0, 1.0], [2.0, 3.0], 0.5, False) == [1.0, 2.0]
+    assert _between(None, 7.0, 0.5, False) == 7.0
+
+
+def test_a_message_received_after_the_next_step_began_is_late_and_its_field_filled(
+    run: dict[str, np.ndarray], tmp_path: Path
+) -> None:
+    """By its own time (`--time-field t`) agent 1's message of step 10 belongs to step 10,
+    but it was received after step 11's first message: it is counted as late, step 10's u
+    and y of agent 1 are interpolated between steps 9 and 11, and the steps stay in order."""
+
+    def messages() -> Iterator[tuple[int, int, int, dict[str, float]]]:
+        for k in range(40):
+            for i in range(3):
+                if (k, i) == (10, 1):
+                    continue
+                t = k * PERIOD_NS + i
+                yield i, t, t, {"t": k * 0.1, "u": float(run["u"][k, i]),
+                                "y": float(run["y"][k, i])}  # fmt: skip
+                if (k, i) == (11, 0):  # agent 1's of step 10, received now
+                    yield 1, t + 1, t + 1, {"t": 1.0, "u": float(run["u"][10, 1]),
+                                            "y": float(run["y"][10, 1])}  # fmt: skip
+
+    log = _json_log(tmp_path / "late.mcap", messages())
+    mapping = Mapping(**AGENTS, tolerance=1e-6, time_field="t", time_unit="s")
+    source = open_log(log, mapping)
+    steps = list(source.steps)
+    assert [st.k for st in steps] == list(range(40)) and (source.unaligned(), source.filled()) == (
+        1,
+        1,
+    )
+    assert [st.t_ns for st in steps] == [k * PERIOD_NS for k in range(40)]
+    for f in ("u", "y"):
+        want = (run[f][9, 1] + run[f][11, 1]) / 2
+        assert getattr(steps[10], f)[1] == pytest.approx(want, rel=1e-12)

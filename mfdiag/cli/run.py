@@ -246,6 +246,9 @@ def replay(
     near = _envelope_note(result.metrics)
     if near and not quiet:
         typer.echo(f"mfdiag replay: note: {near}", err=True)
+    if result.metrics["filled_messages"]:
+        typer.echo(f"mfdiag replay: note: {_filled_note(result.metrics['filled_messages'])}",
+                   err=True)  # fmt: skip
     if result.metrics["unaligned_messages"]:
         typer.echo(
             f"mfdiag replay: note: {result.metrics['unaligned_messages']} messages dropped: "
@@ -267,6 +270,15 @@ def replay(
             f"interrupted after {result.steps} steps; outputs in {out} are complete up to there",
             EXIT_INTERRUPTED,
         )
+
+
+def _filled_note(count: int) -> str:
+    return (
+        f"{count} lost message{' was' if count == 1 else 's were'} filled: their fields "
+        "interpolated linearly in time "
+        "between the steps before and after (a step with one waits for the next; "
+        'metrics.json: "filled_messages")'
+    )
 
 
 def _envelope_note(metrics: dict[str, Any]) -> str | None:
@@ -355,6 +367,8 @@ def calibrate(
             "across those gaps",
             err=True,
         )
+    if summary["filled_messages"] and not quiet:
+        typer.echo(f"mfdiag calibrate: note: {_filled_note(summary['filled_messages'])}", err=True)
     if as_json:
         sys.stdout.write(json.dumps(summary, indent=2) + "\n")
     elif not quiet:

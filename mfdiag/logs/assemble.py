@@ -4,8 +4,13 @@ completeness and decoding checks of docs/files.md.
 
 With a tolerance the alignment is approximate, in the manner of ROS message_filters'
 ApproximateTime policy but greedy: a step opens at its first message and takes the messages
-within the tolerance of it; a step that cannot be completed (an agent's sample is missing)
-and a message older than the last step are dropped and counted (``unaligned``).
+within the tolerance of it. A step that the next step's time closes before it is complete
+(an agent's message is lost) waits, up to ``MAX_WAIT`` steps, for a step that completes:
+then each lost field is interpolated linearly in time between its values before and after
+(a number; a flag or text keeps the value before), the waiting steps go on in order and
+the lost messages are counted (``fills``). A step that waits longer is dropped, as is a
+message older than the step being assembled or one repeated within a step, and their
+messages are counted (``unaligned``).
 """
 
 from __future__ import annotations
@@ -24,7 +29,10 @@ from mfdiag.exits import EXIT_BAD_INPUT
 from mfdiag.logs.decode import Decoders
 from mfdiag.logs.records import LogError, LogStep
 
-__all__ = ["Assembler", "Binding"]
+__all__ = ["MAX_WAIT", "Assembler", "Binding"]
+
+#: the most steps that wait for their lost fields at once; beyond, the oldest is dropped
+MAX_WAIT = 4
 
 
 @dataclass
@@ -49,6 +57,10 @@ class Assembler:
         self.tol = tolerance_ns  # a step's messages lie within tol of its first
         self.stamp = stamp  # --time-field: (its path, its getter, ns per unit of a number)
         self.unaligned = 0  # messages dropped (with a tolerance): no complete step took them
+        self.fills = 0  # lost messages whose fields were interpolated (with a tolerance)
+        self.prev: list[Any] | None = None  # the values of the last step emitted
+        # (time, values, messages) of the steps lost messages left open, oldest first
+        self.waiting: list[tuple[int, list[Any], int]] = []
         self.held = 0  # messages in the step being assembled
         self.order = [b for bs in bindings.values() for b in bs]
         index = {id(b): i for i, b in enumerate(self.order)}
@@ -87,7 +99,9 @@ class Assembler:
     def _missing(self) -> str:
         return ", ".join(sorted(self.order[i].label for i in self.seen if self.slots[i] is None))
 
-    def message(self, cid: int, t: int, data: bytes) -> LogStep | None:
+    def message(self, cid: int, t: int, data: bytes) -> tuple[LogStep, ...]:
+        """The steps this message completes, in order: none, its own, or a step a lost
+        message left open (its fields interpolated) and then its own."""
         bs = self.channels.get(cid)
         if bs is None and self.native:  # mfdiag declares every channel first
             raise LogError(
@@ -95,15 +109,18 @@ class Assembler:
                 "record declared: the log is damaged"
             )
         if not bs:
-            return None
+            return ()
         msg = self._decode(cid, t, data)
         if self.stamp is not None:  # --time-field: the message's own time, not log time
             t = self._stamped(msg, bs[0][1], t)
         if self.t is None or abs(t - self.t) > self.tol:  # not the step being assembled
+            if self.tol and self.t is not None and t < self.t:  # older than this step:
+                self.unaligned += 1  # its step is gone (approximate alignment)
+                return ()
             if self.t_done is not None and t <= self.t_done + self.tol:
                 if self.tol:  # a late message: its step is gone (approximate alignment)
                     self.unaligned += 1
-                    return None
+                    return ()
                 what = "repeats" if t == self.t_done else "goes back before"
                 topic = bs[0][1].label.rpartition(":")[0]
                 raise LogError(
@@ -119,7 +136,7 @@ class Assembler:
                         "agent and the truth if mapped (per-agent clocks? --tolerance "
                         "SECONDS groups a step's messages)"
                     )
-                self._drop()
+                self._wait()
             self.t = t
         for i, b in bs:  # a field twice: a sample of the step is missing
             if self.slots[i] is not None:
@@ -139,9 +156,15 @@ class Assembler:
                 ) from None
             self.filled += 1
         self.held += 1
-        if self.filled == len(self.seen):
-            return self._emit(t if self.t is None else self.t)
-        return None
+        if self.filled < len(self.seen):
+            return ()
+        t = t if self.t is None else self.t
+        done = self._fill(t) if self.waiting else ()
+        step = self._emit(t, self.slots)
+        self.t = None
+        self.slots = [None] * len(self.order)
+        self.filled = self.held = 0
+        return (*done, step)
 
     def _decode(self, cid: int, t: int, data: bytes) -> Any:
         decode = self.decode.get(cid)
@@ -193,12 +216,48 @@ class Assembler:
         self.held = self.filled = 0
         self.slots = [None] * len(self.order)
 
-    def _values(self, kind: str, t: int) -> list[Any] | None:
+    def _wait(self) -> None:
+        """The next step's time closes the step being assembled before it is complete: it
+        waits to be filled (the oldest waiting is dropped beyond ``MAX_WAIT``), unless no
+        step came before it to interpolate from."""
+        if self.prev is None or self.t is None:
+            self._drop()
+            return
+        self.waiting.append((self.t, self.slots, self.held))
+        if len(self.waiting) > MAX_WAIT:
+            self.unaligned += self.waiting.pop(0)[2]
+        self.held = self.filled = 0
+        self.slots = [None] * len(self.order)
+
+    def _fill(self, t_next: int) -> tuple[LogStep, ...]:
+        """The waiting steps, each lost field interpolated in time between its value in the
+        last step emitted or the waiting step before and its next value, the step at
+        ``t_next`` now complete at the latest."""
+        assert self.prev is not None and self.t_done is not None
+        known = [(self.t_done, self.prev), *((t, v) for t, v, _ in self.waiting),
+                 (t_next, self.slots)]  # fmt: skip
+        lost: set[tuple[int, str]] = set()
+        for i in self.seen:
+            b = self.order[i]
+            before = 0
+            for j in range(1, len(known) - 1):
+                if known[j][1][i] is not None:
+                    before = j
+                    continue
+                after = next(a for a in range(j + 1, len(known)) if known[a][1][i] is not None)
+                (t0, v0), (t, _), (t1, v1) = known[before], known[j], known[after]
+                known[j][1][i] = _between(v0[i], v1[i], (t - t0) / (t1 - t0), b.kind == "k")
+                lost.add((j, b.label.rpartition(":")[0]))
+        self.fills += len(lost)
+        steps = tuple(self._emit(t, v) for t, v, _ in self.waiting)
+        self.waiting = []
+        return steps
+
+    def _values(self, kind: str, t: int, slots: list[Any]) -> list[Any] | None:
         """The values of one kind for all agents, as a list of n, or None if not mapped."""
         idx = self.of_kind.get(kind)
         if not idx:
             return None
-        slots = self.slots
         v = (
             slots[idx[0]]
             if isinstance(self.order[idx[0]].agents, slice)
@@ -221,7 +280,7 @@ class Assembler:
             )
         return v
 
-    def _emit(self, t: int) -> LogStep:
+    def _emit(self, t: int, slots: list[Any]) -> LogStep:
         if self.tol and self.t_done is not None and 2 * self.tol >= t - self.t_done:
             raise LogError(
                 f"{self.where(t)}: --tolerance {self.tol / 1e9:g} s is half or more of the "
@@ -229,7 +288,7 @@ class Assembler:
                 "merge; give a tolerance under half the period",
                 EXIT_BAD_INPUT,
             )
-        u, y = self._values("u", t), self._values("y", t)
+        u, y = self._values("u", t, slots), self._values("y", t, slots)
         assert u is not None and y is not None
         try:
             finite = math.isfinite(sum(u) + sum(y))
@@ -249,7 +308,6 @@ class Assembler:
                         "the monitor needs finite samples"
                     )
         step = LogStep(self.k, t, u_arr, y_arr)
-        slots = self.slots
         for kind in ("reference", "k"):
             idx = self.of_kind.get(kind)
             if idx and slots[idx[0]] is not None:
@@ -264,8 +322,8 @@ class Assembler:
                         "steps are missing or out of order"
                     )
         if self.native or "faulty" in self.of_kind:  # mfdiag's truth, or the user's mapped
-            fault, faulty, output = (self._values(kind, t) for kind in ("fault", "faulty",
-                                                                         "output"))  # fmt: skip
+            fault, faulty, output = (self._values(kind, t, slots)
+                                     for kind in ("fault", "faulty", "output"))  # fmt: skip
             try:
                 step.faulty = np.array(faulty, dtype=bool)
                 if fault is not None:
@@ -275,15 +333,27 @@ class Assembler:
             except (TypeError, ValueError):
                 raise LogError(f"{self.where(t)}: ground truth unreadable") from None
         self.k += 1
-        self.t_done, self.t = t, None
-        self.slots = [None] * len(self.order)
-        self.filled = self.held = 0
+        self.t_done, self.prev = t, slots
         return step
 
     def finish(self) -> None:
+        self.unaligned += sum(held for _, _, held in self.waiting)  # none after to fill from
+        self.waiting = []
         if self.t is not None and self.tol:
             self._drop()
         elif self.t is not None:
             raise LogError(
                 f"{self.where(self.t)}: log ends inside a step; missing {self._missing()}"
             )
+
+
+def _between(a: Any, b: Any, w: float, whole: bool) -> Any:
+    """A lost field's value at fraction ``w`` of the way from ``a`` (the step before) to
+    ``b`` (the step after): linear for numbers (rounded where ``whole``: a step counter),
+    element by element for arrays; a flag, text or anything else keeps ``a``."""
+    if type(a) in (int, float) and type(b) in (int, float):
+        v = a + (b - a) * w
+        return round(v) if whole else v
+    if type(a) is list and type(b) is list and len(a) == len(b):
+        return [_between(x, z, w, whole) for x, z in zip(a, b, strict=True)]
+    return b if a is None else a

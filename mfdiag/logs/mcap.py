@@ -244,6 +244,7 @@ def _mcap_source(path: Path, records: _Records, mapping: Mapping) -> Source:
         integrity="checksums" if metadata else "partial",
         topology_source=topo_from,
         unaligned=lambda: asm.unaligned,
+        filled=lambda: asm.fills,
     )
 
 
@@ -390,9 +391,7 @@ def _mcap_steps(
                 asm.channel(_parse(path, offset, "channel", Channel.read, stream))
             elif opcode == _OP_MESSAGE:
                 m = _parse(path, offset, "message", Message.read, stream, len(body))
-                step = asm.message(m.channel_id, m.log_time, m.data)
-                if step is not None:
-                    yield step
+                yield from asm.message(m.channel_id, m.log_time, m.data)
             elif opcode == _OP_CHUNK:
                 messages = _parse(path, offset, "chunk", _chunk_messages, body, asm.channel,
                                   asm.decoders.schema)  # fmt: skip
@@ -400,9 +399,7 @@ def _mcap_steps(
                 if any(a[1] > b[1] for a, b in itertools.pairwise(messages)):
                     messages.sort(key=lambda m: m[1])
                 for cid, t, data in messages:
-                    step = asm.message(cid, t, data)
-                    if step is not None:
-                        yield step
+                    yield from asm.message(cid, t, data)
             elif opcode in (_OP_DATA_END, _OP_FOOTER):
                 break
             elif native and not _OP_HEADER <= opcode <= _OP_DATA_END:

@@ -171,3 +171,6 @@ class Source:
     """Messages dropped so far because no step could take them (MCAP with --tolerance: a
     step missing an agent's sample, or a message older than the last step); said in
     metrics.json and on stderr."""
+    filled: Callable[[], int] = field(default=lambda: 0, repr=False)
+    """Lost messages whose fields were interpolated between the steps before and after
+    (MCAP with --tolerance); said in metrics.json and on stderr."""

@@ -369,6 +369,7 @@ def _metrics(
         "topology": source.topology_source,
         "integrity": source.integrity,
         "unaligned_messages": source.unaligned(),
+        "filled_messages": source.filled(),
         "calibration": cal,
         "envelope": score.envelope(),
         "detector": opts.detector,
