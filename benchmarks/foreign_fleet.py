@@ -15,10 +15,10 @@ different ranges of u and y. Faulty runs: one of six faults on agent 2 from step
 Run: python benchmarks/foreign_fleet.py [--steps 3000] [--lose 0.01] [--out DIR]. Prints,
 for a calibration on 2 runs and on 5, each method's false-alarm rate on 8 held-out healthy
 runs and its missed-detection rate and delay on the 6 faulty runs, and the alarm samples
-that came near a step beyond the calibration's range (metrics.json ``envelope``); then
-LFD's figures (5-run calibration) on copies of the same logs with a fraction ``--lose`` of
-the robots' messages removed at random, as a lossy link would (docs/files.md: lost
-messages are filled). Prints figures; asserts nothing.
+that came near a step beyond the calibration's range (metrics.json ``envelope``); LFD
+calibrated online instead; then LFD's figures (5-run calibration) on copies of the same
+logs with a fraction ``--lose`` of the robots' messages removed at random, as a lossy link
+would (docs/files.md: lost messages are filled). Prints figures; asserts nothing.
 """
 
 from __future__ import annotations
@@ -136,10 +136,11 @@ def mfdiag(*args: str) -> subprocess.CompletedProcess[str]:
                           text=True, check=True)  # fmt: skip
 
 
-def replay(log: Path, mapping: Path, calib: Path, method: str, out: Path) -> dict:
-    res = mfdiag("replay", str(log), "--mapping", str(mapping), "--params", str(calib),
-                 "--detector", method, "--estimator", "lfd", "--out", str(out), "--quiet",
-                 "--json")  # fmt: skip
+def replay(log: Path, mapping: Path, calib: Path | None, method: str, out: Path) -> dict:
+    """metrics.json of ``mfdiag replay`` (calibrated online without ``calib``)."""
+    params = ("--params", str(calib)) if calib else ()
+    res = mfdiag("replay", str(log), "--mapping", str(mapping), *params, "--detector", method,
+                 "--estimator", "lfd", "--out", str(out), "--quiet", "--json")  # fmt: skip
     return json.loads(res.stdout)
 
 
@@ -195,6 +196,14 @@ def main() -> None:
                              f"{'-' if delay is None else f'{delay:g}'} / "
                              f"{f['false_alarm_rate']:.4f}")  # fmt: skip
             print(f"| {kind} | " + " | ".join(cells) + " |")
+    online = [replay(d / f"healthy{s}.mcap", d / "mapping.toml", None, "lfd", d / "r")
+              for s in HELD_OUT]  # fmt: skip
+    far = _mean([m["methods"]["lfd"]["false_alarm_rate"] for m in online])
+    near = sum(sum(m["envelope"]["alarm_samples_outside"]) for m in online)
+    alarms = sum(m["methods"]["lfd"]["alarm_samples"] for m in online)
+    print("\nLFD calibrated online (no --params: the first 150 steps of each log), held-out "
+          f"healthy runs: false-alarm rate {far}, alarm samples near the range's edge "
+          f"{near} / {alarms}")  # fmt: skip
     calib = d / f"calib-{len(CALIBRATIONS['5 runs'])}.toml"
     print(f"\nLFD, calibrated on 5 runs, with {args.lose:.0%} of the robots' messages lost")
     print("| log | steps | filled / dropped messages | false-alarm rate | missed | delay |")

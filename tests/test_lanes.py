@@ -157,14 +157,18 @@ def test_replay_many_reads_lanes_runs_at_a_time(
             np.testing.assert_array_equal(sink.blocks[0][key], v)
 
 
-def test_a_calibration_files_envelope_side_by_side_is_each_runs_own(
-    runs: list, monkeypatch: pytest.MonkeyPatch
+@pytest.mark.parametrize("how", ["file", "online"])
+def test_the_envelope_side_by_side_is_each_runs_own(
+    runs: list, how: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """With a calibration of run 0's fault-free first 150 steps, the runs stepped side by
-    side (a spy says they are) score the envelope of the calibration's range as each alone
-    does; the faults take the outputs past that range, with alarms there."""
-    cal = calibrate([(runs[0][0][:150], runs[0][1][:150])])
-    opts = ReplayOptions(monitor=MonitorParams(lfd=cal), score_from=101)
+    """With a calibration of run 0's fault-free first 150 steps, or each run's online one,
+    the runs stepped side by side (a spy says they are) score the envelope of the
+    calibration's range as each alone does, in blocks of 20 steps (so a run alone flushes
+    blocks before its online calibration is done); the faults take the outputs past that
+    range, with alarms there. Without LFD there is no range."""
+    lfd = calibrate([(runs[0][0][:150], runs[0][1][:150])]) if how == "file" else LFDParams()
+    opts = ReplayOptions(monitor=MonitorParams(lfd=lfd), score_from=101)
+    monkeypatch.setattr(engine, "FLUSH_ROWS", 60)
     shared: list[int] = []
     real = engine._side_by_side
 
@@ -174,15 +178,14 @@ def test_a_calibration_files_envelope_side_by_side_is_each_runs_own(
 
     monkeypatch.setattr(engine, "_side_by_side", spy)
     got = replay_many([_source(u, y, f, None) for u, y, f in runs], [_Keep() for _ in runs], opts)
-    monkeypatch.undo()
     assert shared == [len(runs)]
     for (u, y, f), res in zip(runs, got, strict=True):
         assert res.metrics == replay_into(_source(u, y, f, None), _Keep(), opts).metrics
     envs = [r.metrics["envelope"] for r in got]
-    assert all(e is not None and e["window_steps"] == 8 for e in envs)
+    assert all(e["window_steps"] == 8 and e["calibration"] == how for e in envs)
     assert any(sum(e["alarm_samples_outside"]) for e in envs)
-    online = replay_into(_source(*runs[0], None), _Keep(), ReplayOptions(score_from=101))
-    assert online.metrics["envelope"] is None  # no calibration file, no range to leave
+    plain = ReplayOptions(detector="mf-dsmo", estimator="ref28", score_from=101)
+    assert replay_into(_source(*runs[0], None), _Keep(), plain).metrics["envelope"] is None
 
 
 def test_replay_many_cuts_blocks_as_replay_does(

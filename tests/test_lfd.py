@@ -421,7 +421,7 @@ def test_calibrate_command(tmp_path: Path) -> None:
                            "--out", str(tmp_path / "online"))  # fmt: skip
     assert code == 0, err
     assert json.loads(text)["calibration"] == {"lfd": "online"}
-    assert json.loads(text)["envelope"] is None
+    assert json.loads(text)["envelope"]["calibration"] == "online"
     assert "lfd calibrated online" in err and "mfdiag calibrate" in err
 
 

@@ -414,3 +414,57 @@ def test_a_message_received_after_the_next_step_began_is_late_and_its_field_fill
     for f in ("u", "y"):
         want = (run[f][9, 1] + run[f][11, 1]) / 2
         assert getattr(steps[10], f)[1] == pytest.approx(want, rel=1e-12)
+
+
+@pytest.mark.parametrize("array", [False, True])
+def test_one_agent_field_holds_a_number_or_an_array_of_one(
+    run: dict[str, np.ndarray], array: bool, tmp_path: Path
+) -> None:
+    """A fleet of one: its one u and one y field may hold the agent's number (as a field
+    per agent does) or an array of one (as a field of all agents does); both replay to
+    the Parquet log's diagnoses."""
+    one = {k: v[:, :1] for k, v in run.items()}
+    wrap = (lambda v: [v]) if array else (lambda v: v)
+    log = _json_log(tmp_path / "one.mcap", (
+        (0, k * PERIOD_NS, k * PERIOD_NS, {"u": wrap(float(one["u"][k, 0])),
+                                            "y": wrap(float(one["y"][k, 0]))})
+        for k in range(len(one["u"]))
+    ))  # fmt: skip
+    res = replay(open_log(log, Mapping(u=("/robot0/io:u",), y=("/robot0/io:y",), n_agents=1)),
+                 tmp_path / "m", PAIR)  # fmt: skip
+    assert res.error is None and res.steps == len(one["u"])
+    replay(open_log(_parquet(tmp_path / "log.parquet", one)), tmp_path / "pq", PAIR)
+    _same_diagnoses(tmp_path / "m", tmp_path / "pq")
+
+
+def test_a_tidy_log_with_a_tolerance_aligns_and_fills_as_mcap_does(
+    run: dict[str, np.ndarray], tmp_path: Path
+) -> None:
+    """The same per-agent samples, each off its step's time by up to 50 µs, with lost
+    samples (agent 1 at step 50, agent 2 at 120-121), as a JSON MCAP log and as a CSV with
+    a time column in seconds: without a tolerance the CSV stops at once (exit 4: each row
+    is a time of its own); with --tolerance both replay to the same diagnoses, with the same lost
+    samples filled, the CSV's rows assembled as the MCAP's messages are."""
+    lost = {(50, 1), (120, 2), (121, 2)}
+    rng = np.random.default_rng(3)
+    rows = [(k * PERIOD_NS + int(rng.integers(0, 50_000)), i, float(run["u"][k, i]),
+             float(run["y"][k, i])) for k in range(len(run["u"])) for i in range(3)
+            if (k, i) not in lost]  # fmt: skip
+    rows.sort()
+    log = _json_log(tmp_path / "lossy.mcap", ((i, t, t, {"u": u, "y": y}) for t, i, u, y in rows))
+    csv = tmp_path / "lossy.csv"
+    table = {"t": [r[0] / 1e9 for r in rows], "agent": [f"robot{r[1]}" for r in rows],
+             "u": [r[2] for r in rows], "y": [r[3] for r in rows]}  # fmt: skip
+    pd.DataFrame(table).to_csv(csv, index=False)
+    cols = {"time_column": "t", "time_unit": "s"}
+    res = replay(open_log(csv, Mapping(**cols)), tmp_path / "strict", PAIR)
+    assert res.error is not None and res.error.exit_code == 4 and res.steps <= 1
+    a = replay(open_log(log, Mapping(**AGENTS, tolerance=1e-4)), tmp_path / "m", PAIR)
+    b = replay(open_log(csv, Mapping(**cols, tolerance=1e-4)), tmp_path / "c", PAIR)
+    assert a.error is None and b.error is None and a.steps == b.steps == len(run["u"])
+    for r in (a, b):
+        assert (r.metrics["filled_messages"], r.metrics["unaligned_messages"]) == (3, 0)
+    want, got = _diagnoses(tmp_path / "m"), _diagnoses(tmp_path / "c")
+    for table in ("estimates", "alarms"):  # t_ns: the CSV's seconds, rounded
+        cols_ = [c for c in want[table].columns if c != "t_ns"]
+        pd.testing.assert_frame_equal(got[table][cols_], want[table][cols_])

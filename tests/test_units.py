@@ -141,7 +141,7 @@ def test_envelope_figures_follow_their_definition_in_any_blocks(seed: int) -> No
     ready = np.arange(steps) >= rng.integers(0, 4)
     alarm &= ready[:, None]
     sc = StreamScore(n)
-    sc.set_envelope(lo[0], hi[0], lo[1], hi[1], window)
+    sc.set_envelope(lo[0], hi[0], lo[1], hi[1], window, "file")
     cuts = np.unique(np.r_[0, rng.integers(0, steps, 3), steps])
     for a, b in itertools.pairwise(cuts.tolist()):
         sc.update_envelope(a, u[a:b], y[a:b], alarm[a:b], ready[a:b])
@@ -164,7 +164,7 @@ def test_envelope_figures_follow_their_definition_in_any_blocks(seed: int) -> No
                         for k in range(steps)))  # fmt: skip
     assert got["outside_samples"] == outside
     assert got["alarm_samples_outside"] == near
-    assert got["window_steps"] == window
+    assert (got["window_steps"], got["calibration"]) == (window, "file")
     for i in range(n):
         want = max(g for a, g in beyond if a == i)
         assert got["max_beyond"][i] == (round(want, 4) if math.isfinite(want) else None)

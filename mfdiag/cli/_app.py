@@ -136,9 +136,9 @@ ToleranceOption = Annotated[
     float | None,
     typer.Option(
         "--tolerance",
-        help="MCAP: seconds by which one step's messages may differ in time "
-        "(per-agent clocks; default 0: the same time). A step missing a sample is then "
-        "dropped and counted.",
+        help="Seconds by which one step's messages (MCAP) or rows (Parquet, CSV) may "
+        "differ in time (per-agent clocks; default 0: the same time). A lost sample is "
+        "then interpolated from its neighbours in time, and counted.",
     ),
 ]
 TimeFieldOption = Annotated[

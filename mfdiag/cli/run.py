@@ -243,10 +243,11 @@ def replay(
             '"calibration"); calibrate on fault-free logs (mfdiag calibrate) and pass --params',
             err=True,
         )
+    complete = result.metrics["complete"]  # an error or an interrupt stays one line
     near = _envelope_note(result.metrics)
-    if near and not quiet:
+    if near and not quiet and complete:
         typer.echo(f"mfdiag replay: note: {near}", err=True)
-    if result.metrics["filled_messages"]:
+    if result.metrics["filled_messages"] and complete:
         typer.echo(f"mfdiag replay: note: {_filled_note(result.metrics['filled_messages'])}",
                    err=True)  # fmt: skip
     if result.metrics["unaligned_messages"]:
@@ -292,10 +293,13 @@ def _envelope_note(metrics: dict[str, Any]) -> str | None:
     labels = metrics["agent_labels"]
     widths = [env["max_beyond"][i] for i in agents]
     far = "a range of zero width" if None in widths else f"{max(widths):.2g} range widths"
+    data = "the calibration data"
+    if env["calibration"] == "online":
+        data = "the online calibration's data, this log's first steps,"
     return (
         f"{sum(near)} of the {metrics['methods'][metrics['detector']]['alarm_samples']} alarm "
         f"samples came at most {env['window_steps']} steps after an agent's u or y was beyond "
-        f"the range of the calibration data (agent{'s' if len(agents) > 1 else ''} "
+        f"the range of {data} (agent{'s' if len(agents) > 1 else ''} "
         f"{', '.join(str(labels[i]) for i in agents[:5])}{', …' if len(agents) > 5 else ''}; "
         f"up to {far} beyond): there the data model extrapolates, and the data cannot tell "
         "a fault from operation the calibration never saw; if it was normal, calibrate on "
@@ -373,7 +377,8 @@ def calibrate(
         sys.stdout.write(json.dumps(summary, indent=2) + "\n")
     elif not quiet:
         typer.echo(
-            f"calibrated {summary['n_agents']} agents on {sum(summary['steps'])} steps "
+            f"calibrated {summary['n_agents']} agent{'' if summary['n_agents'] == 1 else 's'} "
+            f"on {sum(summary['steps'])} steps "
             f"for a false-alarm rate of {far:g}; wrote {out}",
             err=True,
         )

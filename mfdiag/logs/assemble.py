@@ -113,6 +113,11 @@ class Assembler:
         msg = self._decode(cid, t, data)
         if self.stamp is not None:  # --time-field: the message's own time, not log time
             t = self._stamped(msg, bs[0][1], t)
+        return self.take(bs, t, msg)
+
+    def take(self, bs: list[tuple[int, Binding]], t: int, msg: Any) -> tuple[LogStep, ...]:
+        """:meth:`message` of a message already decoded, ``bs`` its channel's bindings (a
+        tidy log's row is one, its agent the channel)."""
         if self.t is None or abs(t - self.t) > self.tol:  # not the step being assembled
             if self.tol and self.t is not None and t < self.t:  # older than this step:
                 self.unaligned += 1  # its step is gone (approximate alignment)
@@ -263,6 +268,8 @@ class Assembler:
             if isinstance(self.order[idx[0]].agents, slice)
             else [slots[i] for i in idx]
         )
+        if self.n == 1 and type(v) in (int, float, bool):  # one agent's field: its number
+            v = [v]  # (the field of all agents would hold an array of one)
         if type(v) is not list or len(v) != self.n:
             label = self.order[idx[0]].label
             topic = label.rpartition(":")[0]

@@ -107,7 +107,17 @@ class Mapping:
             (
                 "columns",
                 co,
-                {"time", "time_unit", "agent", "u", "y", "reference", "fault", "faulty"},
+                {
+                    "time",
+                    "time_unit",
+                    "agent",
+                    "u",
+                    "y",
+                    "reference",
+                    "fault",
+                    "faulty",
+                    "tolerance",
+                },
             ),
         ):
             check_keys(table, sorted(keys), f"{path}: [{name}]")
@@ -129,7 +139,7 @@ class Mapping:
                 reference=mc.get("reference"),
                 fault=_fields(mc.get("fault", ()), path, "fault"),
                 faulty=_fields(mc.get("faulty", ()), path, "faulty"),
-                tolerance=mc.get("tolerance", 0.0),
+                tolerance=mc.get("tolerance", co.get("tolerance", 0.0)),
                 time_field=mc.get("time_field"),
                 time_column=co.get("time", "t_ns"),
                 time_unit=co.get("time_unit", "ns"),

@@ -1,4 +1,9 @@
-"""The streaming reader of tidy Parquet and CSV logs (one row per agent and step)."""
+"""The streaming reader of tidy Parquet and CSV logs (one row per agent and step).
+
+Rows of one time are a step, checked and grouped a record batch at a time; with a
+tolerance (foreign logs: per-agent clocks, lost rows) the rows go one by one through the
+MCAP reader's step assembler instead, each agent a channel, with its alignment and its
+filling of lost samples (:mod:`mfdiag.logs.assemble`)."""
 
 from __future__ import annotations
 
@@ -14,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mfdiag.exits import EXIT_BAD_INPUT, EXIT_DAMAGED_LOG
+from mfdiag.logs.assemble import Assembler, Binding
 from mfdiag.logs.mapping import UNIT_NS, Mapping, default_topology, mapped_topology
 from mfdiag.logs.records import LogError, LogStep, Source, decode_metadata
 
@@ -105,7 +111,9 @@ def open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) -> 
         raise LogError(f"{path}: the log has no rows", EXIT_BAD_INPUT)
     t0 = _arrow.numpy(first.column(cols["time"]))
     a0 = _arrow.numpy(first.column(cols["agent"]))
-    labels = _natural_order(np.unique(a0[t0 == t0[0]]))
+    tol = round(mapping.tolerance * 1e9) if not native else 0  # mfdiag's rows share a time
+    t0 = t0.astype(np.float64) * scale if t0.dtype.kind == "f" or scale != 1 else t0
+    labels = _natural_order(np.unique(a0[np.abs(t0 - t0[0]) <= tol]))
     if mapping.agent_labels:  # the mapping's order; the log must have exactly these
         given = [str(v) for v in labels.tolist()]
         if sorted(given) != sorted(mapping.agent_labels):
@@ -138,12 +146,85 @@ def open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) -> 
         yield from batches
 
     cut_at = whole_to if kind == "csv" and whole_to < total else None
-    steps = _tidy_steps(path, kind, chained(), cols, labels, scale, native, done, cut_at)
+    asm = _assembler(path, cols, labels, tol) if tol else None
+    if asm is None:
+        steps = _tidy_steps(path, kind, chained(), cols, labels, scale, native, done, cut_at)
+    else:
+        steps = _assembled(path, kind, chained(), cols, labels, scale, done, cut_at, asm)
     integrity: Literal["checksums", "partial", "none"] = (
         "none" if kind == "csv" else "checksums" if metadata else "partial"
     )
     return Source(path, kind, n, topo, metadata, steps, lambda: (done[0], total), truth,
-                  () if native else text, integrity, topo_from)  # fmt: skip
+                  () if native else text, integrity, topo_from,
+                  unaligned=lambda: asm.unaligned if asm else 0,
+                  filled=lambda: asm.fills if asm else 0)  # fmt: skip
+
+
+def _assembler(path: Path, cols: dict[str, str], labels: NDArray[Any], tol: int) -> Assembler:
+    """The step assembler of a tidy log with a tolerance: agent i's rows are channel i,
+    its u, y and truth columns that agent's fields; the reference is agent 0's."""
+    from operator import itemgetter
+    from types import SimpleNamespace
+
+    bindings: dict[str, list[Binding]] = {}
+    for i, label in enumerate(labels.tolist()):
+        for kind in ("u", "y", "reference", "faulty", "fault"):
+            if kind in cols and (kind != "reference" or i == 0):
+                where = None if kind == "reference" else i
+                bindings.setdefault(str(label), []).append(
+                    Binding(kind, itemgetter(kind), where, f"{label}:{cols[kind]}")
+                )
+    asm = Assembler(path, len(labels), bindings, False, tol)
+    for i, label in enumerate(labels.tolist()):
+        asm.channel(SimpleNamespace(id=i, topic=str(label), message_encoding="json"))
+    return asm
+
+
+def _assembled(
+    path: Path, kind: str, batches: Iterator[Any], cols: dict[str, str], labels: NDArray[Any],
+    scale: int, done: list[int], cut_at: int | None, asm: Assembler,
+) -> Iterator[LogStep]:  # fmt: skip
+    """The steps of the rows taken one by one, in file order, by ``asm``; a row of an agent
+    the first step did not have is an error."""
+    import pyarrow as pa
+
+    from mfdiag import _arrow
+
+    fields = [c for c in ("u", "y", "reference", "faulty", "fault") if c in cols]
+    channel = {label: asm.channels[i] for i, label in enumerate(labels.tolist())}
+    row = 0
+    it = iter(batches)
+    while True:
+        try:
+            batch = next(it, None)
+        except (pa.ArrowException, OSError) as exc:
+            raise LogError(
+                f"{path}: unreadable after row {row} ({exc}); everything before was replayed"
+            ) from None
+        if batch is None:
+            break
+        part = {c: _arrow.numpy(batch.column(cols[c])) for c in ("time", "agent", *fields)}
+        t = part["time"]
+        t = np.round(t.astype(np.float64) * scale) if t.dtype.kind == "f" or scale != 1 else t
+        values = {c: (part[c].astype(bool) if c == "faulty" else _numbers(part[c])).tolist()
+                  for c in fields}  # fmt: skip
+        done[0] += batch.num_rows if kind == "parquet" else int(batch.nbytes)
+        for j, (ts, agent) in enumerate(zip(t.astype(np.int64).tolist(), part["agent"].tolist(),
+                                            strict=True)):  # fmt: skip
+            bs = channel.get(agent)
+            if bs is None:
+                raise LogError(
+                    f"{path}: row {row + j}: agent {agent!r} is not one of the first step's "
+                    f"{labels.tolist()[:6]}; name them all with agents = [...] in a mapping"
+                )
+            yield from asm.take(bs, ts, {c: values[c][j] for c in fields})
+        row += batch.num_rows
+    asm.finish()
+    if cut_at is not None:
+        raise LogError(
+            f"{path}: cut inside its last row (no newline after byte {cut_at}); the "
+            f"{asm.k} whole steps before it were diagnosed; a whole CSV ends with a newline"
+        )
 
 
 def _first_batch(path: Path, batches: Iterator[Any], kind: str) -> Any:

@@ -83,6 +83,7 @@ __all__ = [
     "LFDResult",
     "LFDState",
     "calibrate",
+    "calibration_of",
     "lfd_init",
     "lfd_step",
 ]
@@ -440,6 +441,12 @@ def lfd_init(params: LFDParams, n_agents: int, systems: int = 1) -> LFDState:
     if cal.calibrated:
         _set(s, cal, params.skip + LMAX)  # ready where calibration data start
     return s
+
+
+def calibration_of(state: Any) -> LFDParams | None:
+    """The calibration a method's state runs on, if it is LFD's and has one (its file's, or
+    its online one once the warm-up is done)."""
+    return state.calibration if isinstance(state, LFDState) else None
 
 
 def _set(s: LFDState, c: LFDParams, ready_from: int) -> None:

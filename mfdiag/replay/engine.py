@@ -26,6 +26,7 @@ from mfdiag._config import to_dict
 from mfdiag._io import write_text
 from mfdiag.exits import EXIT_BAD_INPUT
 from mfdiag.logs import LogError, LogStep, Source
+from mfdiag.pipeline.lfd import LFDParams, calibration_of
 from mfdiag.pipeline.monitor import (
     DetectorName,
     EstimatorName,
@@ -182,14 +183,21 @@ def _score_rows(
     score.update_envelope(int(k[i]), u[i:m], y[i:m], alarm[i:m], ready[i:m])
 
 
-def _envelope(score: StreamScore, params: MonitorParams, runs: int) -> StreamScore:
+def _envelope(
+    score: StreamScore, params: MonitorParams, runs: int, monitor: Monitor | None = None
+) -> StreamScore:
     """``score`` told the range of u and y in the calibration data where there is one: LFD's
-    (``mfdiag calibrate`` writes it whatever the methods), repeated for ``runs`` side by
-    side; an alarm near it counts when the agent was outside at most ``LMAX`` steps before
-    (the longest input lag of (L1))."""
-    lfd = params.lfd.tiled(runs)
-    if lfd.calibrated and len(lfd.u_low) == score.n:  # another system's: no envelope
-        score.set_envelope(lfd.u_low, lfd.u_high, lfd.y_low, lfd.y_high, LMAX)
+    file calibration (``mfdiag calibrate`` writes it whatever the methods), repeated for
+    ``runs`` side by side, or, without one, the online calibration of the ``monitor``'s LFD
+    once it is done; an alarm near it counts when the agent was outside at most ``LMAX``
+    steps before (the longest input lag of (L1))."""
+    lfd: LFDParams | None = params.lfd.tiled(runs)
+    if monitor is not None and not params.lfd.calibrated:
+        lfd = next(filter(None, (calibration_of(monitor.state(role))
+                                 for role in ("detector", "estimator"))), None)  # fmt: skip
+    if lfd is not None and lfd.calibrated and len(lfd.u_low) == score.n:  # else another system's
+        how = "file" if params.lfd.calibrated else "online"
+        score.set_envelope(lfd.u_low, lfd.u_high, lfd.y_low, lfd.y_high, LMAX, how)
     return score
 
 
@@ -292,6 +300,8 @@ def replay_into(
     def flush() -> None:
         try:
             if block.rows:
+                if score.window < 0:  # an online calibration's range, once there is one
+                    _envelope(score, opts.monitor_params, 1, monitor)
                 block.score(score, source.has_truth, opts.score_from)
                 outputs.write(block.arrays())
         finally:  # never write a block twice, even if Ctrl-C lands mid-write
@@ -478,9 +488,9 @@ def _replay_runs(
         ids = list(side)
         shared = _lanes(list(side.values()), sources[ids[0]], opts, ids)
         if shared is not None:
-            kept, trace = shared
+            kept, trace, monitor = shared
             results.update(_emit([sources[r] for r in kept], [side[r] for r in kept], trace,
-                                 [outputs[r] for r in kept], opts, cal, kept))  # fmt: skip
+                                 [outputs[r] for r in kept], opts, cal, kept, monitor))  # fmt: skip
     return [results[r] if r in results else replay_into(sources[r], outputs[r], opts)
             for r in range(len(sources))]  # fmt: skip
 
@@ -522,13 +532,13 @@ def _run_of(steps: list[LogStep], truth: bool) -> Run | None:
 
 def _lanes(
     runs: list[Run], first: Source, opts: ReplayOptions, ids: list[int]
-) -> tuple[list[int], MonitorTrace] | None:
-    """The monitor's trace of runs of equal size side by side, and the ids of the runs in
-    it (run i's agents are its columns i·n …); runs whose calibration fails or whose
-    diagnosis is not finite are left out (replayed alone). None: no two runs share."""
+) -> tuple[list[int], MonitorTrace, Monitor] | None:
+    """The ids of the runs of equal size stepped side by side (run i's agents are the
+    columns i·n …), their trace and the monitor at its end; runs whose calibration fails or
+    whose diagnosis is not finite are left out (replayed alone). None: no two runs share."""
     while len(ids) > 1:
         try:
-            return ids, _side_by_side(runs, first, opts)
+            return ids, *_side_by_side(runs, first, opts)
         except _LeaveOut as exc:
             keep = [i for i in range(len(ids)) if i not in exc.runs]
             runs, ids = [runs[i] for i in keep], [ids[i] for i in keep]
@@ -546,7 +556,9 @@ class _LeaveOut(Exception):
 _HUGE = 1e150
 
 
-def _side_by_side(runs: list[Run], first: Source, opts: ReplayOptions) -> MonitorTrace:
+def _side_by_side(
+    runs: list[Run], first: Source, opts: ReplayOptions
+) -> tuple[MonitorTrace, Monitor]:
     n = first.n_agents
     monitor = Monitor(opts.monitor_params, first.topology, runs=len(runs))
     u = np.concatenate([r.u for r in runs], axis=1)
@@ -560,16 +572,17 @@ def _side_by_side(runs: list[Run], first: Source, opts: ReplayOptions) -> Monito
     bad = ~(size <= _HUGE).all(axis=0)  # NaN too
     if bad.any():
         raise _LeaveOut({int(i) // n for i in np.flatnonzero(bad)})
-    return trace
+    return trace, monitor
 
 
 def _emit(
     sources: list[Source], runs: list[Run], trace: MonitorTrace, outputs: list[Sink],
-    opts: ReplayOptions, cal: dict[str, str], ids: list[int],
+    opts: ReplayOptions, cal: dict[str, str], ids: list[int], monitor: Monitor,
 ) -> dict[int, ReplayResult]:  # fmt: skip
     """What :func:`replay_into` makes of each run (``ids``) from its columns of the runs'
-    trace: the same blocks (``FLUSH_ROWS`` rows of one run each) and the same scores, all
-    runs scored as one set of agents (:meth:`StreamScore.part` splits them)."""
+    trace (``monitor`` at its end): the same blocks (``FLUSH_ROWS`` rows of one run each)
+    and the same scores, all runs scored as one set of agents (:meth:`StreamScore.part`
+    splits them)."""
     n, steps = sources[0].n_agents, len(runs[0].t_ns)
     truth = sources[0].has_truth
     cols = [slice(i * n, (i + 1) * n) for i in range(len(runs))]
@@ -581,7 +594,7 @@ def _emit(
         faulty = np.concatenate([r.faulty for r in runs], axis=1)
     u = np.concatenate([r.u for r in runs], axis=1)
     y = np.concatenate([r.y for r in runs], axis=1)
-    score = _envelope(StreamScore(n * len(runs)), opts.monitor_params, len(runs))
+    score = _envelope(StreamScore(n * len(runs)), opts.monitor_params, len(runs), monitor)
     cap = max(1, FLUSH_ROWS // n)
     try:
         for i in range(0, steps, cap):

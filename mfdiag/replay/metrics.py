@@ -84,6 +84,7 @@ class StreamScore:
         # the calibration data's range of u and y per agent (set_envelope), and what the
         # log did beyond it
         self.window = -1  # -1: no envelope
+        self.envelope_from = ""  # "file" or "online": the calibration that gave it
         self.u_low = self.u_high = self.y_low = self.y_high = np.zeros(n)
         self.outside = np.zeros(n, dtype=np.int64)
         self.beyond = np.zeros(n)
@@ -166,9 +167,13 @@ class StreamScore:
         self.track_sq += _over_time(d * d)
         self.track_count += has.sum(axis=0)
 
-    def set_envelope(self, u_low: Any, u_high: Any, y_low: Any, y_high: Any, window: int) -> None:
-        """Per agent, the range of u and y in the calibration data; an alarm sample counts
-        as near the edge when the agent was outside at most ``window`` steps before it."""
+    def set_envelope(
+        self, u_low: Any, u_high: Any, y_low: Any, y_high: Any, window: int, calibration: str
+    ) -> None:
+        """Per agent, the range of u and y in the calibration data (of a ``calibration``
+        "file" or "online"); an alarm sample counts as near the edge when the agent was
+        outside at most ``window`` steps before it."""
+        self.envelope_from = calibration
         self.u_low, self.u_high, self.y_low, self.y_high = (
             np.array(v, dtype=np.float64) for v in (u_low, u_high, y_low, y_high)
         )  # fmt: skip
@@ -209,6 +214,7 @@ class StreamScore:
             "max_beyond": [round(v, 4) if math.isfinite(v) else None for v in self.beyond.tolist()],
             "alarm_samples_outside": self.alarms_outside.tolist(),
             "window_steps": self.window,
+            "calibration": self.envelope_from,
         }
 
     def detection(self) -> dict[str, Any]:
