@@ -186,45 +186,61 @@ def _assembled(
 ) -> Iterator[LogStep]:  # fmt: skip
     """The steps of the rows taken one by one, in file order, by ``asm``; a row of an agent
     the first step did not have is an error."""
+    fields = [c for c in ("u", "y", "reference", "faulty", "fault") if c in cols]
+    channel = {label: asm.channels[i] for i, label in enumerate(labels.tolist())}
+    rows = [0]  # rows taken so far
+    wanted = {c: cols[c] for c in ("time", "agent", *fields)}
+    for part in _parts(path, kind, batches, wanted, scale, done, lambda: rows[0]):
+        values = {c: (part[c].astype(bool) if c == "faulty" else _numbers(part[c])).tolist()
+                  for c in fields}  # fmt: skip
+        agents = part["agent"].tolist()
+        for j, (ts, agent) in enumerate(zip(part["time"].tolist(), agents, strict=True)):
+            bs = channel.get(agent)
+            if bs is None:
+                raise LogError(
+                    f"{path}: row {rows[0] + j}: agent {agent!r} is not one of the first step's "
+                    f"{labels.tolist()[:6]}; name them all with agents = [...] in a mapping"
+                )
+            yield from asm.take(bs, ts, {c: values[c][j] for c in fields})
+        rows[0] += len(agents)
+    asm.finish()
+    if cut_at is not None:
+        raise _cut(path, cut_at, asm.k)
+
+
+def _parts(
+    path: Path, kind: str, batches: Iterator[Any], cols: dict[str, str], scale: int,
+    done: list[int], replayed: Callable[[], int],
+) -> Iterator[dict[str, NDArray[Any]]]:  # fmt: skip
+    """Each record batch's ``cols`` as arrays, the time in int64 ns; ``done`` counts the
+    progress. A batch that cannot be read stops with the row ``replayed`` says."""
     import pyarrow as pa
 
     from mfdiag import _arrow
 
-    fields = [c for c in ("u", "y", "reference", "faulty", "fault") if c in cols]
-    channel = {label: asm.channels[i] for i, label in enumerate(labels.tolist())}
-    row = 0
     it = iter(batches)
     while True:
         try:
             batch = next(it, None)
         except (pa.ArrowException, OSError) as exc:
             raise LogError(
-                f"{path}: unreadable after row {row} ({exc}); everything before was replayed"
+                f"{path}: unreadable after row {replayed()} ({exc}); everything before was replayed"
             ) from None
         if batch is None:
-            break
-        part = {c: _arrow.numpy(batch.column(cols[c])) for c in ("time", "agent", *fields)}
-        t = part["time"]
-        t = np.round(t.astype(np.float64) * scale) if t.dtype.kind == "f" or scale != 1 else t
-        values = {c: (part[c].astype(bool) if c == "faulty" else _numbers(part[c])).tolist()
-                  for c in fields}  # fmt: skip
+            return
+        part = {c: _arrow.numpy(batch.column(name)) for c, name in cols.items()}
+        if part["time"].dtype.kind == "f" or scale != 1:
+            part["time"] = np.round(part["time"].astype(np.float64) * scale)
+        part["time"] = part["time"].astype(np.int64)
         done[0] += batch.num_rows if kind == "parquet" else int(batch.nbytes)
-        for j, (ts, agent) in enumerate(zip(t.astype(np.int64).tolist(), part["agent"].tolist(),
-                                            strict=True)):  # fmt: skip
-            bs = channel.get(agent)
-            if bs is None:
-                raise LogError(
-                    f"{path}: row {row + j}: agent {agent!r} is not one of the first step's "
-                    f"{labels.tolist()[:6]}; name them all with agents = [...] in a mapping"
-                )
-            yield from asm.take(bs, ts, {c: values[c][j] for c in fields})
-        row += batch.num_rows
-    asm.finish()
-    if cut_at is not None:
-        raise LogError(
-            f"{path}: cut inside its last row (no newline after byte {cut_at}); the "
-            f"{asm.k} whole steps before it were diagnosed; a whole CSV ends with a newline"
-        )
+        yield part
+
+
+def _cut(path: Path, cut_at: int, steps: int) -> LogError:
+    return LogError(
+        f"{path}: cut inside its last row (no newline after byte {cut_at}); the {steps} "
+        "whole steps before it were diagnosed; a whole CSV ends with a newline"
+    )
 
 
 def _first_batch(path: Path, batches: Iterator[Any], kind: str) -> Any:
@@ -256,29 +272,15 @@ def _tidy_steps(
     may continue there. ``cut_at``: the CSV ends inside a row after that byte (the rows
     before it are read); raise once every step before it is out.
     """
-    import pyarrow as pa
-
-    from mfdiag import _arrow
-
     carry: dict[str, NDArray[Any]] | None = None
     row0, k, t_last = 0, 0, None  # file row of carry's first row; next step; last time
-    it = iter(batches)
+    parts = _parts(path, kind, batches, cols, scale, done, lambda: row0)
     while True:
-        try:
-            batch = next(it, None)
-        except (pa.ArrowException, OSError) as exc:
-            raise LogError(
-                f"{path}: unreadable after row {row0} ({exc}); everything before was replayed"
-            ) from None
-        if batch is None and carry is None:
+        part = next(parts, None)
+        if part is None and carry is None:
             return
-        if batch is not None:
-            part = {c: _arrow.numpy(batch.column(name)) for c, name in cols.items()}
-            if part["time"].dtype.kind == "f" or scale != 1:
-                part["time"] = np.round(part["time"].astype(np.float64) * scale)
-            part["time"] = part["time"].astype(np.int64)
+        if part is not None:
             data = part if carry is None else {c: np.concatenate([carry[c], part[c]]) for c in part}
-            done[0] += batch.num_rows if kind == "parquet" else int(batch.nbytes)
             t = data["time"]
             tail = np.flatnonzero(t != t[-1])
             cut = int(tail[-1]) + 1 if len(tail) else 0
@@ -289,7 +291,7 @@ def _tidy_steps(
         steps, err = _tidy_check(path, rows, labels, row0, k, t_last, native)
         yield from steps
         k += len(steps)
-        if err is not None and batch is None and cut_at is not None:
+        if err is not None and part is None and cut_at is not None:
             err = None  # the last step is short because the file was cut inside it
         if err is not None:
             raise err
@@ -297,12 +299,9 @@ def _tidy_steps(
             t_last = steps[-1].t_ns
         row0 += cut
         carry = {c: v[cut:] for c, v in data.items()}
-        if batch is None:
+        if part is None:
             if cut_at is not None:
-                raise LogError(
-                    f"{path}: cut inside its last row (no newline after byte {cut_at}); the "
-                    f"{k} whole steps before it were diagnosed; a whole CSV ends with a newline"
-                )
+                raise _cut(path, cut_at, k)
             return
 
 
