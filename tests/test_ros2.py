@@ -201,10 +201,11 @@ def test_lost_messages_are_filled_in_time_and_counted(
     run: dict[str, np.ndarray], tmp_path: Path
 ) -> None:
     """Lost messages: agent 1's of step 50; agent 0's of step 120 and agent 2's of 121; agent
-    2's of steps 200-202; agent 1's of 300-305, longer than MAX_WAIT = 4 steps. Without a
-    tolerance: exit 4 ("missing samples"). With one, each lost u and y is interpolated in
-    time between the agent's samples before and after; steps 300 and 301 waited too long
-    and are dropped (their four messages counted); every other value is the log's."""
+    2's of steps 200-202; agent 1's of 300-305, more than MAX_WAIT = 4 steps (an outage).
+    Without a tolerance: exit 4 ("missing samples"). With one, each lost u and y is
+    interpolated in time between the agent's samples before and after; the outage's six
+    steps are dropped, not interpolated across (their 12 messages counted); every other
+    value is the log's."""
     from mfdiag.logs.assemble import MAX_WAIT
 
     assert MAX_WAIT == 4
@@ -216,7 +217,7 @@ def test_lost_messages_are_filled_in_time_and_counted(
     assert res.error is not None and res.error.exit_code == 4 and res.steps == 0
     mapping = Mapping(**AGENTS, tolerance=1e-4)
     steps = list(open_log(log, mapping).steps)
-    kept = [k for k in range(400) if k not in (300, 301)]
+    kept = [k for k in range(400) if not 300 <= k <= 305]
     assert len(steps) == len(kept)
     t = {k: st.t_ns for k, st in zip(kept, steps, strict=True)}
     for k, st in zip(kept, steps, strict=True):
@@ -231,8 +232,8 @@ def test_lost_messages_are_filled_in_time_and_counted(
                 v0, v1 = run[f][k0, i], run[f][k1, i]
                 np.testing.assert_allclose(getattr(st, f)[i], v0 + (v1 - v0) * w, rtol=1e-12)
     res = replay(open_log(log, mapping), tmp_path / "tol", PAIR)
-    assert res.error is None and res.steps == 398
-    assert (res.metrics["unaligned_messages"], res.metrics["filled_messages"]) == (4, 10)
+    assert res.error is None and res.steps == 394
+    assert (res.metrics["unaligned_messages"], res.metrics["filled_messages"]) == (12, 6)
 
 
 def test_a_tolerance_of_half_the_period_is_refused(

@@ -8,9 +8,9 @@ within the tolerance of it. A step that the next step's time closes before it is
 (an agent's message is lost) waits, up to ``MAX_WAIT`` steps, for a step that completes:
 then each lost field is interpolated linearly in time between its values before and after
 (a number; a flag or text keeps the value before), the waiting steps go on in order and
-the lost messages are counted (``fills``). A step that waits longer is dropped, as is a
-message older than the step being assembled or one repeated within a step, and their
-messages are counted (``unaligned``).
+the lost messages are counted (``fills``). Steps that would wait longer (an outage) are
+dropped until a step is complete again, as are a message older than the step being
+assembled and one repeated within a step, and their messages are counted (``unaligned``).
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from mfdiag.logs.records import LogError, LogStep
 
 __all__ = ["MAX_WAIT", "Assembler", "Binding"]
 
-#: the most steps that wait for their lost fields at once; beyond, the oldest is dropped
+#: the most steps that wait for their lost fields at once; beyond, they are dropped
 MAX_WAIT = 4
 
 
@@ -223,14 +223,17 @@ class Assembler:
 
     def _wait(self) -> None:
         """The next step's time closes the step being assembled before it is complete: it
-        waits to be filled (the oldest waiting is dropped beyond ``MAX_WAIT``), unless no
-        step came before it to interpolate from."""
+        waits to be filled, unless no step came before it to interpolate from. Beyond
+        ``MAX_WAIT`` waiting steps (an outage, not a lost message) they are all dropped,
+        and so is every step until one is complete again: a value is never interpolated
+        across more than ``MAX_WAIT`` steps."""
         if self.prev is None or self.t is None:
             self._drop()
             return
         self.waiting.append((self.t, self.slots, self.held))
         if len(self.waiting) > MAX_WAIT:
-            self.unaligned += self.waiting.pop(0)[2]
+            self.unaligned += sum(held for _, _, held in self.waiting)
+            self.waiting, self.prev = [], None
         self.held = self.filled = 0
         self.slots = [None] * len(self.order)
 
