@@ -18,7 +18,8 @@ runs and its missed-detection rate and delay on the 6 faulty runs, and the alarm
 that came near a step beyond the calibration's range (metrics.json ``envelope``); LFD
 calibrated online instead; then LFD's figures (5-run calibration) on copies of the same
 logs with a fraction ``--lose`` of the robots' messages removed at random, as a lossy link
-would (docs/files.md: lost messages are filled). Prints figures; asserts nothing.
+would (docs/files.md: lost messages are filled), and with one robot silent for 200
+steps (an outage: LFD restarts after it). Prints figures; asserts nothing.
 """
 
 from __future__ import annotations
@@ -95,12 +96,14 @@ def write_log(path: Path, seed: int, steps: int, fault: str | None = None) -> No
         w.finish()
 
 
-def lose(src: Path, dst: Path, fraction: float, seed: int) -> None:
-    """A copy of the log ``src`` without a random ``fraction`` of the robots' messages."""
+def lose(src: Path, dst: Path, fraction: float, seed: int, outage: str = "") -> None:
+    """A copy of the log ``src`` without a random ``fraction`` of the robots' messages and
+    without the ``outage`` robot's messages of steps 1,000-1,199."""
     from mcap.reader import make_reader
     from mcap.writer import Writer
 
     rng = np.random.default_rng(seed)
+    t0 = 1_700_000_000_000_000_000
     with open(src, "rb") as f, open(dst, "wb") as g:
         w = Writer(g)
         w.start()
@@ -110,6 +113,8 @@ def lose(src: Path, dst: Path, fraction: float, seed: int) -> None:
             if ch.topic not in channels:
                 channels[ch.topic] = w.register_channel(ch.topic, "json", schema)
             if ch.topic.startswith("/robot") and rng.random() < fraction:
+                continue
+            if ch.topic == outage and 1000 <= (m.log_time - t0) // 50_000_000 < 1200:
                 continue
             w.add_message(channels[ch.topic], m.log_time, m.data, m.publish_time)
         w.finish()
@@ -217,6 +222,12 @@ def main() -> None:
         print(f"| {name} | {m['steps']} | {m['filled_messages']} / {m['unaligned_messages']} | "
               f"{f['false_alarm_rate']:.4f} | {'-' if missed is None else f'{missed:.3f}'} | "
               f"{'-' if delay is None else f'{delay:g}'} |")  # fmt: skip
+    outage = d / "outage-healthy10.mcap"
+    lose(d / "healthy10.mcap", outage, 0.0, seed=0, outage="/robot3/state")
+    m = replay(outage, d / "mapping.toml", calib, "lfd", d / "r")
+    print(f"\nan outage: robot 3 silent over steps 1,000-1,199 of healthy10: {m['steps']} "
+          f"steps diagnosed, {m['gaps']} gap, LFD (5 runs) false-alarm rate "
+          f"{m['methods']['lfd']['false_alarm_rate']:.4f}")  # fmt: skip
     print(f"\n(logs in {d})")
 
 

@@ -451,3 +451,31 @@ def test_a_constant_channel_calibrates_and_flags_any_change() -> None:
     y2[200:] += 0.01
     alarms = np.array([det.step(u[k], y2[k]).alarm[0] for k in range(300)])
     assert not alarms[:200].any() and alarms[200:].all()
+
+
+def test_a_gap_restarts_the_lags_and_they_refill_before_an_alarm() -> None:
+    """A healthy run of the resonant loop with steps 250-329 lost (an outage): fed across
+    the gap, LFD compares samples 80 steps apart and raises false alarms; restarted at the
+    gap (Monitor.restart, as replay does after dropped steps), it is not ready for LMAX = 8
+    steps while its lags refill, raises none, and follows a later 10 σ bias as before."""
+    cal = calibrate([_second_order_loop(seed) for seed in (100, 101)])
+    u, y = _second_order_loop(9, bias=0.1)  # the bias on agent 2 over steps 300-399
+    keep = np.r_[0:250, 330:600]  # the bias is then over rows 250-319 of what is left
+    u, y = u[keep], y[keep]
+    params = MonitorParams(detector="lfd", estimator="lfd", lfd=cal)
+    results = {}
+    for restart in (False, True):
+        mon = Monitor(params, Topology.ring(6))
+        out = []
+        for k in range(len(u)):
+            if restart and k == 250:
+                mon.restart()
+            out.append(mon.step(k, u[k], y[k]))
+        results[restart] = out
+    across = np.array([r.alarm for r in results[False]])
+    assert across[250:258, [0, 1, 3, 4, 5]].any()  # the healthy agents, right after the gap
+    alarm = np.array([r.alarm for r in results[True]])
+    ready = np.array([r.ready for r in results[True]])
+    assert ready[249] and not ready[250:258].any() and ready[258:].all()
+    assert not alarm[:, [0, 1, 3, 4, 5]].any()
+    assert alarm[260:320, 2].mean() >= 0.98 and not alarm[:250].any()

@@ -204,8 +204,9 @@ def test_lost_messages_are_filled_in_time_and_counted(
     2's of steps 200-202; agent 1's of 300-305, more than MAX_WAIT = 4 steps (an outage).
     Without a tolerance: exit 4 ("missing samples"). With one, each lost u and y is
     interpolated in time between the agent's samples before and after; the outage's six
-    steps are dropped, not interpolated across (their 12 messages counted); every other
-    value is the log's."""
+    steps are dropped, not interpolated across (their 12 messages counted), and the step
+    after it says so (``gap``: the monitor restarts there); every other value is the
+    log's."""
     from mfdiag.logs.assemble import MAX_WAIT
 
     assert MAX_WAIT == 4
@@ -231,9 +232,11 @@ def test_lost_messages_are_filled_in_time_and_counted(
             for f in ("u", "y"):
                 v0, v1 = run[f][k0, i], run[f][k1, i]
                 np.testing.assert_allclose(getattr(st, f)[i], v0 + (v1 - v0) * w, rtol=1e-12)
+    assert [k for k, st in zip(kept, steps, strict=True) if st.gap] == [306]  # after the outage
     res = replay(open_log(log, mapping), tmp_path / "tol", PAIR)
     assert res.error is None and res.steps == 394
     assert (res.metrics["unaligned_messages"], res.metrics["filled_messages"]) == (12, 6)
+    assert res.metrics["gaps"] == 1
 
 
 def test_a_tolerance_of_half_the_period_is_refused(

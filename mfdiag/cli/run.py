@@ -254,8 +254,8 @@ def replay(
         typer.echo(
             f"mfdiag replay: note: {result.metrics['unaligned_messages']} messages dropped: "
             "no step within --tolerance had every agent's sample for them (metrics.json: "
-            '"unaligned_messages"); where whole steps went (an outage), the steps after are '
-            "diagnosed across the gap, so their alarms may be the gap's",
+            '"unaligned_messages"); after an outage (metrics.json "gaps") LFD restarts its '
+            "lags and is not ready for 8 steps; the paper's methods run on across the gap",
             err=True,
         )
     if as_json:

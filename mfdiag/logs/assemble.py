@@ -58,6 +58,7 @@ class Assembler:
         self.stamp = stamp  # --time-field: (its path, its getter, ns per unit of a number)
         self.unaligned = 0  # messages dropped (with a tolerance): no complete step took them
         self.fills = 0  # lost messages whose fields were interpolated (with a tolerance)
+        self.gap = False  # steps were dropped since the last step emitted
         self.prev: list[Any] | None = None  # the values of the last step emitted
         # (time, values, messages) of the steps lost messages left open, oldest first
         self.waiting: list[tuple[int, list[Any], int]] = []
@@ -228,12 +229,13 @@ class Assembler:
         and so is every step until one is complete again: a value is never interpolated
         across more than ``MAX_WAIT`` steps."""
         if self.prev is None or self.t is None:
+            self.gap = self.gap or self.k > 0
             self._drop()
             return
         self.waiting.append((self.t, self.slots, self.held))
         if len(self.waiting) > MAX_WAIT:
             self.unaligned += sum(held for _, _, held in self.waiting)
-            self.waiting, self.prev = [], None
+            self.waiting, self.prev, self.gap = [], None, True
         self.held = self.filled = 0
         self.slots = [None] * len(self.order)
 
@@ -317,7 +319,8 @@ class Assembler:
                         f"{self.where(t)}: {name} of agent {a} is {arr[a]}; "
                         "the monitor needs finite samples"
                     )
-        step = LogStep(self.k, t, u_arr, y_arr)
+        step = LogStep(self.k, t, u_arr, y_arr, gap=self.gap)
+        self.gap = False
         for kind in ("reference", "k"):
             idx = self.of_kind.get(kind)
             if idx and slots[idx[0]] is not None:

@@ -61,6 +61,9 @@ class LogStep:
     fault: Array | None = None
     faulty: NDArray[np.bool_] | None = None
     output: Array | None = None
+    gap: bool = False
+    """Whether steps were dropped just before this one (an outage under --tolerance): the
+    monitor's methods restart their lags here (:meth:`Monitor.restart`)."""
 
 
 # ----- JSON schemas of the mfdiag topics (Foxglove reads them) ----------------------------

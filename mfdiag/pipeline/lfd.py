@@ -521,6 +521,18 @@ class LFD:
         return out
 
 
+def lfd_restart(p: LFDParams, s: LFDState) -> LFDState:
+    """After a gap: the lags, EWMAs and evidence emptied, ready again once the lags of
+    (L1) hold samples after the gap only (``LMAX`` steps); an online calibration not yet
+    done starts its warm-up again. The calibration is kept."""
+    s.lanes = np.zeros_like(s.lanes)
+    if s.calibration is None:
+        s.warm = []
+    else:
+        s.ready_from = max(s.ready_from, s.k + LMAX)
+    return s
+
+
 def _detection(r: LFDResult) -> Detection:
     return Detection(r.score, 1.0, r.alarm, r.ready)
 
@@ -535,8 +547,12 @@ def _common() -> dict[str, Any]:
     def step(params: tuple[LFDParams], state: LFDState, x: Sample) -> tuple[LFDState, LFDResult]:
         return lfd_step(params[0], state, x.u, x.y)
 
+    def restart(params: tuple[LFDParams], state: LFDState) -> LFDState:
+        return lfd_restart(params[0], state)
+
     return dict(tables=("lfd",), params=(LFDParams,), init=init, step=step, uses_graph=False,
                 uses_theta=False, init_lanes=init_lanes, calibrated=lambda p: p[0].calibrated,
+                restart=restart,
                 per_step=False, equations="(L1)-(L7), docs/methods.md")  # fmt: skip
 
 

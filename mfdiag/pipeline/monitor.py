@@ -156,6 +156,15 @@ class Monitor:
         """The current state of the detector's or estimator's engine (for inspection)."""
         return self._est_state if role == "estimator" and not self._shared else self._det_state
 
+    def restart(self) -> None:
+        """Steps were lost before the next one: each method that can (``Method.restart``)
+        empties its lags and waits to refill them; the others run on across the gap."""
+        p = self.params
+        if self._det.restart is not None:
+            self._det_state = self._det.restart(p.tables(self._det), self._det_state)
+        if not self._shared and self._est.restart is not None:
+            self._est_state = self._est.restart(p.tables(self._est), self._est_state)
+
     def step(self, k: int, u: ArrayLike, y: ArrayLike) -> MonitorResult:
         """Feed (k, u(k), y(k)) of every agent; k must be the next step, from 0.
 

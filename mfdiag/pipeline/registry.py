@@ -157,6 +157,10 @@ class Method:
     one system of runs × n agents (run r's agent i is agent r·n + i), each run still
     learning from its own data alone; with ``runs`` = 1 the state of ``init``. Many runs
     then step as one, bit for bit as one by one (:class:`mfdiag.pipeline.monitor.Monitor`)."""
+    restart: Callable[[Any, Any], Any] | None = None
+    """``restart(params, state)``: the state after a gap in the data (steps lost), with the
+    lags of the samples before it emptied, so the method waits to refill them rather than
+    compare samples across the gap; None: the method runs on across it."""
 
     def __post_init__(self) -> None:
         if self.role not in ROLES:

@@ -310,7 +310,7 @@ def replay_into(
     pacer = _Pacer(opts.rate) if opts.rate else None
     error: LogError | None = None
     interrupted = False
-    done = 0
+    done = gaps = 0
     # overflow in a stage gives a non-finite diagnosis, which stops the replay below with
     # one line; numpy's warnings would only add noise to stderr
     try:
@@ -322,6 +322,9 @@ def replay_into(
                     break
                 if pacer is not None:
                     pacer.wait(step.t_ns)
+                if step.gap:  # steps were lost: no lag spans the gap
+                    monitor.restart()
+                    gaps += 1
                 try:
                     res = monitor.step(step.k - opts.start, step.u, step.y)
                 except ValueError as exc:  # e.g. an online calibration the data cannot support
@@ -357,13 +360,13 @@ def replay_into(
             EXIT_BAD_INPUT,
         )
     metrics = _metrics(source, opts, calibration(opts.monitor_params), score, done, error,
-                       interrupted)  # fmt: skip
+                       interrupted, gaps)  # fmt: skip
     return ReplayResult(metrics, done, error, interrupted, files)
 
 
 def _metrics(
     source: Source, opts: ReplayOptions, cal: dict[str, str], score: StreamScore, done: int,
-    error: LogError | None, interrupted: bool,
+    error: LogError | None, interrupted: bool, gaps: int = 0,
 ) -> dict[str, Any]:  # fmt: skip
     """The content of metrics.json (docs/files.md); ``cal``: :func:`calibration`."""
     n = source.n_agents
@@ -380,6 +383,7 @@ def _metrics(
         "integrity": source.integrity,
         "unaligned_messages": source.unaligned(),
         "filled_messages": source.filled(),
+        "gaps": gaps,
         "calibration": cal,
         "envelope": score.envelope(),
         "detector": opts.detector,
@@ -511,9 +515,9 @@ def _again(steps: list[LogStep], error: LogError | None) -> Iterator[LogStep]:
 
 
 def _run_of(steps: list[LogStep], truth: bool) -> Run | None:
-    """The steps as a :class:`Run`, or None if they are not k = 0, 1, … or carry the truth
-    on some steps only (such a log is replayed alone)."""
-    if not steps or any(st.k != k for k, st in enumerate(steps)):
+    """The steps as a :class:`Run`, or None if they are not k = 0, 1, …, carry the truth
+    on some steps only or follow a gap (such a log is replayed alone)."""
+    if not steps or any(st.k != k or st.gap for k, st in enumerate(steps)):
         return None
     has = [st.faulty is not None for st in steps]
     if truth and not all(has):
