@@ -4,14 +4,17 @@ gate; the level h of ``mf-dsmo-cal``).
 
 Each log is read through the same mapping as ``mfdiag replay`` and must be fault-free:
 a log whose ground truth flags a fault anywhere is refused, as is one too short to
-calibrate on. The result is a parameter file (``[monitor.lfd]``, ``[monitor.kf]``,
-``[monitor.mf_dsmo_cal]``) that
-``replay``, ``score`` and ``regress`` accept as ``--params`` (docs/methods.md).
+calibrate on. A log with outages (steps dropped under ``--tolerance``) is calibrated on
+the stretches between them, as runs of their own, so no model is fitted across a gap;
+a stretch too short to calibrate on is left out. The result is a parameter file
+(``[monitor.lfd]``, ``[monitor.kf]``, ``[monitor.mf_dsmo_cal]``) that ``replay``, ``score``
+and ``regress`` accept as ``--params`` (docs/methods.md).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -20,8 +23,8 @@ import numpy as np
 
 from mfdiag.exits import EXIT_BAD_INPUT
 from mfdiag.logs import LogError, Mapping, open_log
-from mfdiag.pipeline.kalman import calibrate_kf
-from mfdiag.pipeline.lfd import calibrate
+from mfdiag.pipeline.kalman import SETTLE, calibrate_kf
+from mfdiag.pipeline.lfd import MIN_SAMPLES, calibrate
 from mfdiag.pipeline.monitor import Monitor, MonitorParams, run_monitor
 from mfdiag.pipeline.observercal import calibrate_level
 from mfdiag.pipeline.topology import Topology
@@ -39,11 +42,13 @@ class CalibrationError(Exception):
 
 def read_healthy(
     path: Path, mapping: Mapping | None = None, dropped: list[tuple[int, int]] | None = None
-) -> tuple[np.ndarray, np.ndarray, Topology]:
-    """(u, y) of shape (K, N) of a fault-free log and its graph; raises CalibrationError
-    otherwise. ``dropped`` gets the log's counts of unaligned and of filled messages (MCAP
-    with a tolerance)."""
-    us, ys = [], []
+) -> tuple[list[tuple[np.ndarray, np.ndarray]], Topology]:
+    """The (u, y) of shape (K, N) of each stretch of a fault-free log between its outages
+    (one without), and its graph; raises CalibrationError otherwise. ``dropped`` gets the
+    log's counts of unaligned and of filled messages (with a tolerance)."""
+    us: list[np.ndarray] = []
+    ys: list[np.ndarray] = []
+    cuts = [0]  # where each stretch starts
     try:
         source = open_log(path, mapping)
         try:
@@ -54,6 +59,8 @@ def read_healthy(
                         f"{path}: step {step.k}: the log's ground truth flags a fault on "
                         f"agent(s) {agents}; calibrate on logs of normal operation only"
                     )
+                if step.gap:
+                    cuts.append(len(us))
                 us.append(step.u)
                 ys.append(step.y)
             if dropped is not None:
@@ -66,7 +73,9 @@ def read_healthy(
         raise CalibrationError(str(exc), exc.exit_code) from None
     if not us:
         raise CalibrationError(f"{path}: no steps to calibrate on")
-    return np.array(us), np.array(ys), source.topology
+    u, y = np.array(us), np.array(ys)
+    bounds = [*cuts, len(us)]
+    return [(u[a:b], y[a:b]) for a, b in itertools.pairwise(bounds)], source.topology
 
 
 def calibrate_monitor(
@@ -96,14 +105,26 @@ def calibrate_logs(
     """``settings`` (default: MonitorParams()) with LFD, the Kalman filter and the
     calibrated MF-DSMO's level calibrated on ``paths`` (on the first log's graph), and a
     summary. ``progress(i, logs, name)`` before reading log i."""
+    settings = settings or MonitorParams()
+    # the least a stretch between outages needs: LFD's folds and the Kalman filter's window
+    need = max(settings.lfd.skip + MIN_SAMPLES, settings.kf.skip + 5 * SETTLE)
     dropped: list[tuple[int, int]] = []
-    runs, graphs = [], []
+    runs, graphs, gaps, left_out = [], [], 0, 0
     for i, p in enumerate(paths):
         if progress is not None:
             progress(i, len(paths), p.name)
-        u, y, graph = read_healthy(p, mapping, dropped)
-        runs.append((u, y))
+        stretches, graph = read_healthy(p, mapping, dropped)
+        if len(stretches) > 1:  # a log without outages keeps its methods' own errors
+            gaps += len(stretches) - 1
+            left_out += sum(len(u) for u, _ in stretches if len(u) < need)
+            stretches = [(u, y) for u, y in stretches if len(u) >= need]
+        runs.extend(stretches)
         graphs.append(graph)
+    if not runs:
+        raise CalibrationError(
+            f"no stretch between the logs' outages has the {need} steps a calibration needs; "
+            "calibrate on logs with longer stretches of normal operation"
+        )
     n = {u.shape[1] for u, _ in runs}
     if len(n) != 1:
         raise CalibrationError(
@@ -111,7 +132,7 @@ def calibrate_logs(
             "system on its own logs"
         )
     try:
-        cal = calibrate_monitor(runs, settings or MonitorParams(), graphs[0])
+        cal = calibrate_monitor(runs, settings, graphs[0])
     except ValueError as exc:
         raise CalibrationError(f"{paths[0]}: {exc}") from None
     summary: dict[str, Any] = {
@@ -126,5 +147,7 @@ def calibrate_logs(
         "mf_dsmo_cal_level": round(cal.mf_dsmo_cal.level, 6),
         "unaligned_messages": sum(d for d, _ in dropped),
         "filled_messages": sum(f for _, f in dropped),
+        "gaps": gaps,
+        "steps_left_out": left_out,
     }
     return cal, summary

@@ -472,3 +472,23 @@ def test_a_tidy_log_with_a_tolerance_aligns_and_fills_as_mcap_does(
     for table in ("estimates", "alarms"):  # t_ns: the CSV's seconds, rounded
         cols_ = [c for c in want[table].columns if c != "t_ns"]
         pd.testing.assert_frame_equal(got[table][cols_], want[table][cols_])
+
+
+def test_a_log_with_an_outage_calibrates_on_the_stretches_between(
+    run: dict[str, np.ndarray], tmp_path: Path
+) -> None:
+    """Agent 1 silent over steps 200-205 (more than MAX_WAIT: an outage) and agent 2 over
+    330-339 of a 400-step log: calibrate fits the stretches 0-199 and 206-329 as runs of
+    their own, bit for bit, and leaves out 340-399, shorter than the 90 steps LFD's folds
+    need after its skip."""
+    from mfdiag.calibrate import calibrate_logs, calibrate_monitor
+    from mfdiag.logs.mapping import default_topology
+    from mfdiag.pipeline.monitor import MonitorParams
+
+    lost = {*((k, 1) for k in range(200, 206)), *((k, 2) for k in range(330, 340))}
+    log = tmp_path / "outage.mcap"
+    _write(log, run, fleet=False, jitter_ns=50_000, skip=frozenset(lost))
+    cal, summary = calibrate_logs([log], Mapping(**AGENTS, tolerance=1e-4))
+    assert (summary["gaps"], summary["steps_left_out"], summary["steps"]) == (2, 60, [200, 124])
+    runs = [(run["u"][a:b], run["y"][a:b]) for a, b in ((0, 200), (206, 330))]
+    assert cal == calibrate_monitor(runs, MonitorParams(), default_topology(3))

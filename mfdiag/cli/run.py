@@ -368,8 +368,9 @@ def calibrate(
     if summary["unaligned_messages"] and not quiet:
         typer.echo(
             f"mfdiag calibrate: note: {summary['unaligned_messages']} messages dropped (no "
-            "step within --tolerance had every agent's sample): the data model was fitted "
-            "across those gaps",
+            "step within --tolerance had every agent's sample); calibrated on the stretches "
+            f"between {summary['gaps']} outages, {summary['steps_left_out']} steps in ones "
+            "too short left out",
             err=True,
         )
     if summary["filled_messages"] and not quiet:
