@@ -492,3 +492,27 @@ def test_a_log_with_an_outage_calibrates_on_the_stretches_between(
     assert (summary["gaps"], summary["steps_left_out"], summary["steps"]) == (2, 60, [200, 124])
     runs = [(run["u"][a:b], run["y"][a:b]) for a, b in ((0, 200), (206, 330))]
     assert cal == calibrate_monitor(runs, MonitorParams(), default_topology(3))
+
+
+def test_a_tidy_log_whose_first_step_lost_a_row_needs_its_agents_named(
+    run: dict[str, np.ndarray], tmp_path: Path
+) -> None:
+    """With a tolerance, a CSV whose first step lost agent 0's row: the agents found there
+    are two, so agent 0's next row is refused (exit 4) with the way round, naming the agents
+    in the mapping; named, the first step (nothing before it to fill from) is dropped and
+    the other 399 are diagnosed."""
+    rows = [(k * PERIOD_NS + i, f"robot{i}", float(run["u"][k, i]), float(run["y"][k, i]))
+            for k in range(len(run["u"])) for i in range(3) if (k, i) != (0, 0)]  # fmt: skip
+    csv = tmp_path / "first.csv"
+    pd.DataFrame(rows, columns=["t_ns", "agent", "u", "y"]).to_csv(csv, index=False)
+    res = replay(open_log(csv, Mapping(tolerance=1e-4)), tmp_path / "a", PAIR)
+    assert res.error is not None and res.error.exit_code == 4
+    assert "agent 'robot0' is not one of the first step's" in str(res.error)
+    assert "agents = [...]" in str(res.error)
+    named = Mapping(tolerance=1e-4, agent_labels=("robot0", "robot1", "robot2"))
+    res = replay(open_log(csv, named), tmp_path / "b", PAIR)
+    assert res.error is None and res.steps == 399 and res.metrics["unaligned_messages"] == 2
+    assert res.metrics["agent_labels"] == ["robot0", "robot1", "robot2"]
+    strict = Mapping(agent_labels=("robot0", "robot1", "robot2"))  # exactly those, untolerant
+    with pytest.raises(LogError, match="are not the mapping's"):
+        open_log(csv, strict)

@@ -114,16 +114,18 @@ def open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) -> 
     tol = round(mapping.tolerance * 1e9) if not native else 0  # mfdiag's rows share a time
     t0 = t0.astype(np.float64) * scale if t0.dtype.kind == "f" or scale != 1 else t0
     labels = _natural_order(np.unique(a0[np.abs(t0 - t0[0]) <= tol]))
-    if mapping.agent_labels:  # the mapping's order; the log must have exactly these
-        given = [str(v) for v in labels.tolist()]
-        if sorted(given) != sorted(mapping.agent_labels):
+    if mapping.agent_labels:  # the mapping's order; the log must have exactly these (with
+        given = [str(v) for v in labels.tolist()]  # a tolerance a lost row may be missing)
+        mine = set(mapping.agent_labels)
+        if not (set(given) <= mine if tol else sorted(given) == sorted(mine)):
             raise LogError(
                 f"{path}: the first step's agents {given[:6]} are not the mapping's "
                 f"{list(mapping.agent_labels)[:6]}; fix agents = [...] in the mapping",
                 EXIT_BAD_INPUT,
             )
         by_text = {str(v): v for v in labels.tolist()}
-        labels = np.array([by_text[a] for a in mapping.agent_labels], dtype=labels.dtype)
+        named = [by_text.get(a, a) for a in mapping.agent_labels]
+        labels = np.array(named, dtype=labels.dtype if labels.dtype.kind in "iuf" else None)
     n = int(mapping.n_agents or (int(metadata["n_agents"]) if native else len(labels)))
     if len(labels) != n:
         raise LogError(
