@@ -516,3 +516,33 @@ def test_a_tidy_log_whose_first_step_lost_a_row_needs_its_agents_named(
     strict = Mapping(agent_labels=("robot0", "robot1", "robot2"))  # exactly those, untolerant
     with pytest.raises(LogError, match="are not the mapping's"):
         open_log(csv, strict)
+
+
+def test_a_null_or_nan_field_is_a_lost_sample_with_a_tolerance(
+    run: dict[str, np.ndarray], tmp_path: Path
+) -> None:
+    """Agent 1's y is NaN at step 50 and agent 2's u null at step 60 (a sensor's empty
+    reading): without a tolerance that is an error (exit 4, "nan"); with one, both are
+    filled as lost samples are, counted, and the rest is the log's."""
+
+    def messages() -> Iterator[tuple[int, int, int, dict[str, float | None]]]:
+        for k in range(len(run["u"])):
+            for i in range(3):
+                msg: dict[str, float | None] = {"u": float(run["u"][k, i]),
+                                                "y": float(run["y"][k, i])}  # fmt: skip
+                if (k, i) == (50, 1):
+                    msg["y"] = float("nan")
+                if (k, i) == (60, 2):
+                    msg["u"] = None
+                yield i, k * PERIOD_NS, k * PERIOD_NS, msg
+
+    log = _json_log(tmp_path / "empty.mcap", messages())  # type: ignore[arg-type]
+    res = replay(open_log(log, Mapping(**AGENTS)), tmp_path / "strict", PAIR)
+    assert res.error is not None and res.error.exit_code == 4 and res.steps == 50
+    steps = list(open_log(log, Mapping(**AGENTS, tolerance=1e-6)).steps)
+    assert len(steps) == len(run["u"])
+    assert steps[50].y[1] == pytest.approx((run["y"][49, 1] + run["y"][51, 1]) / 2, rel=1e-9)
+    assert steps[60].u[2] == pytest.approx((run["u"][59, 2] + run["u"][61, 2]) / 2, rel=1e-9)
+    assert steps[50].u[1] == run["u"][50, 1] and steps[60].y[2] == run["y"][60, 2]
+    res = replay(open_log(log, Mapping(**AGENTS, tolerance=1e-6)), tmp_path / "t", PAIR)
+    assert res.error is None and res.metrics["filled_messages"] == 2

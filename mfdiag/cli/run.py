@@ -276,8 +276,8 @@ def replay(
 
 def _filled_note(count: int) -> str:
     return (
-        f"{count} lost message{' was' if count == 1 else 's were'} filled: their fields "
-        "interpolated linearly in time "
+        f"{count} lost message{' was' if count == 1 else 's were'} filled (or null or NaN "
+        "fields): their fields interpolated linearly in time "
         "between the steps before and after (a step with one waits for the next; "
         'metrics.json: "filled_messages")'
     )

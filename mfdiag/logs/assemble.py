@@ -8,9 +8,10 @@ within the tolerance of it. A step that the next step's time closes before it is
 (an agent's message is lost) waits, up to ``MAX_WAIT`` steps, for a step that completes:
 then each lost field is interpolated linearly in time between its values before and after
 (a number; a flag or text keeps the value before), the waiting steps go on in order and
-the lost messages are counted (``fills``). Steps that would wait longer (an outage) are
-dropped until a step is complete again, as are a message older than the step being
-assembled and one repeated within a step, and their messages are counted (``unaligned``).
+the lost messages are counted (``fills``); a field that is null or NaN is lost too. Steps
+that would wait longer (an outage) are dropped until a step is complete again, as are a
+message older than the step being assembled and one repeated within a step, and their
+messages are counted (``unaligned``).
 """
 
 from __future__ import annotations
@@ -154,12 +155,15 @@ class Assembler:
         slots = self.slots
         for i, b in bs:
             try:
-                slots[i] = b.get(msg)
+                v = b.get(msg)
             except (KeyError, IndexError, TypeError, AttributeError):
                 raise LogError(
                     f"{self.where(t)}: field {b.label} not in the message; fix the mapping",
                     EXIT_BAD_INPUT,
                 ) from None
+            if self.tol and (v is None or (type(v) is float and v != v)):
+                continue  # null or NaN with a tolerance: lost, filled (without: an error)
+            slots[i] = v
             self.filled += 1
         self.held += 1
         if self.filled < len(self.seen):
@@ -317,7 +321,8 @@ class Assembler:
                     a = int(np.flatnonzero(~np.isfinite(arr))[0])
                     raise LogError(
                         f"{self.where(t)}: {name} of agent {a} is {arr[a]}; "
-                        "the monitor needs finite samples"
+                        "the monitor needs finite samples (with --tolerance a NaN or null "
+                        "reading is a lost sample, filled)"
                     )
         step = LogStep(self.k, t, u_arr, y_arr, gap=self.gap)
         self.gap = False

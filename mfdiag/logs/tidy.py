@@ -432,7 +432,8 @@ def _tidy_check(
         ~(np.isfinite(u).all(axis=1) & np.isfinite(y).all(axis=1)),
         lambda g: (
             "u or y is NaN, infinite or not a number; the monitor needs finite samples "
-            f"(u={u[g].tolist()}, y={y[g].tolist()})"[:160]
+            "(with --tolerance a NaN or empty reading is a lost sample, filled; "
+            f"u={u[g].tolist()}, y={y[g].tolist()})"[:220]
         ),
     )
     if native:
