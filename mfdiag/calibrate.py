@@ -23,8 +23,10 @@ import numpy as np
 
 from mfdiag.exits import EXIT_BAD_INPUT
 from mfdiag.logs import LogError, Mapping, open_log
-from mfdiag.pipeline.kalman import SETTLE, calibrate_kf
-from mfdiag.pipeline.lfd import MIN_SAMPLES, calibrate
+from mfdiag.pipeline.kalman import calibrate_kf
+from mfdiag.pipeline.kalman import min_run as kf_min_run
+from mfdiag.pipeline.lfd import calibrate
+from mfdiag.pipeline.lfd import min_run as lfd_min_run
 from mfdiag.pipeline.monitor import Monitor, MonitorParams, run_monitor
 from mfdiag.pipeline.observercal import calibrate_level
 from mfdiag.pipeline.topology import Topology
@@ -107,7 +109,7 @@ def calibrate_logs(
     summary. ``progress(i, logs, name)`` before reading log i."""
     settings = settings or MonitorParams()
     # the least a stretch between outages needs: LFD's folds and the Kalman filter's window
-    need = max(settings.lfd.skip + MIN_SAMPLES, settings.kf.skip + 5 * SETTLE)
+    need = max(lfd_min_run(settings.lfd), kf_min_run(settings.kf))
     dropped: list[tuple[int, int]] = []
     runs, graphs, gaps, left_out = [], [], 0, 0
     for i, p in enumerate(paths):

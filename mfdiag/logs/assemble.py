@@ -121,13 +121,11 @@ class Assembler:
         """:meth:`message` of a message already decoded, ``bs`` its channel's bindings (a
         tidy log's row is one, its agent the channel)."""
         if self.t is None or abs(t - self.t) > self.tol:  # not the step being assembled
-            if self.tol and self.t is not None and t < self.t:  # older than this step:
-                self.unaligned += 1  # its step is gone (approximate alignment)
+            late = self.t_done is not None and t <= self.t_done + self.tol
+            if self.tol and (late or (self.t is not None and t < self.t)):
+                self.unaligned += 1  # older than its step: that is gone (approximate alignment)
                 return ()
-            if self.t_done is not None and t <= self.t_done + self.tol:
-                if self.tol:  # a late message: its step is gone (approximate alignment)
-                    self.unaligned += 1
-                    return ()
+            if late:
                 what = "repeats" if t == self.t_done else "goes back before"
                 topic = bs[0][1].label.rpartition(":")[0]
                 raise LogError(
@@ -172,8 +170,7 @@ class Assembler:
         done = self._fill(t) if self.waiting else ()
         step = self._emit(t, self.slots)
         self.t = None
-        self.slots = [None] * len(self.order)
-        self.filled = self.held = 0
+        self._clear()
         return (*done, step)
 
     def _decode(self, cid: int, t: int, data: bytes) -> Any:
@@ -220,11 +217,20 @@ class Assembler:
     def _clock(self) -> str:
         return "log-time" if self.stamp is None else f"{self.stamp[0]}"
 
+    def _clear(self) -> None:
+        """An empty step to assemble."""
+        self.held = self.filled = 0
+        self.slots = [None] * len(self.order)
+
     def _drop(self) -> None:
         """Drops the step being assembled (a sample of it is missing); counts its messages."""
         self.unaligned += self.held
-        self.held = self.filled = 0
-        self.slots = [None] * len(self.order)
+        self._clear()
+
+    def _drop_waiting(self) -> None:
+        """Drops the steps waiting for lost fields; counts their messages."""
+        self.unaligned += sum(held for _, _, held in self.waiting)
+        self.waiting = []
 
     def _wait(self) -> None:
         """The next step's time closes the step being assembled before it is complete: it
@@ -238,10 +244,9 @@ class Assembler:
             return
         self.waiting.append((self.t, self.slots, self.held))
         if len(self.waiting) > MAX_WAIT:
-            self.unaligned += sum(held for _, _, held in self.waiting)
-            self.waiting, self.prev, self.gap = [], None, True
-        self.held = self.filled = 0
-        self.slots = [None] * len(self.order)
+            self._drop_waiting()
+            self.prev, self.gap = None, True
+        self._clear()
 
     def _fill(self, t_next: int) -> tuple[LogStep, ...]:
         """The waiting steps, each lost field interpolated in time between its value in the
@@ -355,8 +360,7 @@ class Assembler:
         return step
 
     def finish(self) -> None:
-        self.unaligned += sum(held for _, _, held in self.waiting)  # none after to fill from
-        self.waiting = []
+        self._drop_waiting()  # no step after them to fill them from
         if self.t is not None and self.tol:
             self._drop()
         elif self.t is not None:

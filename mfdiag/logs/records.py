@@ -171,9 +171,9 @@ class Source:
     """Where the topology came from: the log's metadata, the mapping or ``--topology``,
     or :func:`default_topology` (said in metrics.json: it changes the paper's methods)."""
     unaligned: Callable[[], int] = field(default=lambda: 0, repr=False)
-    """Messages dropped so far because no step could take them (MCAP with --tolerance: a
-    step missing an agent's sample, or a message older than the last step); said in
-    metrics.json and on stderr."""
+    """Messages dropped so far because no step could take them (with --tolerance: the
+    steps of an outage, or a message older than its step); said in metrics.json and on
+    stderr."""
     filled: Callable[[], int] = field(default=lambda: 0, repr=False)
     """Lost messages whose fields were interpolated between the steps before and after
-    (MCAP with --tolerance); said in metrics.json and on stderr."""
+    (with --tolerance); said in metrics.json and on stderr."""

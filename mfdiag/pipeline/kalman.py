@@ -66,6 +66,7 @@ __all__ = [
     "kf_init",
     "kf_step",
     "make_filter",
+    "min_run",
 ]
 
 Array = NDArray[np.float64]
@@ -277,6 +278,12 @@ def _noise(sums: Array, floor: float) -> tuple[Array, Array]:
     return np.maximum(var - 2 * r, floor), r
 
 
+def min_run(p: KFParams) -> int:
+    """The fewest steps a run of :func:`calibrate_kf` needs: ``skip``, then five times the
+    ``SETTLE`` steps of the filters' start-up."""
+    return p.skip + 5 * SETTLE
+
+
 def calibrate_kf(runs: Sequence[tuple[Array, Array]], params: KFParams, ppd: PPDParams) -> KFParams:
     """``params`` with q, r and the gate learnt from fault-free runs (u, y of shape (K, N)).
 
@@ -292,9 +299,9 @@ def calibrate_kf(runs: Sequence[tuple[Array, Array]], params: KFParams, ppd: PPD
     sums = np.zeros((4, n))
     inputs = []  # per run: y, θ̂(k) and Δu(k-1), as the monitor feeds the filters
     for u, y in runs:
-        if len(u) < p.skip + 5 * SETTLE:
+        if len(u) < min_run(p):
             raise ValueError(
-                f"the Kalman calibration needs {p.skip + 5 * SETTLE} steps per run, got {len(u)}"
+                f"the Kalman calibration needs {min_run(p)} steps per run, got {len(u)}"
             )
         # Δu(k-1), with u(-1) = 0 and Δu(-1) = 0 as in the monitor
         du_prev = np.vstack([np.zeros((1, n)), np.diff(u, axis=0, prepend=0.0)[:-1]])

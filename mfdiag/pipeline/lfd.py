@@ -86,6 +86,7 @@ __all__ = [
     "calibration_of",
     "lfd_init",
     "lfd_step",
+    "min_run",
 ]
 
 Array = NDArray[np.float64]
@@ -269,7 +270,7 @@ def _calibrate(
         raise ValueError(f"{m} agents cannot be {systems} systems of equal size")
     n = m // systems
     lengths = [max(len(u) - p.skip, 0) for u, _ in runs]
-    if min(lengths) < MIN_SAMPLES:
+    if min(len(u) for u, _ in runs) < min_run(p):
         raise ValueError(
             f"calibration needs at least {MIN_SAMPLES} samples per run after the first {p.skip}, "
             f"got {min(lengths)}"
@@ -441,6 +442,11 @@ def lfd_init(params: LFDParams, n_agents: int, systems: int = 1) -> LFDState:
     if cal.calibrated:
         _set(s, cal, params.skip + LMAX)  # ready where calibration data start
     return s
+
+
+def min_run(p: LFDParams) -> int:
+    """The fewest steps a run of :func:`calibrate` needs: ``skip``, then ``MIN_SAMPLES``."""
+    return p.skip + MIN_SAMPLES
 
 
 def calibration_of(state: Any) -> LFDParams | None:

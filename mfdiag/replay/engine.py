@@ -294,13 +294,13 @@ def replay_into(
     opts = options or ReplayOptions()
     n = source.n_agents
     monitor = Monitor(opts.monitor_params, source.topology)
-    score = _envelope(StreamScore(n), opts.monitor_params, 1)
+    score = StreamScore(n)
     block = _Block(max(1, FLUSH_ROWS // n), n)
 
     def flush() -> None:
         try:
             if block.rows:
-                if score.window < 0:  # an online calibration's range, once there is one
+                if score.window < 0:  # a file's range, or an online calibration's once done
                     _envelope(score, opts.monitor_params, 1, monitor)
                 block.score(score, source.has_truth, opts.score_from)
                 outputs.write(block.arrays())

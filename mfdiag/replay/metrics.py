@@ -188,12 +188,10 @@ class StreamScore:
         skips too, does not count)."""
         if self.window < 0:
             return
-        gap = np.maximum.reduce([
-            _beyond(self.u_low - u, self.u_high - self.u_low),
-            _beyond(u - self.u_high, self.u_high - self.u_low),
-            _beyond(self.y_low - y, self.y_high - self.y_low),
-            _beyond(y - self.y_high, self.y_high - self.y_low),
-        ])  # fmt: skip
+        gap = np.maximum(
+            _beyond(np.maximum(self.u_low - u, u - self.u_high), self.u_high - self.u_low),
+            _beyond(np.maximum(self.y_low - y, y - self.y_high), self.y_high - self.y_low),
+        )
         gap = np.where(ready[:, None], gap, 0.0)
         out = gap > 0
         self.outside += out.sum(axis=0)
