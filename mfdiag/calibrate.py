@@ -90,7 +90,7 @@ def calibrate_monitor(
     the calibrated MF-DSMO (:func:`mfdiag.pipeline.observercal.calibrate_level`, its far
     LFD's). MF-DSMO itself keeps the paper's threshold (7)/(68). Raises ValueError on
     unusable runs."""
-    lfd = calibrate(runs, monitor.lfd)
+    lfd = calibrate(runs, monitor.lfd, search_delay=True)
     kf = calibrate_kf(runs, dataclasses.replace(monitor.kf, alpha=lfd.far), monitor.ppd)
     observer = Monitor(dataclasses.replace(monitor, detector="mf-dsmo"), topology)
     residuals = [run_monitor(observer, u, y).residual for u, y in runs]
@@ -143,6 +143,7 @@ def calibrate_logs(
         "n_agents": n.pop(),
         "far": cal.lfd.far,
         "structure": list(cal.lfd.structure),
+        "input_delay": list(cal.lfd.delay) or [0] * len(cal.lfd.structure),
         "scale": [round(v, 6) for v in cal.lfd.scale],
         "threshold": round(cal.lfd.threshold[0], 6),
         "kf_gate": round(cal.kf.gate, 6),

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
@@ -19,7 +20,7 @@ from mfdiag.cli import app
 from mfdiag.datasets.faults import Fault
 from mfdiag.datasets.scenario import Scenario, simulate
 from mfdiag.params import Params, load_params, write_params
-from mfdiag.pipeline import narx
+from mfdiag.pipeline import lfd, narx
 from mfdiag.pipeline.lfd import (
     LFD,
     TERMS,
@@ -479,3 +480,85 @@ def test_a_gap_restarts_the_lags_and_they_refill_before_an_alarm() -> None:
     assert ready[249] and not ready[250:258].any() and ready[258:].all()
     assert not alarm[:, [0, 1, 3, 4, 5]].any()
     assert alarm[260:320, 2].mean() >= 0.98 and not alarm[:250].any()
+
+
+def _dead_time_runs(seed: int, bias: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Two open-loop agents under white inputs: agent 0's input acts 13 steps late (beyond
+    the 8 lags of (L1)), agent 1's one step late; a ``bias`` on agent 0's sensor from
+    step 400."""
+    r = np.random.default_rng(seed)
+    u = r.standard_normal((700, 2))
+    x = np.zeros((700, 2))
+    for k in range(13, 700):
+        x[k, 0] = 0.6 * x[k - 1, 0] + u[k - 13, 0]
+        x[k, 1] = 0.6 * x[k - 1, 1] + u[k - 1, 1]
+    y = x + 0.05 * r.standard_normal((700, 2))
+    y[400:, 0] += bias
+    return u, y
+
+
+def test_an_input_delay_beyond_the_lags_is_found_and_streamed(tmp_path: Path) -> None:
+    """docs/methods.md, "Input delay": the calibration of `mfdiag calibrate` finds a dead
+    time beyond LMAX (the u lags of (L1) then cover lag 13) and keeps d = 0 where the input
+    acts within them; the stream's delay line gives, bit for bit, the alarms of the
+    compiled run on the delayed inputs, ready max d steps later; the delay survives a
+    parameter file; a 10 σ bias on the delayed agent is followed."""
+    runs = [_dead_time_runs(s) for s in (1, 2, 3)]
+    d = lfd.input_delays(runs, 10)
+    assert 5 <= d[0] <= 12 and d[1] == 0  # lags d+1 … d+8 hold lag 13
+    cal = calibrate(runs, LFDParams(), search_delay=True)
+    assert cal.delay == tuple(d.tolist())
+    plain = calibrate(runs, LFDParams())
+    assert plain.delay == () and cal.scale[0] < 0.5 * plain.scale[0]  # the input explains y
+    u, y = _dead_time_runs(7, bias=0.5)
+    det = LFD(cal, 2)
+    got = np.array([det.step(u[k], y[k]).alarm for k in range(len(u))])
+    ready = cal.skip + narx.LMAX + int(d.max())
+    mo = lfd_init(dataclasses.replace(cal, delay=()), 2).model
+    want = _jit().alarms(mo, lfd.delayed(u, d), y, _constants(cal), ready)
+    assert np.array_equal(got, want)
+    assert got[420:, 0].mean() > 0.95 and got[ready:400].mean() < 0.01
+    state = lfd_init(cal, 2)  # after a gap the delay line is emptied too
+    for k in range(100):
+        state, _ = lfd.lfd_step(cal, state, u[k], y[k])
+    state = lfd.lfd_restart(cal, state)
+    assert state.history is not None and not state.history.any()
+    assert state.ready_from == 100 + narx.LMAX + int(d.max())
+    write_params(Params(monitor=MonitorParams(lfd=cal)), tmp_path / "p.toml", "test")
+    assert load_params(tmp_path / "p.toml").monitor.lfd == cal
+    with pytest.raises(ValueError, match="delay needs one whole number"):
+        dataclasses.replace(cal, delay=(3,))
+    with pytest.raises(ValueError, match="one system's runs only"):
+        calibrate([(np.hstack([u, u]), np.hstack([y, y]))], LFDParams(), 2, search_delay=True)
+
+
+def test_calibrate_command_says_the_input_delay(tmp_path: Path) -> None:
+    """`mfdiag calibrate` on CSV logs of the dead-time plant writes the delay the library
+    finds, says it on stderr and in --json; `replay --params` follows the delayed agent's
+    bias."""
+
+    def csv(path: Path, u: np.ndarray, y: np.ndarray) -> None:
+        rows = ["t_ns,agent,u,y"] + [
+            f"{k * 10_000_000},{i},{float(u[k, i])!r},{float(y[k, i])!r}"
+            for k in range(len(u))
+            for i in range(2)
+        ]
+        path.write_text("\n".join(rows) + "\n")
+
+    runs = [_dead_time_runs(s) for s in (1, 2, 3)]
+    for s, (u, y) in enumerate(runs):
+        csv(tmp_path / f"h{s}.csv", u, y)
+    out = tmp_path / "calib.toml"
+    logs = [str(tmp_path / f"h{s}.csv") for s in range(3)]
+    code, text, err = _cli("calibrate", *logs, "--out", str(out), "--json")
+    assert code == 0, err
+    want = calibrate(runs, LFDParams(), search_delay=True).delay
+    assert load_params(out).monitor.lfd.delay == want and want[0] > 0
+    assert json.loads(text)["input_delay"] == list(want)
+    assert f"input delay d per agent, {list(want)}" in err
+    csv(tmp_path / "f.csv", *_dead_time_runs(7, bias=0.5))
+    code, _, err = _cli("replay", str(tmp_path / "f.csv"), "--params", str(out), "--quiet",
+                        "--out", str(tmp_path / "rep"))  # fmt: skip
+    assert code == 0, err
+    est = pq.read_table(tmp_path / "rep" / "estimates.parquet").to_pandas()
+    assert est[(est.agent == 0) & (est.k >= 420)].alarm.mean() > 0.95

@@ -375,6 +375,12 @@ def calibrate(
         )
     if summary["filled_messages"] and not quiet:
         typer.echo(f"mfdiag calibrate: note: {_filled_note(summary['filled_messages'])}", err=True)
+    if any(summary["input_delay"]) and not quiet:
+        typer.echo(
+            f"mfdiag calibrate: note: an input delay d per agent, {summary['input_delay']}: "
+            'LFD\'s input lags start at u(k-d-1) (docs/methods.md, "Input delay")',
+            err=True,
+        )
     if as_json:
         sys.stdout.write(json.dumps(summary, indent=2) + "\n")
     elif not quiet:

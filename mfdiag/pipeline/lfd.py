@@ -75,6 +75,7 @@ from mfdiag.pipeline.registry import Detection, Method, Sample, Uncalibrable
 from mfdiag.pipeline.tail import thresholds_for
 
 __all__ = [
+    "DMAX",
     "LFD",
     "METHODS",
     "STRUCTURES",
@@ -84,7 +85,10 @@ __all__ = [
     "LFDState",
     "calibrate",
     "calibration_of",
+    "delayed",
+    "input_delays",
     "lfd_init",
+    "lfd_restart",
     "lfd_step",
     "min_run",
 ]
@@ -97,6 +101,8 @@ CHANNEL_QUANTILE = 0.95
 FOLDS = 5
 #: the fewest samples a calibration run needs after ``skip``: two per input lag in each fold
 MIN_SAMPLES = FOLDS * 2 * LMAX
+#: the longest input delay d of (L1) a calibration looks for: u(k-d-1) … u(k-d-LMAX)
+DMAX = 24
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -125,6 +131,10 @@ class LFDParams:
         over every term of :data:`TERMS` (0 where the structure has none), the input and
         output ranges of the nonlinear terms, s of (L2), the spread s_sim of (L1) run as
         a simulation (the healthy model of (L6)), q_1…q_3 of (L5), and h.
+    delay
+        Per agent, the input delay d of (L1), 0 … :data:`DMAX`: its input lags are
+        u(k-d-1) … u(k-d-LMAX) (:func:`input_delays`). Empty: 0 for every agent (a
+        calibration of mfdiag before delays, or one with none).
     """
 
     far: float = 0.001
@@ -145,6 +155,7 @@ class LFDParams:
     sim_scale: tuple[float, ...] = ()
     channel_scale: tuple[tuple[float, ...], ...] = ()
     threshold: tuple[float, ...] = ()
+    delay: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         check_fraction("far", self.far)
@@ -164,6 +175,14 @@ class LFDParams:
                 f"a calibration needs one entry per agent in every field; {short[0]} has "
                 f"{len(getattr(self, short[0]))} for {n} agents (a file from another "
                 "mfdiag version? run mfdiag calibrate again)"
+            )
+        if self.delay and (
+            len(self.delay) != n
+            or not all(isinstance(d, int) and 0 <= d <= DMAX for d in self.delay)
+        ):
+            raise ValueError(
+                f"delay needs one whole number in [0, {DMAX}] per agent ({n}), got "
+                f"{list(self.delay)}"
             )
         if n:  # every agent's checks at once; the first failing agent says what failed
             ok = np.array([s in STRUCTURES and len(c) == len(TERMS) and len(q) == 3
@@ -206,14 +225,22 @@ class LFDParams:
         """This calibration repeated for ``systems`` copies of its system side by side."""
         if systems == 1 or not self.calibrated:
             return self
-        return replace(self, **{k: getattr(self, k) * systems for k in _CALIBRATION})
+        fields = (*_CALIBRATION, "delay")
+        return replace(self, **{k: getattr(self, k) * systems for k in fields})
 
     def uncalibrated(self) -> LFDParams:
         """These settings without the calibration."""
-        empty: dict[str, Any] = {k: () for k in _CALIBRATION}
+        empty: dict[str, Any] = {k: () for k in (*_CALIBRATION, "delay")}
         return replace(self, **empty)
 
+    @property
+    def delays(self) -> NDArray[np.int64] | None:
+        """``delay`` as an array, None where every agent's is 0 (the stream then reads
+        u(k) as it comes)."""
+        return np.array(self.delay, dtype=np.int64) if any(self.delay) else None
 
+
+#: the fields of a calibration with one entry per agent (``delay`` may also be empty)
 _CALIBRATION = ("structure", "coef", "u_low", "u_high", "y_low", "y_high", "scale",
                 "sim_scale", "channel_scale", "threshold")  # fmt: skip
 
@@ -233,7 +260,10 @@ class LFDResult:
 
 # ----- calibration ------------------------------------------------------------------------
 def calibrate(
-    runs: Sequence[tuple[Array, Array]], params: LFDParams | None = None, systems: int = 1
+    runs: Sequence[tuple[Array, Array]],
+    params: LFDParams | None = None,
+    systems: int = 1,
+    search_delay: bool = False,
 ) -> LFDParams:
     """Learn the data model and the threshold of every agent from fault-free runs.
 
@@ -251,15 +281,44 @@ def calibrate(
     every step of the computation being one agent's alone but for h, which pools the
     agents of one system. So many runs of a dataset calibrate at once, bit for bit as one
     by one (:class:`mfdiag.pipeline.monitor.Monitor`'s ``runs``).
+
+    With ``search_delay`` (one system's runs only) each agent's input delay d of (L1) is
+    estimated (:func:`input_delays`), everything above is run again on the inputs so
+    delayed (from ``skip`` + max d on), and an agent keeps its d > 0 only if the held-out
+    simulation error of its best structure is then 1 % below that with d = 0 (so a delay
+    earns its place as a bigger structure does). Without it (the online warm-up: 140
+    samples do not tell a dead time) d = 0.
     """
     # data that overflow are refused by the checks ("no data model fits"), not by warnings
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        return _calibrate(runs, params, systems)
+        m = runs[0][0].shape[1] if runs else 0
+        cal, err = _calibrate(runs, params, systems, np.zeros(m, dtype=np.int64))
+        if not search_delay:
+            return cal
+        if systems > 1:  # one ready step for all lanes: one delay line each
+            raise ValueError("an input delay is looked for on one system's runs only")
+        # a delay must earn its place as a structure does: 1 % less held-out simulation
+        # error of the agent's best structure on the delayed inputs
+        late = input_delays(runs, cal.skip)
+        if not late.any():
+            return cal
+        late_cal, late_err = _calibrate(runs, params, systems, late)
+        delay = np.where(late_err < err * (1 - 1e-2), late, 0)
+        if not delay.any():
+            return cal
+        if np.array_equal(delay, late):
+            return late_cal
+        return _calibrate(runs, params, systems, delay)[0]
 
 
 def _calibrate(
-    runs: Sequence[tuple[Array, Array]], params: LFDParams | None, systems: int
-) -> LFDParams:
+    runs: Sequence[tuple[Array, Array]],
+    params: LFDParams | None,
+    systems: int,
+    delay: NDArray[np.int64],
+) -> tuple[LFDParams, Array]:
+    """:func:`calibrate` with the agents' inputs delayed by ``delay``: the calibration and
+    each agent's held-out simulation error of its structure."""
     p = (params or LFDParams()).uncalibrated()
     if not runs:
         raise ValueError("calibration needs at least one run")
@@ -275,10 +334,11 @@ def _calibrate(
             f"calibration needs at least {MIN_SAMPLES} samples per run after the first {p.skip}, "
             f"got {min(lengths)}"
         )
+    dmax = int(delay.max())
     # agent-first (M, K) segments: every statistic over time runs along the last axis
     us, ys, fold = [], [], []
     for u, y in runs:
-        u, y = u[p.skip :], y[p.skip :]
+        u, y = delayed(u, delay)[p.skip + dmax :], y[p.skip + dmax :]
         cut = [j * len(u) // FOLDS for j in range(FOLDS + 1)]
         for j in range(FOLDS):
             us.append(np.ascontiguousarray(u[cut[j] : cut[j + 1]].T))
@@ -359,8 +419,9 @@ def _calibrate(
         # asked of S is far / D, D the mean false-alarm length of the held-out folds' own
         # models run as the stream does, at a lower threshold (the 99 % quantile of S)
         "threshold": np.repeat(np.maximum(np.quantile(group, 0.99, axis=1), 1e-9), n).tolist(),
+        "delay": delay.tolist() if dmax else [],
     }  # fmt: skip
-    probe = replace(p, skip=0, **_fields(cal))
+    probe = replace(p, skip=0, **_fields({k: v for k, v in cal.items() if k != "delay"}))
     alarmed, entries = np.zeros(systems, np.int64), np.zeros(systems, np.int64)
     stream = lfd_init(probe, m).model  # the stream's model rows, each fold its own w
     assert stream is not None
@@ -379,12 +440,77 @@ def _calibrate(
     level = np.stack([floor / s_, floor / s_, (floor / s_) ** 2]) / h
     cal["channel_scale"] = [tuple(c) for c in np.maximum(q, level).T.tolist()]
     cal["threshold"] = h.tolist()
-    return replace(p, **_fields(cal))
+    return replace(p, **_fields(cal)), best_err
 
 
 def _fields(cal: dict[str, list[Any]]) -> dict[str, Any]:
     """The calibration fields of LFDParams from per-agent lists."""
     return {k: tuple(v) for k, v in cal.items()}
+
+
+def delayed(u: Array, delay: NDArray[np.int64]) -> Array:
+    """u (K, M) with column i delayed by ``delay[i]`` steps, 0 before the run starts (as the
+    stream's delay line holds it): ũ_i(k) = u_i(k - d_i)."""
+    if not delay.any():
+        return u
+    out = np.zeros_like(u)
+    for i, d in enumerate(delay.tolist()):
+        out[d:, i] = u[: len(u) - d, i]
+    return out
+
+
+def input_delays(runs: Sequence[tuple[Array, Array]], skip: int) -> NDArray[np.int64]:
+    """Each agent's input delay d of (L1), from runs (u, y) of shape (K, M), samples before
+    ``skip`` left out; 0 unless the data say otherwise.
+
+    For every d in 0 … DMAX (as many as the runs' length allows) a linear ARX(3, 8) on
+    u(k-d-1) … u(k-d-8) (x1…x3, u1…u8 of :data:`TERMS`, the input delayed by d) is
+    fitted by least squares to all the runs and run as a simulation, as the structures
+    are (:func:`calibrate`). A d > 0 is taken only if the least squared simulation error
+    is 1 % below d = 0's (as a bigger structure must earn its place), and then the
+    largest d within 1 % of the least: every d whose 8 lags cover the dead time fits
+    alike, and the largest puts u1 of :data:`TERMS` at it, so that the structures with
+    one or two input lags see the input. This is the loss-function estimate of the dead
+    time nk of an ARX model (Ljung 1999, System Identification, §16.3 on model structure
+    selection; MATLAB's ``delayest`` compares ARX losses over nk the same way, on
+    one-step errors). The simulation error is used, not the one-step one: in a closed
+    loop the outputs' own lags predict one step ahead without the input (docs/methods.md,
+    "Input delay": on a plant with a 13-step dead time, the one-step errors of every d
+    whose lags hold it were above d = 0's). Every agent's figures are its own."""
+    m = runs[0][0].shape[1]
+    reach = min(DMAX, min(len(u) for u, _ in runs) - skip - LMAX - MIN_SAMPLES)
+    if reach < 1:
+        return np.zeros(m, dtype=np.int64)
+    start = LMAX + reach  # the rows every candidate delay has lags for
+    linear = np.isin(np.array(TERMS), ("1", *(f"x{j}" for j in (1, 2, 3)),
+                                       *(f"u{j}" for j in range(1, LMAX + 1))))  # fmt: skip
+    segs = [(np.ascontiguousarray(u[skip:].T), np.ascontiguousarray(y[skip:].T)) for u, y in runs]
+    u_all = np.concatenate([u for u, _ in segs], axis=1)
+    y_all = np.concatenate([y for _, y in segs], axis=1)
+    rng = np.column_stack([u_all.min(axis=1), u_all.max(axis=1), y_all.min(axis=1),
+                           y_all.max(axis=1)])  # fmt: skip
+    lo, hi, ylo, yhi = (v[:, None] for v in rng.T)
+    losses = []
+    for d in range(reach + 1):
+        shifted = []
+        for u, _ in segs:
+            ud = np.zeros_like(u)
+            ud[:, d:] = u[:, : u.shape[1] - d]
+            shifted.append(ud[:, start - LMAX :])
+        data = [(ud, y[:, start - LMAX :]) for ud, (_, y) in zip(shifted, segs, strict=True)]
+        parts = [moments(phi(lag_matrix(y)[:XMAX, :, LMAX:], lag_matrix(ud)[:, :, LMAX:],
+                             lo, hi, ylo, yhi), y[:, LMAX:]) for ud, y in data]  # fmt: skip
+        model = np.zeros((m, _jit().MODEL))
+        model[:, : len(TERMS)] = fit(combine(parts), linear)
+        model[:, _jit().ULO : _jit().YHI + 1] = rng
+        err = np.concatenate([_jit().simulate(model, ud, y) for ud, y in data], axis=1)
+        loss = (err * err).mean(axis=1)
+        losses.append(np.where(np.isfinite(loss), loss, np.inf))
+    loss = np.array(losses)  # (d, M)
+    least = loss.min(axis=0)
+    near = loss <= least * (1 + 1e-2)  # as good as the best, within 1 %
+    latest = len(loss) - 1 - np.argmax(near[::-1], axis=0)
+    return np.where(least < loss[0] * (1 - 1e-2), latest, 0).astype(np.int64)
 
 
 # ----- the streaming stage ----------------------------------------------------------------
@@ -410,6 +536,10 @@ class LFDState:
     """Systems side by side (:func:`lfd_init`)."""
     constants: tuple[float, ...] = ()
     """:func:`_constants` of ``source``."""
+    delays: NDArray[np.int64] | None = None
+    """The calibration's input delays (:attr:`LFDParams.delays`), None: all 0."""
+    history: Array | None = None
+    """With delays: the last DMAX + 1 inputs, (N, DMAX + 1), u(k) at column k mod (DMAX+1)."""
 
 
 @cache
@@ -456,6 +586,12 @@ def calibration_of(state: Any) -> LFDParams | None:
 
 
 def _set(s: LFDState, c: LFDParams, ready_from: int) -> None:
+    """Put calibration ``c`` in force, ready from step ``ready_from``: with input delays,
+    once the lags of (L1) hold delayed inputs only (``DMAX`` steps later at most)."""
+    s.delays = c.delays
+    if s.delays is not None:
+        ready_from += int(s.delays.max())
+        s.history = np.zeros((s.n_agents, DMAX + 1))
     s.calibration, s.ready_from = c, ready_from
     ranges = (c.u_low, c.u_high, c.y_low, c.y_high, c.scale, c.sim_scale)
     s.model = np.ascontiguousarray(np.column_stack(
@@ -478,7 +614,11 @@ def lfd_step(p: LFDParams, s: LFDState, u: Array, y: Array) -> tuple[LFDState, L
         if len(s.warm) == p.warmup:
             us, ys = (np.array(v) for v in zip(*s.warm, strict=True))
             s.warm = []
-            _set(s, calibrate([(us, ys)], replace(p, skip=0), s.systems), s.k)  # ready from k + 1
+            # ready from k + 1 (an online calibration has no input delay)
+            _set(s, calibrate([(us, ys)], replace(p, skip=0), s.systems), s.k)
+    if s.delays is not None and s.history is not None:  # the delay line: ũ_i(k) = u_i(k - d_i)
+        s.history[:, k % (DMAX + 1)] = u
+        u = s.history[np.arange(s.n_agents), (k - s.delays) % (DMAX + 1)]
     # (L1)-(L7), every agent; not ready, the lags only take u(k) and y(k)
     ready = not warming and k >= s.ready_from
     out, alarm = np.empty((3, s.n_agents)), np.empty(s.n_agents, dtype=bool)
@@ -535,7 +675,10 @@ def lfd_restart(p: LFDParams, s: LFDState) -> LFDState:
     if s.calibration is None:
         s.warm = []
     else:
-        s.ready_from = max(s.ready_from, s.k + LMAX)
+        late = 0 if s.delays is None else int(s.delays.max())
+        s.ready_from = max(s.ready_from, s.k + LMAX + late)
+    if s.history is not None:
+        s.history[:] = 0.0
     return s
 
 
