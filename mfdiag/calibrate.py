@@ -25,13 +25,19 @@ from mfdiag.exits import EXIT_BAD_INPUT
 from mfdiag.logs import LogError, Mapping, open_log
 from mfdiag.pipeline.kalman import calibrate_kf
 from mfdiag.pipeline.kalman import min_run as kf_min_run
-from mfdiag.pipeline.lfd import calibrate
+from mfdiag.pipeline.lfd import calibrate, same_period
 from mfdiag.pipeline.lfd import min_run as lfd_min_run
 from mfdiag.pipeline.monitor import Monitor, MonitorParams, run_monitor
 from mfdiag.pipeline.observercal import calibrate_level
 from mfdiag.pipeline.topology import Topology
 
-__all__ = ["CalibrationError", "calibrate_logs", "calibrate_monitor", "read_healthy"]
+__all__ = [
+    "CalibrationError",
+    "Healthy",
+    "calibrate_logs",
+    "calibrate_monitor",
+    "read_healthy",
+]
 
 
 class CalibrationError(Exception):
@@ -42,14 +48,28 @@ class CalibrationError(Exception):
         self.exit_code = exit_code
 
 
+@dataclasses.dataclass(frozen=True)
+class Healthy:
+    """A fault-free log as :func:`read_healthy` reads it."""
+
+    stretches: list[tuple[np.ndarray, np.ndarray]]
+    """(u, y) of shape (K, N) of each stretch between the log's outages (one without)."""
+    topology: Topology
+    labels: tuple[str, ...]
+    """The agents' labels in agent order (empty: 0 … N-1)."""
+    period_ns: int
+    """The median interval between its steps (0 if it has one step)."""
+
+
 def read_healthy(
     path: Path, mapping: Mapping | None = None, dropped: list[tuple[int, int]] | None = None
-) -> tuple[list[tuple[np.ndarray, np.ndarray]], Topology]:
-    """The (u, y) of shape (K, N) of each stretch of a fault-free log between its outages
-    (one without), and its graph; raises CalibrationError otherwise. ``dropped`` gets the
-    log's counts of unaligned and of filled messages (with a tolerance)."""
+) -> Healthy:
+    """A fault-free log's stretches, graph, agents and step period; raises
+    CalibrationError otherwise. ``dropped`` gets the log's counts of unaligned and of
+    filled messages (with a tolerance)."""
     us: list[np.ndarray] = []
     ys: list[np.ndarray] = []
+    ts: list[int] = []
     cuts = [0]  # where each stretch starts
     try:
         source = open_log(path, mapping)
@@ -65,6 +85,7 @@ def read_healthy(
                     cuts.append(len(us))
                 us.append(step.u)
                 ys.append(step.y)
+                ts.append(step.t_ns)
             if dropped is not None:
                 dropped.append((source.unaligned(), source.filled()))
         finally:
@@ -77,7 +98,11 @@ def read_healthy(
         raise CalibrationError(f"{path}: no steps to calibrate on")
     u, y = np.array(us), np.array(ys)
     bounds = [*cuts, len(us)]
-    return [(u[a:b], y[a:b]) for a, b in itertools.pairwise(bounds)], source.topology
+    t = np.array(ts, dtype=np.int64)
+    steps = np.concatenate([np.diff(t[a:b]) for a, b in itertools.pairwise(bounds)])
+    period = int(np.median(steps)) if len(steps) else 0
+    return Healthy([(u[a:b], y[a:b]) for a, b in itertools.pairwise(bounds)], source.topology,
+                   source.labels, period)  # fmt: skip
 
 
 def calibrate_monitor(
@@ -111,17 +136,19 @@ def calibrate_logs(
     # the least a stretch between outages needs: LFD's folds and the Kalman filter's window
     need = max(lfd_min_run(settings.lfd), kf_min_run(settings.kf))
     dropped: list[tuple[int, int]] = []
-    runs, graphs, gaps, left_out = [], [], 0, 0
+    runs, logs, gaps, left_out = [], [], 0, 0
     for i, p in enumerate(paths):
         if progress is not None:
             progress(i, len(paths), p.name)
-        stretches, graph = read_healthy(p, mapping, dropped)
+        log = read_healthy(p, mapping, dropped)
+        stretches = log.stretches
         if len(stretches) > 1:  # a log without outages keeps its methods' own errors
             gaps += len(stretches) - 1
             left_out += sum(len(u) for u, _ in stretches if len(u) < need)
             stretches = [(u, y) for u, y in stretches if len(u) >= need]
         runs.extend(stretches)
-        graphs.append(graph)
+        logs.append(log)
+        _same_system(paths[0], logs[0], p, log)
     if not runs:
         raise CalibrationError(
             f"no stretch between the logs' outages has the {need} steps a calibration needs; "
@@ -134,9 +161,11 @@ def calibrate_logs(
             "system on its own logs"
         )
     try:
-        cal = calibrate_monitor(runs, settings, graphs[0])
+        cal = calibrate_monitor(runs, settings, logs[0].topology)
     except ValueError as exc:
         raise CalibrationError(f"{paths[0]}: {exc}") from None
+    lfd = dataclasses.replace(cal.lfd, period_ns=logs[0].period_ns, agents=logs[0].labels)
+    cal = dataclasses.replace(cal, lfd=lfd)
     summary: dict[str, Any] = {
         "logs": [str(p) for p in paths],
         "steps": [len(u) for u, _ in runs],
@@ -152,5 +181,23 @@ def calibrate_logs(
         "filled_messages": sum(f for _, f in dropped),
         "gaps": gaps,
         "steps_left_out": left_out,
+        "period_ns": logs[0].period_ns,
+        "agents": list(logs[0].labels),
     }
     return cal, summary
+
+
+def _same_system(first: Path, a: Healthy, path: Path, b: Healthy) -> None:
+    """Raise CalibrationError if log ``b`` has other agents than ``a`` or another rate."""
+    if a.labels != b.labels:
+        raise CalibrationError(
+            f"{path}: its agents are {list(b.labels)[:6]}, {first.name}'s "
+            f"{list(a.labels)[:6]}: calibrate each system on its own logs, its agents in "
+            "one order"
+        )
+    if not same_period(a.period_ns, b.period_ns):
+        raise CalibrationError(
+            f"{path}: it steps every {b.period_ns / 1e6:g} ms, {first.name} every "
+            f"{a.period_ns / 1e6:g} ms: a data model is for one rate; calibrate on logs of "
+            "one rate"
+        )

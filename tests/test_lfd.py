@@ -535,11 +535,11 @@ def test_an_input_delay_beyond_the_lags_is_found_and_streamed(tmp_path: Path) ->
 def test_calibrate_command_says_the_input_delay(tmp_path: Path) -> None:
     """`mfdiag calibrate` on CSV logs of the dead-time plant writes the delay the library
     finds, says it on stderr and in --json; `replay --params` follows the delayed agent's
-    bias."""
+    bias, and refuses the file on a log of another system."""
 
-    def csv(path: Path, u: np.ndarray, y: np.ndarray) -> None:
+    def csv(path: Path, u: np.ndarray, y: np.ndarray, ms: int = 10, names: str = "01") -> None:
         rows = ["t_ns,agent,u,y"] + [
-            f"{k * 10_000_000},{i},{float(u[k, i])!r},{float(y[k, i])!r}"
+            f"{k * ms * 1_000_000},{names[i]},{float(u[k, i])!r},{float(y[k, i])!r}"
             for k in range(len(u))
             for i in range(2)
         ]
@@ -562,3 +562,54 @@ def test_calibrate_command_says_the_input_delay(tmp_path: Path) -> None:
     assert code == 0, err
     est = pq.read_table(tmp_path / "rep" / "estimates.parquet").to_pandas()
     assert est[(est.agent == 0) & (est.k >= 420)].alarm.mean() > 0.95
+    # the same file on a log of another system: one line, exit 3, nothing written (the
+    # error used to come as a traceback, after the output writer had started: a hang)
+    code, _, err = _cli("simulate", "--out", str(tmp_path / "paper"), "--steps", "200")
+    assert code == 0, err
+    code, _, err = _cli("replay", str(tmp_path / "paper" / "log.mcap"), "--params", str(out),
+                        "--out", str(tmp_path / "other"))  # fmt: skip
+    assert code == 3 and len(err.strip().splitlines()) == 1, err
+    assert "the LFD calibration is for 2 agents, the system has 3" in err
+    assert not (tmp_path / "other").exists()
+    # what the calibration data were: their step period and their agents, in order
+    cal = load_params(out).monitor.lfd
+    assert cal.period_ns == 10_000_000 and cal.agents == ("0", "1")
+    (tmp_path / "swap.toml").write_text('agents = ["1", "0"]\n')  # agent 0 is "1"
+    for name, kw, what, more in (
+        ("slow", {"ms": 20}, "first 17 steps are 20 ms apart, the calibration's logs 10 ms", ()),
+        ("swapped", {}, "['1', '0'], the calibration's ['0', '1'] (the same, in",
+         ("--mapping", str(tmp_path / "swap.toml"))),
+        ("other", {"names": "ab"}, "its agents are ['a', 'b'], the calibration's ['0', '1']:", ()),
+    ):  # fmt: skip
+        csv(tmp_path / f"{name}.csv", *_dead_time_runs(8), **kw)
+        code, _, err = _cli("replay", str(tmp_path / f"{name}.csv"), "--params", str(out),
+                            "--quiet", "--out", str(tmp_path / name), *more)  # fmt: skip
+        assert code == 3 and len(err.strip().splitlines()) == 1 and what in err, (name, err)
+        assert not (tmp_path / name).exists()  # refused before any output
+    code, _, err = _cli("calibrate", logs[0], str(tmp_path / "slow.csv"), "--out",
+                        str(tmp_path / "mixed.toml"))  # fmt: skip
+    assert code == 3 and "steps every 20 ms" in err and "every 10 ms" in err, err
+
+
+def test_runs_side_by_side_hold_the_calibration_period() -> None:
+    """The batch path (datasets diagnose, replay_runs) diagnoses the runs of the
+    calibration's period side by side and stops a run of another one before its first
+    ready step, as `replay` refuses it."""
+    from mfdiag.batch_diagnose import _Collect
+    from mfdiag.logs import Source
+    from mfdiag.replay.engine import ReplayOptions, Run, replay_runs
+
+    runs = [_dead_time_runs(s) for s in (1, 2, 3)]
+    cal = dataclasses.replace(calibrate(runs, LFDParams()), period_ns=10_000_000)
+    u, y = _dead_time_runs(9)
+    k = np.arange(len(u), dtype=np.int64)
+    batch = [Run(k * ms * 1_000_000, u, y, np.full(len(u), np.nan), y) for ms in (10, 10, 20)]
+    sources = [Source(Path(f"run{i}"), "parquet", 2, Topology.line(2), {}, iter(()),
+                      lambda: (0, 0)) for i in range(3)]  # fmt: skip
+    sinks = [_Collect() for _ in sources]
+    opts = ReplayOptions(monitor=MonitorParams(lfd=cal), background_writer=False)
+    res = replay_runs(sources, batch, sinks, opts)
+    assert res[0].error is None and res[1].error is None and res[0].steps == len(u)
+    assert {**res[0].metrics, "log": ""} == {**res[1].metrics, "log": ""}
+    assert res[2].error is not None and "20 ms apart" in str(res[2].error)
+    assert res[2].steps == 16 and not sum(b["ready"].any() for b in sinks[2].blocks)

@@ -4,6 +4,7 @@ replays to the same diagnoses as the Parquet log of the same data."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -491,7 +492,11 @@ def test_a_log_with_an_outage_calibrates_on_the_stretches_between(
     cal, summary = calibrate_logs([log], Mapping(**AGENTS, tolerance=1e-4))
     assert (summary["gaps"], summary["steps_left_out"], summary["steps"]) == (2, 60, [200, 124])
     runs = [(run["u"][a:b], run["y"][a:b]) for a, b in ((0, 200), (206, 330))]
-    assert cal == calibrate_monitor(runs, MonitorParams(), default_topology(3))
+    want = calibrate_monitor(runs, MonitorParams(), default_topology(3))
+    # and what the data were: their period (clock jitter aside) and agents (the u topics)
+    assert abs(cal.lfd.period_ns - PERIOD_NS) <= 50_000 and len(cal.lfd.agents) == 3
+    source = {"period_ns": cal.lfd.period_ns, "agents": cal.lfd.agents}
+    assert cal == dataclasses.replace(want, lfd=dataclasses.replace(want.lfd, **source))
 
 
 def test_a_tidy_log_whose_first_step_lost_a_row_needs_its_agents_named(

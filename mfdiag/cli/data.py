@@ -102,6 +102,7 @@ def _dataset_job(command: str, out: Path, scheduler: str | None) -> Iterator[Any
     rerun to resume)."""
     from mfdiag._config import ConfigError
     from mfdiag.batch_diagnose import DamagedDataset
+    from mfdiag.logs import LogError
 
     client = _client(command, scheduler)
     try:
@@ -110,6 +111,8 @@ def _dataset_job(command: str, out: Path, scheduler: str | None) -> Iterator[Any
         raise _fail(command, str(exc), EXIT_DAMAGED_LOG) from None
     except ConfigError as exc:
         raise _fail(command, str(exc)) from None
+    except LogError as exc:  # e.g. --params calibrated on another system
+        raise _fail(command, str(exc), exc.exit_code) from None
     except KeyboardInterrupt:
         raise _fail(command, f"interrupted; rerun the same command to resume {out}",
                     EXIT_INTERRUPTED) from None  # fmt: skip

@@ -205,6 +205,8 @@ def replay(
                 result = run_replay(source, out, opts, tick)
         else:
             result = run_replay(source, out, opts)
+    except LogError as exc:  # parameters that do not fit the log: nothing written
+        raise _fail("replay", str(exc), exc.exit_code) from None
     except OSError as exc:
         raise _fail(
             "replay", f"cannot write to {out}: {exc.strerror or exc}; choose another --out"

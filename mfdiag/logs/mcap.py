@@ -245,6 +245,7 @@ def _mcap_source(path: Path, records: _Records, mapping: Mapping) -> Source:
         topology_source=topo_from,
         unaligned=lambda: asm.unaligned,
         filled=lambda: asm.fills,
+        close=records.close,
     )
 
 

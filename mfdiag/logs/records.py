@@ -177,3 +177,6 @@ class Source:
     filled: Callable[[], int] = field(default=lambda: 0, repr=False)
     """Lost messages whose fields were interpolated between the steps before and after
     (with --tolerance); said in metrics.json and on stderr."""
+    close: Callable[[], None] = field(default=lambda: None, repr=False)
+    """Release the log's file when its steps are not to be read at all (once started, the
+    steps close it themselves when they end or are closed)."""

@@ -91,6 +91,7 @@ __all__ = [
     "lfd_restart",
     "lfd_step",
     "min_run",
+    "same_period",
 ]
 
 Array = NDArray[np.float64]
@@ -135,6 +136,12 @@ class LFDParams:
         Per agent, the input delay d of (L1), 0 … :data:`DMAX`: its input lags are
         u(k-d-1) … u(k-d-LMAX) (:func:`input_delays`). Empty: 0 for every agent (a
         calibration of mfdiag before delays, or one with none).
+    period_ns, agents
+        What the calibration data were (``mfdiag calibrate`` writes them, for every table
+        of its file): their step period, the median interval between steps in ns, and
+        their agents' labels in agent order (a tidy log's agent column, an MCAP log's u
+        topics). A replay refuses a log of another period or other agents (0, empty:
+        not known, not checked).
     """
 
     far: float = 0.001
@@ -156,6 +163,8 @@ class LFDParams:
     channel_scale: tuple[tuple[float, ...], ...] = ()
     threshold: tuple[float, ...] = ()
     delay: tuple[int, ...] = ()
+    period_ns: int = 0
+    agents: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         check_fraction("far", self.far)
@@ -176,6 +185,10 @@ class LFDParams:
                 f"{len(getattr(self, short[0]))} for {n} agents (a file from another "
                 "mfdiag version? run mfdiag calibrate again)"
             )
+        if not (isinstance(self.period_ns, int) and self.period_ns >= 0):
+            raise ValueError(f"period_ns must be a whole number >= 0, got {self.period_ns!r}")
+        if self.agents and len(self.agents) != n:
+            raise ValueError(f"agents names {len(self.agents)} agents, the calibration has {n}")
         if self.delay and (
             len(self.delay) != n
             or not all(isinstance(d, int) and 0 <= d <= DMAX for d in self.delay)
@@ -225,19 +238,29 @@ class LFDParams:
         """This calibration repeated for ``systems`` copies of its system side by side."""
         if systems == 1 or not self.calibrated:
             return self
-        fields = (*_CALIBRATION, "delay")
+        fields = (*_CALIBRATION, "delay", "agents")
         return replace(self, **{k: getattr(self, k) * systems for k in fields})
 
     def uncalibrated(self) -> LFDParams:
         """These settings without the calibration."""
-        empty: dict[str, Any] = {k: () for k in (*_CALIBRATION, "delay")}
-        return replace(self, **empty)
+        empty: dict[str, Any] = {k: () for k in (*_CALIBRATION, "delay", "agents")}
+        return replace(self, period_ns=0, **empty)
 
     @property
     def delays(self) -> NDArray[np.int64] | None:
         """``delay`` as an array, None where every agent's is 0 (the stream then reads
         u(k) as it comes)."""
         return np.array(self.delay, dtype=np.int64) if any(self.delay) else None
+
+
+#: how far two step periods may differ and still be one rate (clock jitter, rounding)
+PERIOD_TOLERANCE = 0.05
+
+
+def same_period(a: int, b: int) -> bool:
+    """Whether two step periods (ns) are one rate, within ``PERIOD_TOLERANCE``; 0 (not
+    known) matches any."""
+    return not a or not b or abs(a - b) <= PERIOD_TOLERANCE * max(a, b)
 
 
 #: the fields of a calibration with one entry per agent (``delay`` may also be empty)

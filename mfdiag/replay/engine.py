@@ -10,6 +10,7 @@ diagnosed is in finished, valid files.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import time
@@ -26,7 +27,7 @@ from mfdiag._config import to_dict
 from mfdiag._io import write_text
 from mfdiag.exits import EXIT_BAD_INPUT
 from mfdiag.logs import LogError, LogStep, Source
-from mfdiag.pipeline.lfd import LFDParams, calibration_of
+from mfdiag.pipeline.lfd import LFDParams, calibration_of, same_period
 from mfdiag.pipeline.monitor import (
     DetectorName,
     EstimatorName,
@@ -242,11 +243,67 @@ def replay(
     metrics then cover every step before it, and the result says why it stopped.
     """
     opts = options or ReplayOptions()
+    try:
+        monitor = _monitor(source, opts)  # parameters that do not fit the log: no output
+    except LogError:
+        source.close()  # the reader's file: no step will be read
+        raise
+    if opts.monitor_params.lfd.period_ns:  # a calibration of another rate: no output either
+        head, error = _read(source, PERIOD_STEPS + 1)
+        late = None
+        if error is None and len(head) > PERIOD_STEPS:
+            late = _period_error(source.path, [st.t_ns for st in head], opts)
+        if late is not None:
+            close = getattr(source.steps, "close", None)
+            if close is not None:
+                close()
+            raise late
+        rest = source.steps if error is None else iter(())
+        source = dataclasses.replace(source, steps=itertools.chain(_again(head, error), rest))
     background = opts.background_writer and BackgroundWriter.available()
     writer = (BackgroundWriter if background else DiagnosisWriter)(
         out, source.n_agents, opts.detector, _meta(source, opts)
     )
-    return _with_metrics(replay_into(source, writer, opts, on_progress), out)
+    return _with_metrics(replay_into(source, writer, opts, on_progress, monitor), out)
+
+
+def _monitor(source: Source, opts: ReplayOptions) -> Monitor:
+    """The monitor of ``opts`` for ``source``'s graph; raises LogError (exit 3) naming the
+    log where the parameters do not fit it (a calibration of another system, or of other
+    agents)."""
+    lfd = opts.monitor_params.lfd
+    if lfd.agents and source.labels and tuple(source.labels) != lfd.agents:
+        order = " (the same, in another order)" if set(source.labels) == set(lfd.agents) else ""
+        raise LogError(
+            f"{source.path}: its agents are {list(source.labels)[:6]}, the calibration's "
+            f"{list(lfd.agents)[:6]}{order}: map the log's agents in the calibration's "
+            "order, or calibrate on logs of this system",
+            EXIT_BAD_INPUT,
+        )
+    try:
+        return Monitor(opts.monitor_params, source.topology)
+    except ValueError as exc:
+        raise LogError(f"{source.path}: {exc}", EXIT_BAD_INPUT) from None
+
+
+#: steps whose median interval is held against the calibration's period (before LFD is
+#: ready: nothing is diagnosed by then)
+PERIOD_STEPS = 16
+
+
+def _period_error(path: Path, t_ns: Sequence[int], opts: ReplayOptions) -> LogError | None:
+    """A LogError if the first steps' times ``t_ns`` step at another rate than the
+    calibration's data (``[monitor.lfd] period_ns``), else None."""
+    want = opts.monitor_params.lfd.period_ns
+    got = int(np.median(np.diff(np.asarray(t_ns, dtype=np.int64)).astype(np.float64)))
+    if same_period(want, got):
+        return None
+    return LogError(
+        f"{path}: its first {len(t_ns)} steps are {got / 1e6:g} ms apart, the calibration's "
+        f"logs {want / 1e6:g} ms ([monitor.lfd] period_ns): its data models are for that "
+        "rate; calibrate on logs of this rate",
+        EXIT_BAD_INPUT,
+    )
 
 
 def replay_all(
@@ -289,11 +346,13 @@ def replay_into(
     outputs: Sink,
     options: ReplayOptions | None = None,
     on_progress: Callable[[int], None] | None = None,
+    monitor: Monitor | None = None,
 ) -> ReplayResult:
-    """:func:`replay` with the blocks going to ``outputs`` and no metrics.json."""
+    """:func:`replay` with the blocks going to ``outputs`` and no metrics.json; ``monitor``:
+    one built for it already (:func:`_monitor`)."""
     opts = options or ReplayOptions()
     n = source.n_agents
-    monitor = Monitor(opts.monitor_params, source.topology)
+    monitor = monitor if monitor is not None else _monitor(source, opts)
     score = StreamScore(n)
     block = _Block(max(1, FLUSH_ROWS // n), n)
 
@@ -308,6 +367,7 @@ def replay_into(
             block.rows = 0
 
     pacer = _Pacer(opts.rate) if opts.rate else None
+    times: list[int] | None = [] if opts.monitor_params.lfd.period_ns else None
     error: LogError | None = None
     interrupted = False
     done = gaps = 0
@@ -322,6 +382,12 @@ def replay_into(
                     break
                 if pacer is not None:
                     pacer.wait(step.t_ns)
+                if times is not None:  # a calibration of another rate: stop before any alarm
+                    times.append(step.t_ns)
+                    if len(times) > PERIOD_STEPS:
+                        if (late := _period_error(source.path, times, opts)) is not None:
+                            raise late
+                        times = None
                 if step.gap:  # steps were lost: no lag spans the gap
                     monitor.restart()
                     gaps += 1
@@ -484,6 +550,9 @@ def _replay_runs(
     results: dict[int, ReplayResult] = {}
     groups: dict[tuple[int, int, bool], dict[int, Run]] = {}  # by size: run id -> run
     for r, run in enumerate(runs):
+        head = [] if run is None else run.t_ns[: PERIOD_STEPS + 1].tolist()
+        if len(head) > PERIOD_STEPS and _period_error(sources[r].path, head, opts) is not None:
+            continue  # alone, where it stops and says so
         if run is not None and len(run.t_ns):
             key = (sources[r].n_agents, len(run.t_ns), sources[r].has_truth)
             groups.setdefault(key, {})[r] = run
@@ -499,10 +568,11 @@ def _replay_runs(
             for r in range(len(sources))]  # fmt: skip
 
 
-def _read(source: Source) -> tuple[list[LogStep], LogError | None]:
+def _read(source: Source, most: int | None = None) -> tuple[list[LogStep], LogError | None]:
+    """The source's steps (at most ``most``), and the LogError that ended them, if any."""
     steps: list[LogStep] = []
     try:
-        steps.extend(source.steps)
+        steps.extend(itertools.islice(source.steps, most))
     except LogError as exc:
         return steps, exc
     return steps, None
