@@ -482,15 +482,15 @@ def test_a_gap_restarts_the_lags_and_they_refill_before_an_alarm() -> None:
     assert alarm[260:320, 2].mean() >= 0.98 and not alarm[:250].any()
 
 
-def _dead_time_runs(seed: int, bias: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Two open-loop agents under white inputs: agent 0's input acts 13 steps late (beyond
-    the 8 lags of (L1)), agent 1's one step late; a ``bias`` on agent 0's sensor from
-    step 400."""
+def _dead_time_runs(seed: int, bias: float = 0.0, lag: int = 13) -> tuple[np.ndarray, np.ndarray]:
+    """Two open-loop agents under white inputs: agent 0's input acts ``lag`` steps late
+    (13: beyond the 8 lags of (L1)), agent 1's one step late; a ``bias`` on agent 0's
+    sensor from step 400."""
     r = np.random.default_rng(seed)
     u = r.standard_normal((700, 2))
     x = np.zeros((700, 2))
-    for k in range(13, 700):
-        x[k, 0] = 0.6 * x[k - 1, 0] + u[k - 13, 0]
+    for k in range(lag, 700):
+        x[k, 0] = 0.6 * x[k - 1, 0] + u[k - lag, 0]
         x[k, 1] = 0.6 * x[k - 1, 1] + u[k - 1, 1]
     y = x + 0.05 * r.standard_normal((700, 2))
     y[400:, 0] += bias
@@ -532,18 +532,22 @@ def test_an_input_delay_beyond_the_lags_is_found_and_streamed(tmp_path: Path) ->
         calibrate([(np.hstack([u, u]), np.hstack([y, y]))], LFDParams(), 2, search_delay=True)
 
 
+def _csv(path: Path, u: np.ndarray, y: np.ndarray, ms: int = 10, names: str = "01") -> None:
+    """Two agents' u and y as a tidy CSV log, a step every ``ms`` ms, agents ``names``."""
+    rows = ["t_ns,agent,u,y"] + [
+        f"{k * ms * 1_000_000},{names[i]},{float(u[k, i])!r},{float(y[k, i])!r}"
+        for k in range(len(u))
+        for i in range(2)
+    ]
+    path.write_text("\n".join(rows) + "\n")
+
+
 def test_calibrate_command_says_the_input_delay(tmp_path: Path) -> None:
     """`mfdiag calibrate` on CSV logs of the dead-time plant writes the delay the library
     finds, says it on stderr and in --json; `replay --params` follows the delayed agent's
-    bias, and refuses the file on a log of another system."""
-
-    def csv(path: Path, u: np.ndarray, y: np.ndarray, ms: int = 10, names: str = "01") -> None:
-        rows = ["t_ns,agent,u,y"] + [
-            f"{k * ms * 1_000_000},{names[i]},{float(u[k, i])!r},{float(y[k, i])!r}"
-            for k in range(len(u))
-            for i in range(2)
-        ]
-        path.write_text("\n".join(rows) + "\n")
+    bias, and refuses the file on a log of another system. A delay at the most looked for
+    is said to be perhaps longer."""
+    csv = _csv
 
     runs = [_dead_time_runs(s) for s in (1, 2, 3)]
     for s, (u, y) in enumerate(runs):
@@ -589,6 +593,12 @@ def test_calibrate_command_says_the_input_delay(tmp_path: Path) -> None:
     code, _, err = _cli("calibrate", logs[0], str(tmp_path / "slow.csv"), "--out",
                         str(tmp_path / "mixed.toml"))  # fmt: skip
     assert code == 3 and "steps every 20 ms" in err and "every 10 ms" in err, err
+    for s in range(3):  # a dead time of 30 steps: d = 24 covers it, at the search's edge
+        csv(tmp_path / f"far{s}.csv", *_dead_time_runs(s + 1, lag=30))
+    far = [str(tmp_path / f"far{s}.csv") for s in range(3)]
+    code, _, err = _cli("calibrate", *far, "--out", str(tmp_path / "far.toml"))
+    assert code == 0 and load_params(tmp_path / "far.toml").monitor.lfd.delay == (24, 0), err
+    assert "agent(s) [0] at the most looked for, 24: their dead time may be longer" in err
 
 
 def test_runs_side_by_side_hold_the_calibration_period() -> None:

@@ -378,9 +378,14 @@ def calibrate(
     if summary["filled_messages"] and not quiet:
         typer.echo(f"mfdiag calibrate: note: {_filled_note(summary['filled_messages'])}", err=True)
     if any(summary["input_delay"]) and not quiet:
+        from mfdiag.pipeline.lfd import DMAX
+
+        edge = [i for i, d in enumerate(summary["input_delay"]) if d == DMAX]
+        more = (f"; agent(s) {edge} at the most looked for, {DMAX}: their dead time may be "
+                f"longer than the {DMAX + 8} steps LFD reaches" if edge else "")  # fmt: skip
         typer.echo(
             f"mfdiag calibrate: note: an input delay d per agent, {summary['input_delay']}: "
-            'LFD\'s input lags start at u(k-d-1) (docs/methods.md, "Input delay")',
+            f'LFD\'s input lags start at u(k-d-1) (docs/methods.md, "Input delay"){more}',
             err=True,
         )
     if as_json:
