@@ -245,19 +245,18 @@ def replay(
     opts = options or ReplayOptions()
     try:
         monitor = _monitor(source, opts)  # parameters that do not fit the log: no output
+        if opts.monitor_params.lfd.period_ns:  # nor a calibration of another rate
+            head, error = _read(source, PERIOD_STEPS + 1)
+            if error is None and len(head) > PERIOD_STEPS:
+                if (late := _period_error(source.path, [st.t_ns for st in head], opts)) is not None:
+                    raise late
     except LogError:
-        source.close()  # the reader's file: no step will be read
+        close = getattr(source.steps, "close", None)
+        if close is not None:
+            close()  # the steps read so far: the reader's file
+        source.close()  # and if none was
         raise
-    if opts.monitor_params.lfd.period_ns:  # a calibration of another rate: no output either
-        head, error = _read(source, PERIOD_STEPS + 1)
-        late = None
-        if error is None and len(head) > PERIOD_STEPS:
-            late = _period_error(source.path, [st.t_ns for st in head], opts)
-        if late is not None:
-            close = getattr(source.steps, "close", None)
-            if close is not None:
-                close()
-            raise late
+    if opts.monitor_params.lfd.period_ns:
         rest = source.steps if error is None else iter(())
         source = dataclasses.replace(source, steps=itertools.chain(_again(head, error), rest))
     background = opts.background_writer and BackgroundWriter.available()
