@@ -42,8 +42,12 @@ CALIBRATIONS = {"2 runs": (1, 2), "5 runs": (1, 2, 3, 4, 5)}
 HELD_OUT = tuple(range(10, 18))
 
 
-def write_log(path: Path, seed: int, steps: int, fault: str | None = None) -> None:
-    """One run of the fleet into an MCAP file, as another program would write it."""
+def write_log(path: Path, seed: int, steps: int, fault: str | None = None, delay: int = 2,
+              couple: float = 0.0, gains: tuple[float, float] = (0.8, 0.05)) -> None:  # fmt: skip
+    """One run of the fleet into an MCAP file, as another program would write it: the
+    input acting ``delay`` steps late (v(k-D) in x(k+1)), each state pulled by ``couple``
+    of its neighbours' (x_i(k+1) += c Σ_j (x_j - x_i)), a PI controller of ``gains``
+    (k_p, k_i). ``fault``: one of FAULTS, or of ``foreign_variants.py``'s KINDS."""
     from mcap.writer import Writer
 
     rng = np.random.default_rng(seed)
@@ -52,9 +56,10 @@ def write_log(path: Path, seed: int, steps: int, fault: str | None = None) -> No
     for i in range(N):
         adj[i, (i - 1) % N] = adj[i, (i + 1) % N] = 1.0
     pin = np.eye(N)[0]
-    x, v = np.zeros((N, 3)), np.zeros((N, 3))
-    integ, meas, stuck = np.zeros(N), np.zeros(N), math.nan
+    x, v = np.zeros((N, 3)), np.zeros((N, delay + 1))
+    integ, meas, stuck, held = np.zeros(N), np.zeros(N), math.nan, math.nan
     amp, freq, phase = rng.uniform(0.5, 1.5, 3), rng.uniform(0.002, 0.01, 3), rng.uniform(0, 6, 3)
+    kp, ki = gains
     with open(path, "wb") as f:
         w = Writer(f)
         w.start()
@@ -65,25 +70,41 @@ def write_log(path: Path, seed: int, steps: int, fault: str | None = None) -> No
             ref = float(np.sum(amp * np.sin(2 * math.pi * freq * k + phase)))
             ref += 0.5 * ((k // 400) % 2)
             e = adj @ meas - adj.sum(axis=1) * meas + pin * (ref - meas)
-            integ = np.clip(integ + 0.05 * e, -5, 5)
-            u = np.clip(0.8 * e + integ, -3, 3)
+            integ = np.clip(integ + ki * e, -5, 5)
+            u = np.clip(kp * e + integ, -3, 3)
             on = fault is not None and k >= ONSET
             active = on and (fault != "intermittent" or (k // 100) % 2 == 0)
-            u_eff = u.copy()
+            u_eff, g = u.copy(), gain.copy()
             if active and fault == "act_bias":
                 u_eff[AGENT] += 0.4
             if active and fault == "act_loss":
                 u_eff[AGENT] *= 0.5
+            if active and fault == "act_stuck":
+                held = u_eff[AGENT] if math.isnan(held) else held
+                u_eff[AGENT] = held
+            if active and fault == "plant_gain":
+                g[AGENT] *= 0.7
             v = np.roll(v, 1, axis=1)
-            v[:, 0] = gain * np.tanh(u_eff)
-            x_next = 0.85 * x[:, 0] + 0.1 * x[:, 1] + 0.25 * v[:, 2]
+            v[:, 0] = g * np.tanh(u_eff)
+            x_next = 0.85 * x[:, 0] + 0.1 * x[:, 1] + 0.25 * v[:, delay]
+            if couple:
+                x_next += couple * (adj @ x[:, 0] - adj.sum(axis=1) * x[:, 0])
             x = np.roll(x, 1, axis=1)
             x[:, 0] = x_next
-            meas = x[:, 0] + 0.05 * x[:, 0] ** 2 + 0.01 * rng.standard_normal(N)
+            noise = 0.01 * rng.standard_normal(N)
+            if active and fault == "sens_noise":
+                noise[AGENT] *= 5
+            meas = x[:, 0] + 0.05 * x[:, 0] ** 2 + noise
             if active and fault in ("sens_bias", "intermittent"):
                 meas[AGENT] += 0.3
             if active and fault == "sens_drift":
                 meas[AGENT] += 0.002 * (k - ONSET)
+            if active and fault == "sens_gain":
+                meas[AGENT] *= 1.2
+            if active and fault == "sens_osc":
+                meas[AGENT] += 0.1 * math.sin(2 * math.pi * k / 50)
+            if active and fault == "spikes" and rng.random() < 0.02:
+                meas[AGENT] += 0.5
             if on and fault == "stuck":
                 stuck = meas[AGENT] if math.isnan(stuck) else stuck
                 meas[AGENT] = stuck

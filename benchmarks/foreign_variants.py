@@ -30,83 +30,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import tempfile
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from foreign_fleet import AGENT, ONSET, N, mapping_text, mfdiag, replay
+from foreign_fleet import AGENT, ONSET, N, mapping_text, mfdiag, replay, write_log
 
 VARIANTS = {"delay2": (2, 0.0), "delay12": (12, 0.0), "coupled": (2, 0.08)}
+#: the variants' PI controller (k_p, k_i): slower than foreign_fleet.py's, for the dead time
+SLOW = (0.5, 0.03)
 FAULTS = ("sens_bias", "act_bias")
 KINDS = ("sens_gain", "sens_osc", "act_stuck", "sens_noise", "plant_gain", "spikes")
-
-
-def write_log(path: Path, seed: int, steps: int, fault: str | None = None, delay: int = 2,
-              couple: float = 0.0, gains: tuple[float, float] = (0.5, 0.03)) -> None:  # fmt: skip
-    """One run of the fleet into an MCAP file, as another program would write it."""
-    from mcap.writer import Writer
-
-    rng = np.random.default_rng(seed)
-    gain = 1.0 + 0.2 * np.random.default_rng(99).standard_normal(N)  # the system's own
-    adj = np.zeros((N, N))
-    for i in range(N):
-        adj[i, (i - 1) % N] = adj[i, (i + 1) % N] = 1.0
-    pin = np.eye(N)[0]
-    x, v = np.zeros((N, 3)), np.zeros((N, delay + 1))
-    integ, meas, held = np.zeros(N), np.zeros(N), math.nan
-    amp, freq, phase = rng.uniform(0.5, 1.5, 3), rng.uniform(0.002, 0.01, 3), rng.uniform(0, 6, 3)
-    kp, ki = gains
-    with open(path, "wb") as f:
-        w = Writer(f)
-        w.start()
-        schema = w.register_schema("State", "jsonschema", b'{"type": "object"}')
-        robots = [w.register_channel(f"/robot{i}/state", "json", schema) for i in range(N)]
-        leader = w.register_channel("/leader", "json", schema)
-        for k in range(steps):
-            ref = float(np.sum(amp * np.sin(2 * math.pi * freq * k + phase)))
-            ref += 0.5 * ((k // 400) % 2)
-            e = adj @ meas - adj.sum(axis=1) * meas + pin * (ref - meas)
-            integ = np.clip(integ + ki * e, -5, 5)
-            u = np.clip(kp * e + integ, -3, 3)
-            on = fault is not None and k >= ONSET
-            u_eff, g = u.copy(), gain.copy()
-            if on and fault == "act_bias":
-                u_eff[AGENT] += 0.4
-            if on and fault == "act_stuck":
-                held = u_eff[AGENT] if math.isnan(held) else held
-                u_eff[AGENT] = held
-            if on and fault == "plant_gain":
-                g[AGENT] *= 0.7
-            v = np.roll(v, 1, axis=1)
-            v[:, 0] = g * np.tanh(u_eff)
-            xc = x[:, 0]
-            x_next = 0.85 * xc + 0.1 * x[:, 1] + 0.25 * v[:, delay]
-            x_next += couple * (adj @ xc - adj.sum(axis=1) * xc)
-            x = np.roll(x, 1, axis=1)
-            x[:, 0] = x_next
-            noise = 0.01 * rng.standard_normal(N)
-            if on and fault == "sens_noise":
-                noise[AGENT] *= 5
-            meas = x[:, 0] + 0.05 * x[:, 0] ** 2 + noise
-            if on and fault == "sens_bias":
-                meas[AGENT] += 0.3
-            if on and fault == "sens_gain":
-                meas[AGENT] *= 1.2
-            if on and fault == "sens_osc":
-                meas[AGENT] += 0.1 * math.sin(2 * math.pi * k / 50)
-            if on and fault == "spikes" and rng.random() < 0.02:
-                meas[AGENT] += 0.5
-            t = 1_700_000_000_000_000_000 + k * 50_000_000 + int(rng.integers(0, 2_000_000))
-            for i in range(N):
-                msg = {"cmd": float(u[i]), "meas": float(meas[i]),
-                       "fault_flag": bool(i == AGENT and on)}  # fmt: skip
-                w.add_message(robots[i], t, json.dumps(msg).encode(), t)
-            w.add_message(leader, t, json.dumps({"position": ref}).encode(), t)
-        w.finish()
 
 
 def per_agent_alarms(out: Path) -> list[float]:
@@ -155,10 +90,9 @@ def main() -> None:
     print(f"{N} agents, {args.steps} steps a run, 5 calibration runs, faults on agent {AGENT} "
           f"from step {ONSET}; LFD, far 0.001")  # fmt: skip
     for name, (delay, couple) in VARIANTS.items():
-        run(d / name, name, args.steps, FAULTS, delay=delay, couple=couple)
+        run(d / name, name, args.steps, FAULTS, delay=delay, couple=couple, gains=SLOW)
     if args.kinds:  # foreign_fleet.py's own controller
-        run(d / "kinds", "delay2, foreign_fleet.py's controller", args.steps, KINDS,
-            gains=(0.8, 0.05))  # fmt: skip
+        run(d / "kinds", "delay2, foreign_fleet.py's controller", args.steps, KINDS)
     print(f"\n(logs in {d})")
 
 
