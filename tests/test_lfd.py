@@ -547,11 +547,9 @@ def test_calibrate_command_says_the_input_delay(tmp_path: Path) -> None:
     finds, says it on stderr and in --json; `replay --params` follows the delayed agent's
     bias, and refuses the file on a log of another system. A delay at the most looked for
     is said to be perhaps longer."""
-    csv = _csv
-
     runs = [_dead_time_runs(s) for s in (1, 2, 3)]
     for s, (u, y) in enumerate(runs):
-        csv(tmp_path / f"h{s}.csv", u, y)
+        _csv(tmp_path / f"h{s}.csv", u, y)
     out = tmp_path / "calib.toml"
     logs = [str(tmp_path / f"h{s}.csv") for s in range(3)]
     code, text, err = _cli("calibrate", *logs, "--out", str(out), "--json")
@@ -560,7 +558,7 @@ def test_calibrate_command_says_the_input_delay(tmp_path: Path) -> None:
     assert load_params(out).monitor.lfd.delay == want and want[0] > 0
     assert json.loads(text)["input_delay"] == list(want)
     assert f"input delay d per agent, {list(want)}" in err
-    csv(tmp_path / "f.csv", *_dead_time_runs(7, bias=0.5))
+    _csv(tmp_path / "f.csv", *_dead_time_runs(7, bias=0.5))
     code, _, err = _cli("replay", str(tmp_path / "f.csv"), "--params", str(out), "--quiet",
                         "--out", str(tmp_path / "rep"))  # fmt: skip
     assert code == 0, err
@@ -585,7 +583,7 @@ def test_calibrate_command_says_the_input_delay(tmp_path: Path) -> None:
          ("--mapping", str(tmp_path / "swap.toml"))),
         ("other", {"names": "ab"}, "its agents are ['a', 'b'], the calibration's ['0', '1']:", ()),
     ):  # fmt: skip
-        csv(tmp_path / f"{name}.csv", *_dead_time_runs(8), **kw)
+        _csv(tmp_path / f"{name}.csv", *_dead_time_runs(8), **kw)
         code, _, err = _cli("replay", str(tmp_path / f"{name}.csv"), "--params", str(out),
                             "--quiet", "--out", str(tmp_path / name), *more)  # fmt: skip
         assert code == 3 and len(err.strip().splitlines()) == 1 and what in err, (name, err)
@@ -594,7 +592,7 @@ def test_calibrate_command_says_the_input_delay(tmp_path: Path) -> None:
                         str(tmp_path / "mixed.toml"))  # fmt: skip
     assert code == 3 and "steps every 20 ms" in err and "every 10 ms" in err, err
     for s in range(3):  # a dead time of 30 steps: d = 24 covers it, at the search's edge
-        csv(tmp_path / f"far{s}.csv", *_dead_time_runs(s + 1, lag=30))
+        _csv(tmp_path / f"far{s}.csv", *_dead_time_runs(s + 1, lag=30))
     far = [str(tmp_path / f"far{s}.csv") for s in range(3)]
     code, _, err = _cli("calibrate", *far, "--out", str(tmp_path / "far.toml"))
     assert code == 0 and load_params(tmp_path / "far.toml").monitor.lfd.delay == (24, 0), err
