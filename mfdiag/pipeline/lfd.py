@@ -238,12 +238,11 @@ class LFDParams:
         """This calibration repeated for ``systems`` copies of its system side by side."""
         if systems == 1 or not self.calibrated:
             return self
-        fields = (*_CALIBRATION, "delay", "agents")
-        return replace(self, **{k: getattr(self, k) * systems for k in fields})
+        return replace(self, **{k: getattr(self, k) * systems for k in _PER_AGENT})
 
     def uncalibrated(self) -> LFDParams:
         """These settings without the calibration."""
-        empty: dict[str, Any] = {k: () for k in (*_CALIBRATION, "delay", "agents")}
+        empty: dict[str, Any] = {k: () for k in _PER_AGENT}
         return replace(self, period_ns=0, **empty)
 
     @property
@@ -263,9 +262,11 @@ def same_period(a: int, b: int) -> bool:
     return not a or not b or abs(a - b) <= PERIOD_TOLERANCE * max(a, b)
 
 
-#: the fields of a calibration with one entry per agent (``delay`` may also be empty)
+#: the fields of a calibration with one entry per agent
 _CALIBRATION = ("structure", "coef", "u_low", "u_high", "y_low", "y_high", "scale",
                 "sim_scale", "channel_scale", "threshold")  # fmt: skip
+#: and those with one per agent or none
+_PER_AGENT = (*_CALIBRATION, "delay", "agents")
 
 
 @dataclass(slots=True)
@@ -507,26 +508,25 @@ def input_delays(runs: Sequence[tuple[Array, Array]], skip: int) -> NDArray[np.i
     start = LMAX + reach  # the rows every candidate delay has lags for
     linear = np.isin(np.array(TERMS), ("1", *(f"x{j}" for j in (1, 2, 3)),
                                        *(f"u{j}" for j in range(1, LMAX + 1))))  # fmt: skip
-    segs = [(np.ascontiguousarray(u[skip:].T), np.ascontiguousarray(y[skip:].T)) for u, y in runs]
-    u_all = np.concatenate([u for u, _ in segs], axis=1)
-    y_all = np.concatenate([y for _, y in segs], axis=1)
-    rng = np.column_stack([u_all.min(axis=1), u_all.max(axis=1), y_all.min(axis=1),
-                           y_all.max(axis=1)])  # fmt: skip
+    segs = [(u[skip:], y[skip:]) for u, y in runs]  # (K, M)
+    u_all = np.concatenate([u for u, _ in segs])
+    y_all = np.concatenate([y for _, y in segs])
+    rng = np.column_stack([u_all.min(axis=0), u_all.max(axis=0), y_all.min(axis=0),
+                           y_all.max(axis=0)])  # fmt: skip
     lo, hi, ylo, yhi = (v[:, None] for v in rng.T)
+    # agent-first (M, K) from the first row every candidate has lags for, on: y, its lags
+    ys = [np.ascontiguousarray(y[start - LMAX :].T) for _, y in segs]
+    y_lags = [lag_matrix(y)[:XMAX, :, LMAX:] for y in ys]
     losses = []
     for d in range(reach + 1):
-        shifted = []
-        for u, _ in segs:
-            ud = np.zeros_like(u)
-            ud[:, d:] = u[:, : u.shape[1] - d]
-            shifted.append(ud[:, start - LMAX :])
-        data = [(ud, y[:, start - LMAX :]) for ud, (_, y) in zip(shifted, segs, strict=True)]
-        parts = [moments(phi(lag_matrix(y)[:XMAX, :, LMAX:], lag_matrix(ud)[:, :, LMAX:],
-                             lo, hi, ylo, yhi), y[:, LMAX:]) for ud, y in data]  # fmt: skip
+        us = [np.ascontiguousarray(delayed(u, np.full(m, d))[start - LMAX :].T) for u, _ in segs]
+        parts = [moments(phi(x, lag_matrix(u)[:, :, LMAX:], lo, hi, ylo, yhi), y[:, LMAX:])
+                 for x, u, y in zip(y_lags, us, ys, strict=True)]  # fmt: skip
         model = np.zeros((m, _jit().MODEL))
         model[:, : len(TERMS)] = fit(combine(parts), linear)
         model[:, _jit().ULO : _jit().YHI + 1] = rng
-        err = np.concatenate([_jit().simulate(model, ud, y) for ud, y in data], axis=1)
+        err = np.concatenate([_jit().simulate(model, u, y) for u, y in zip(us, ys, strict=True)],
+                             axis=1)  # fmt: skip
         loss = (err * err).mean(axis=1)
         losses.append(np.where(np.isfinite(loss), loss, np.inf))
     loss = np.array(losses)  # (d, M)

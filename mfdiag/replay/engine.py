@@ -548,8 +548,9 @@ def _replay_runs(
     sources' steps."""
     results: dict[int, ReplayResult] = {}
     groups: dict[tuple[int, int, bool], dict[int, Run]] = {}  # by size: run id -> run
+    checked = bool(opts.monitor_params.lfd.period_ns)  # a calibration's period
     for r, run in enumerate(runs):
-        head = [] if run is None else run.t_ns[: PERIOD_STEPS + 1].tolist()
+        head = [] if run is None or not checked else run.t_ns[: PERIOD_STEPS + 1].tolist()
         if len(head) > PERIOD_STEPS and _period_error(sources[r].path, head, opts) is not None:
             continue  # alone, where it stops and says so
         if run is not None and len(run.t_ns):
