@@ -37,7 +37,7 @@ from mfdiag.datasets.generate import (
 )
 from mfdiag.logs import Source
 from mfdiag.replay.engine import ReplayOptions, Run, replay_runs
-from mfdiag.replay.outputs import Block, estimate_columns
+from mfdiag.replay.outputs import ESTIMATE_DICTIONARY, Block, estimate_columns
 
 __all__ = ["DamagedDataset", "diagnose_dataset"]
 
@@ -125,7 +125,8 @@ def run_file(
                           **{f: np.concatenate([c[f] for c in est]) for f in est[0]}})  # fmt: skip
         (out / name).parent.mkdir(parents=True, exist_ok=True)
         with atomic(out / name) as tmp:
-            pq.write_table(t, tmp, compression="zstd", use_dictionary=["scenario_id"],
+            pq.write_table(t, tmp, compression="zstd",
+                           use_dictionary=["scenario_id", *ESTIMATE_DICTIONARY],
                            write_page_checksum=True)  # fmt: skip
         files.append({"path": str(name), "rows": t.num_rows, "sha256": sha256_of(out / name)})
     marker = {"task": _task(entry), "files": files, "metrics": rows}

@@ -213,6 +213,34 @@ def test_alarm_episodes_do_not_depend_on_blocks(tmp_path: Path, n: int) -> None:
         assert t == 10 * (k if raised else k + OFF_DELAY - 1)
 
 
+def test_diagnosis_messages_are_json_of_the_rows(tmp_path: Path) -> None:
+    """Each diagnosis.mcap message is the JSON of its step's rows as lists (the writer
+    hands orjson the arrays, not lists): the same bytes, so every double reads back."""
+    from mfdiag.logs.records import dump_message
+
+    rng = np.random.default_rng(5)
+    m, n = 9, 5
+    res = rng.normal(size=(m, n)) * 10.0 ** rng.integers(-300, 300, (m, n))
+    res[0] = [0.0, -0.0, 5e-324, 1.7976931348623157e308, 0.1]
+    alarm = rng.random((m, n)) < 0.5
+    b = {"k": np.arange(m), "t_ns": np.arange(m) * 10, "threshold": rng.random(m),
+         "ready": rng.random(m) < 0.5, "residual": res, "alarm": alarm,
+         "fault_estimate": np.where(alarm, res, 0.0)}  # fmt: skip
+    w = DiagnosisWriter(tmp_path, n, "lfd", {})
+    w.write(b)
+    w.close()
+    with open(tmp_path / "diagnosis.mcap", "rb") as f:
+        data = [msg.data for _, _, msg in
+                make_reader(f).iter_messages(topics=["/mfdiag/diagnosis"])]  # fmt: skip
+    assert len(data) == m
+    for i, got in enumerate(data):
+        row = {"k": i, "residual": res[i].tolist(), "threshold": float(b["threshold"][i]),
+               "alarm": alarm[i].tolist(), "fault_estimate": b["fault_estimate"][i].tolist(),
+               "ready": bool(b["ready"][i])}  # fmt: skip
+        assert got == dump_message(row)
+        assert json.loads(got)["residual"] == res[i].tolist()
+
+
 def test_start_end_window(logdir: Path, tmp_path: Path) -> None:
     res = replay(
         open_log(logdir / "log.mcap"),

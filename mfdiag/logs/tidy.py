@@ -418,9 +418,12 @@ def _tidy_check(
         "--time-unit s)"))  # fmt: skip
     n_ok = min([g for g, _ in problems], default=len(starts))
     m = int(starts[n_ok]) if n_ok < len(starts) else len(t)
-    gid = np.repeat(np.arange(n_ok), n)
-    order = np.lexsort((_rank(labels, rows["agent"][:m]), gid))
-    shaped = {c: v[:m][order].reshape(n_ok, n) for c, v in rows.items()}
+    if (rows["agent"][:m].reshape(n_ok, n) == labels).all():  # in agent order (mfdiag's)
+        shaped = {c: v[:m].reshape(n_ok, n) for c, v in rows.items()}
+    else:  # each step's rows sorted into the order of labels
+        gid = np.repeat(np.arange(n_ok), n)
+        order = np.lexsort((_rank(labels, rows["agent"][:m]), gid))
+        shaped = {c: v[:m][order].reshape(n_ok, n) for c, v in rows.items()}
     first(
         ~(shaped["agent"] == labels).all(axis=1),
         lambda g: (

@@ -61,6 +61,12 @@ DIAGNOSIS_SCHEMA = {
     },
 }
 
+#: the columns of estimates.parquet dictionary-encoded: those that repeat (a step's k, t_ns
+#: and threshold over its agents, the agent over steps). The others (residual, F̂, the
+#: flags) are written plain: with pyarrow's default, every column a dictionary first, 2 M
+#: rows of N = 1,000 took 0.32 s against 0.18 s, into a larger file (a scratch timing)
+ESTIMATE_DICTIONARY = ["k", "t_ns", "agent", "threshold"]
+
 #: steps an agent's alarm must stay off before diagnosis.mcap says its episode cleared
 OFF_DELAY = 10
 
@@ -124,8 +130,9 @@ class DiagnosisWriter:
         self.tmp = {name: out / f"{name}.tmp" for name in DIAGNOSIS_FILES}
         # page CRCs, verified by every reader that asks (pyarrow: page_checksum_verification)
         self.est_pq = pq.ParquetWriter(
-            self.tmp["estimates.parquet"], self.est_schema, write_page_checksum=True
-        )
+            self.tmp["estimates.parquet"], self.est_schema, write_page_checksum=True,
+            use_dictionary=ESTIMATE_DICTIONARY,
+        )  # fmt: skip
         self.alarm_pq = pq.ParquetWriter(
             self.tmp["alarms.parquet"], self.alarm_schema, write_page_checksum=True
         )
@@ -173,8 +180,11 @@ class DiagnosisWriter:
         # MCAP: one diagnosis message per step, then that step's alarm episode messages
         ks, ts = b["k"].tolist(), b["t_ns"].tolist()
         thr, rdy = b["threshold"].tolist(), b["ready"].tolist()
-        res, al, est = b["residual"].tolist(), alarm.tolist(), b["fault_estimate"].tolist()
-        logs = self._episodes(rows.tolist(), agents.tolist(), ks, ts, res, al, thr)
+        on, r_at = alarm[rows, agents].tolist(), b["residual"][rows, agents].tolist()
+        logs = self._episodes(rows.tolist(), agents.tolist(), ks, ts, on, r_at, thr)
+        # the rows go to orjson as arrays: the same bytes as their lists, without the lists
+        res, est = np.ascontiguousarray(b["residual"]), np.ascontiguousarray(b["fault_estimate"])
+        al = np.ascontiguousarray(alarm)
         dumps, add, diag = dump_message, self.mcap.add_message, self.diag_ch
         for i in range(m):
             msg = {"k": ks[i], "residual": res[i], "threshold": thr[i], "alarm": al[i],
@@ -189,14 +199,15 @@ class DiagnosisWriter:
         agents: list[int],
         ks: list[int],
         ts: list[int],
-        res: list[list[float]],
-        al: list[list[bool]],
+        on: list[bool],
+        r_at: list[float],
         thr: list[float],
     ) -> dict[int, list[dict[str, Any]]]:
         """The foxglove.Log messages of a block, by row: one "raised" when an agent's alarm
         episode opens and one "cleared" once its alarm has stayed off for ``off_delay``
         steps (ISA-18.2's off-delay), so a flickering alarm is one episode, not a message
-        per threshold crossing (alarms.parquet keeps every crossing)."""
+        per threshold crossing (alarms.parquet keeps every crossing). ``rows``, ``agents``:
+        where an agent's flag changed, in row order; ``on``, ``r_at``: its flag and r there."""
         out: dict[int, list[dict[str, Any]]] = {}
         pending = self._clearing
 
@@ -215,17 +226,15 @@ class DiagnosisWriter:
                 )
 
         last = -1
-        for r, a in zip(rows, agents, strict=True):  # row by row
+        for r, a, raised, res in zip(rows, agents, on, r_at, strict=True):  # row by row
             if r != last:  # a clear due at row r may still be taken back by a rise at r
                 expire(r - 1)
                 last = r
-            if al[r][a]:
+            if raised:
                 if pending.pop(a, None) is None:  # a new episode (not one flickering back)
-                    out.setdefault(r, []).append(
-                        self._log(ks[r], ts[r], a, True, res[r][a], thr[r])
-                    )
+                    out.setdefault(r, []).append(self._log(ks[r], ts[r], a, True, res, thr[r]))
             else:
-                pending[a] = (ks[r], ts[r], abs(res[r][a]), thr[r])
+                pending[a] = (ks[r], ts[r], abs(res), thr[r])
                 pending.move_to_end(a)  # the newest clear last
         expire(len(ks) - 1)
         for row in out.values():  # several agents in one row: in agent order
