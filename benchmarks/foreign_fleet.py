@@ -19,7 +19,8 @@ that came near a step beyond the calibration's range (metrics.json ``envelope``)
 calibrated online instead; then LFD's figures (5-run calibration) on copies of the same
 logs with a fraction ``--lose`` of the robots' messages removed at random, as a lossy link
 would (docs/files.md: lost messages are filled), and with one robot silent for 200
-steps (an outage: LFD restarts after it). Prints figures; asserts nothing.
+steps (its messages stopped: the others go on, LFD restarts it when it is back). Prints
+figures; asserts nothing.
 """
 
 from __future__ import annotations
@@ -247,8 +248,10 @@ def main() -> None:
     lose(d / "healthy10.mcap", outage, 0.0, seed=0, outage="/robot3/state")
     m = replay(outage, d / "mapping.toml", calib, "lfd", d / "r")
     print(f"\nan outage: robot 3 silent over steps 1,000-1,199 of healthy10: {m['steps']} "
-          f"steps diagnosed, {m['gaps']} gap, LFD (5 runs) false-alarm rate "
-          f"{m['methods']['lfd']['false_alarm_rate']:.4f}")  # fmt: skip
+          f"steps diagnosed, {m['gaps']} gaps, {m['silent_samples']} agent-samples silent "
+          f"(not diagnosed), LFD (5 runs) false-alarm rate "
+          f"{m['methods']['lfd']['false_alarm_rate']:.4f}, {m['methods']['lfd']['alarm_samples']} "
+          "alarm samples")  # fmt: skip
     print(f"\n(logs in {d})")
 
 

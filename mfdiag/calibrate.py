@@ -59,6 +59,9 @@ class Healthy:
     """The agents' labels in agent order (empty: 0 … N-1)."""
     period_ns: int
     """The median interval between its steps (0 if it has one step)."""
+    silent_steps: int = 0
+    """Steps left out because an agent was silent (its messages stopped): no stretch spans
+    them."""
 
 
 def read_healthy(
@@ -71,6 +74,7 @@ def read_healthy(
     ys: list[np.ndarray] = []
     ts: list[int] = []
     cuts = [0]  # where each stretch starts
+    silent, cut = 0, False
     try:
         source = open_log(path, mapping)
         try:
@@ -81,8 +85,12 @@ def read_healthy(
                         f"{path}: step {step.k}: the log's ground truth flags a fault on "
                         f"agent(s) {agents}; calibrate on logs of normal operation only"
                     )
-                if step.gap:
+                if step.silent is not None:  # an agent's messages stopped: its values are
+                    silent, cut = silent + 1, True  # held ones, not data; a stretch ends
+                    continue
+                if step.gap or (cut and len(us) > cuts[-1]):
                     cuts.append(len(us))
+                cut = False
                 us.append(step.u)
                 ys.append(step.y)
                 ts.append(step.t_ns)
@@ -102,7 +110,7 @@ def read_healthy(
     steps = np.concatenate([np.diff(t[a:b]) for a, b in itertools.pairwise(bounds)])
     period = int(np.median(steps)) if len(steps) else 0
     return Healthy([(u[a:b], y[a:b]) for a, b in itertools.pairwise(bounds)], source.topology,
-                   source.labels, period)  # fmt: skip
+                   source.labels, period, silent)  # fmt: skip
 
 
 def calibrate_monitor(
@@ -181,6 +189,7 @@ def calibrate_logs(
         "filled_messages": sum(f for _, f in dropped),
         "gaps": gaps,
         "steps_left_out": left_out,
+        "silent_steps": sum(log.silent_steps for log in logs),
         "period_ns": logs[0].period_ns,
         "agents": list(logs[0].labels),
     }

@@ -180,8 +180,8 @@ def test_compiled_step_predicts_as_the_calibration_does() -> None:
         part = st[agents].copy()  # the step pushes the lags along
         m = part.shape[0]
         o, a = out[:, :m].copy(), alarm[:m].copy()
-        jit.step(part, np.ascontiguousarray(model[agents]), np.zeros(m), np.zeros(m), True,
-                 _constants(LFDParams()), o, a)  # fmt: skip
+        jit.step(part, np.ascontiguousarray(model[agents]), np.zeros(m), np.zeros(m),
+                 np.ones(m, dtype=bool), _constants(LFDParams()), o, a)  # fmt: skip
         assert np.array_equal(o[1], -expected[agents])  # d = y - ŷ with y = 0
 
 
@@ -272,7 +272,7 @@ def test_cleared_alarm_restarts_the_evidence_at_zero() -> None:
     model[0, [jit.S, jit.S_SIM, jit.Q, jit.Q + 1, jit.Q + 2, jit.H]] = 1.0, 1.0, 1, 1, 1, 5.0
     out, alarm = np.empty((3, 1)), np.empty(1, dtype=bool)
     zero = np.zeros(1)
-    jit.step(st, model, zero, zero, True, _constants(LFDParams()), out, alarm)
+    jit.step(st, model, zero, zero, np.ones(1, dtype=bool), _constants(LFDParams()), out, alarm)
     assert not alarm[0] and st[0, jit.ON] == 0.0 and st[0, jit.M] == 0.0 and st[0, jit.E] == 0.0
     assert out[0, 0] > 1.0  # the EWMAs before the restart were still above h
     fresh = lfd_init(LFDParams(), 1).lanes

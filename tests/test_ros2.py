@@ -18,6 +18,7 @@ from mfdiag.logs import LogError, Mapping, open_log
 from mfdiag.replay.engine import ReplayOptions, replay
 
 PAIR = ReplayOptions(detector="mf-dsmo", estimator="mf-dfosme")
+LFD = ReplayOptions()  # the default pair: lfd, lfd
 PERIOD_NS = 100_000_000
 TIME = """
 ================================================================================
@@ -202,12 +203,12 @@ def test_lost_messages_are_filled_in_time_and_counted(
     run: dict[str, np.ndarray], tmp_path: Path
 ) -> None:
     """Lost messages: agent 1's of step 50; agent 0's of step 120 and agent 2's of 121; agent
-    2's of steps 200-202; agent 1's of 300-305, more than MAX_WAIT = 4 steps (an outage).
-    Without a tolerance: exit 4 ("missing samples"). With one, each lost u and y is
-    interpolated in time between the agent's samples before and after; the outage's six
-    steps are dropped, not interpolated across (their 12 messages counted), and the step
-    after it says so (``gap``: the monitor restarts there); every other value is the
-    log's."""
+    2's of steps 200-202; agent 1's of 300-305, more than MAX_WAIT = 4 steps (its messages
+    stopped). Without a tolerance: exit 4 ("missing samples"). With one, each lost u and y
+    is interpolated in time between the agent's samples before and after; agent 1 is silent
+    at steps 300-305, not interpolated across: the other agents' steps go on, its values
+    are held at step 299's and it is not diagnosed there (nor, LFD refilling its lags,
+    for 8 steps after); every other value is the log's."""
     from mfdiag.logs.assemble import MAX_WAIT
 
     assert MAX_WAIT == 4
@@ -219,25 +220,41 @@ def test_lost_messages_are_filled_in_time_and_counted(
     assert res.error is not None and res.error.exit_code == 4 and res.steps == 0
     mapping = Mapping(**AGENTS, tolerance=1e-4)
     steps = list(open_log(log, mapping).steps)
-    kept = [k for k in range(400) if not 300 <= k <= 305]
-    assert len(steps) == len(kept)
-    t = {k: st.t_ns for k, st in zip(kept, steps, strict=True)}
-    for k, st in zip(kept, steps, strict=True):
+    assert [st.k for st in steps] == list(range(400))
+    silent = {k for k, st in enumerate(steps) if st.silent is not None}
+    assert silent == set(range(300, 306))
+    assert all(steps[k].silent.tolist() == [False, True, False] for k in silent)  # type: ignore[union-attr]
+    t = {k: st.t_ns for k, st in enumerate(steps)}
+    for k, st in enumerate(steps):
         for i in range(3):
             if (k, i) not in lost:
                 assert (st.u[i], st.y[i]) == (run["u"][k, i], run["y"][k, i])
                 continue
-            k0 = max(j for j in kept if j < k and (j, i) not in lost)
-            k1 = min(j for j in kept if j > k and (j, i) not in lost)
+            if k in silent:  # held, not interpolated
+                assert (st.u[i], st.y[i]) == (run["u"][299, i], run["y"][299, i])
+                continue
+            k0 = max(j for j in range(k) if (j, i) not in lost)
+            k1 = min(j for j in range(k + 1, 400) if (j, i) not in lost)
             w = (t[k] - t[k0]) / (t[k1] - t[k0])
             for f in ("u", "y"):
                 v0, v1 = run[f][k0, i], run[f][k1, i]
                 np.testing.assert_allclose(getattr(st, f)[i], v0 + (v1 - v0) * w, rtol=1e-12)
-    assert [k for k, st in zip(kept, steps, strict=True) if st.gap] == [306]  # after the outage
-    res = replay(open_log(log, mapping), tmp_path / "tol", PAIR)
-    assert res.error is None and res.steps == 394
-    assert (res.metrics["unaligned_messages"], res.metrics["filled_messages"]) == (12, 6)
-    assert res.metrics["gaps"] == 1
+    assert not any(st.gap for st in steps)
+    from mfdiag.calibrate import read_healthy  # a calibration leaves the silent steps out
+
+    healthy = read_healthy(log, mapping)
+    assert [len(u) for u, _ in healthy.stretches] == [300, 94] and healthy.silent_steps == 6
+    assert np.array_equal(healthy.stretches[1][1], run["y"][306:])
+    res = replay(open_log(log, mapping), tmp_path / "tol", LFD)
+    assert res.error is None and res.steps == 400
+    assert (res.metrics["unaligned_messages"], res.metrics["filled_messages"]) == (0, 6)
+    assert (res.metrics["gaps"], res.metrics["silent_samples"]) == (0, 6)
+    est = pd.read_parquet(tmp_path / "tol" / "estimates.parquet")
+    off = est[(est.agent == 1) & ~est.ready].k.tolist()
+    # silent, then refilling LFD's 8 lags on its own after it is back; the others go on
+    assert off[-14:] == list(range(300, 314))
+    assert est[(est.agent != 1) & est.k.between(300, 313)].ready.all()
+    assert not est[~est.ready].alarm.any()
 
 
 def test_a_tolerance_of_half_the_period_is_refused(
@@ -364,13 +381,81 @@ def test_a_repeated_message_within_the_tolerance_opens_a_new_step(
     _same_diagnoses(tmp_path / "t", tmp_path / "pq")
 
 
-def test_a_lost_message_at_either_end_of_the_log_drops_its_step(
+def test_a_fleet_with_lost_messages_goes_on_at_every_step(tmp_path: Path) -> None:
+    """60 robots on their own topics, 2 % of their messages lost at random, and robot 7
+    silent over steps 250-279: a step with every robot's message is rare (0.98⁶⁰ = 0.3),
+    yet every step is assembled, each lost value interpolated, robot 7 silent (held,
+    not diagnosed, and refilling LFD's lags for 8 steps after) while the others go on."""
+    from mcap.writer import Writer
+
+    n, k_n = 60, 400
+    rng = np.random.default_rng(4)
+    u = rng.standard_normal((k_n, n))
+    y = np.zeros((k_n, n))
+    for k in range(1, k_n):
+        y[k] = 0.6 * y[k - 1] + 0.5 * u[k - 1]
+    y += 0.02 * rng.standard_normal((k_n, n))
+    lost = rng.random((k_n, n)) < 0.02
+    lost[250:280, 7] = True
+    log = tmp_path / "fleet.mcap"
+    with open(log, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("AgentIO", "jsonschema", b"{}")
+        ch = [w.register_channel(f"/robot{i}/io", "json", sid) for i in range(n)]
+        for k in range(k_n):
+            for i in np.flatnonzero(~lost[k]).tolist():
+                t = k * PERIOD_NS + int(rng.integers(0, 50_000))
+                w.add_message(ch[i], t, json.dumps({"u": u[k, i], "y": y[k, i]}).encode(), t)
+        w.finish()
+    mapping = Mapping(u=tuple(f"/robot{i}/io:u" for i in range(n)),
+                      y=tuple(f"/robot{i}/io:y" for i in range(n)), tolerance=1e-4)  # fmt: skip
+    steps = list(open_log(log, mapping).steps)
+    assert [st.k for st in steps] == list(range(k_n)) and not any(st.gap for st in steps)
+    silent = {(st.k, int(i)) for st in steps if st.silent is not None
+              for i in np.flatnonzero(st.silent)}  # fmt: skip
+    edges = {(k, i) for k in (0, k_n - 1) for i in np.flatnonzero(lost[k]).tolist()}
+    assert silent == {(k, 7) for k in range(250, 280)} | edges
+    got_u = np.array([st.u for st in steps])
+    assert np.array_equal(got_u[~lost], u[~lost])  # every value the log has is its own
+    inner = lost.copy()
+    inner[[0, -1]], inner[250:280, 7] = False, False
+    assert 0 < inner.sum() and np.isfinite(got_u[inner]).all()  # the lost ones filled
+    res = replay(open_log(log, mapping), tmp_path / "r", LFD)
+    assert res.error is None and res.steps == k_n and res.metrics["gaps"] == 0
+    assert res.metrics["silent_samples"] == len(silent)
+    assert res.metrics["filled_messages"] == inner.sum()
+    est = pd.read_parquet(tmp_path / "r" / "estimates.parquet")
+    window = est[est.k.between(250, 287)]
+    assert not window[window.agent == 7].ready.any()
+    assert window[window.agent != 7].ready.all()
+
+
+def test_with_two_agents_a_lost_message_is_an_outage(
+    run: dict[str, np.ndarray], tmp_path: Path
+) -> None:
+    """Two agents, agent 1's message of step 10 lost: step 10 has half its fields, as every
+    step of a log would whose tolerance cannot group its two agents' messages, so it is
+    dropped as an outage (not filled), and the step after it says so."""
+    log = _json_log(tmp_path / "two.mcap", (
+        (i, k * PERIOD_NS + i, k * PERIOD_NS, {"u": float(run["u"][k, i]),
+                                                "y": float(run["y"][k, i])})
+        for k in range(30) for i in range(2) if (k, i) != (10, 1)
+    ))  # fmt: skip
+    two = Mapping(u=AGENTS["u"][:2], y=AGENTS["y"][:2], tolerance=1e-6)
+    steps = list(open_log(log, two).steps)
+    assert len(steps) == 29 and [st.k for st in steps if st.gap] == [10]
+    assert steps[10].t_ns == 11 * PERIOD_NS and all(st.silent is None for st in steps)
+
+
+def test_a_lost_message_at_either_end_of_the_log_makes_its_agent_silent_there(
     run: dict[str, np.ndarray], tmp_path: Path
 ) -> None:
     """Agent 1's message of step 0 (nothing before it to interpolate from) and agent 2's of
-    the last step (nothing after it): both steps are dropped and their messages counted;
-    the fill's rule keeps a flag's and a text's value before, rounds a step counter and
-    fills arrays element by element."""
+    the last step (nothing after it): those agents are silent at those steps (held values:
+    0 before a first one, else the last), not diagnosed there, and the other agents' steps
+    go on; the fill's rule keeps a flag's and a text's value before, rounds a step counter
+    and fills arrays element by element."""
     from mfdiag.logs.assemble import _between
 
     k_n = 30
@@ -379,9 +464,19 @@ def test_a_lost_message_at_either_end_of_the_log_drops_its_step(
                                                 "y": float(run["y"][k, i])})
         for k in range(k_n) for i in range(3) if (k, i) not in {(0, 1), (k_n - 1, 2)}
     ))  # fmt: skip
+    steps = list(open_log(log, Mapping(**AGENTS, tolerance=1e-6)).steps)
+    assert len(steps) == k_n
+    silent = [(st.k, np.flatnonzero(st.silent).tolist()) for st in steps if st.silent is not None]
+    assert silent == [(0, [1]), (k_n - 1, [2])]
+    assert (steps[0].u[1], steps[0].y[1]) == (0.0, 0.0)
+    assert (steps[-1].u[2], steps[-1].y[2]) == (run["u"][k_n - 2, 2], run["y"][k_n - 2, 2])
     res = replay(open_log(log, Mapping(**AGENTS, tolerance=1e-6)), tmp_path / "t", PAIR)
-    assert res.error is None and res.steps == k_n - 2
-    assert (res.metrics["unaligned_messages"], res.metrics["filled_messages"]) == (4, 0)
+    assert res.error is None and res.steps == k_n
+    assert (res.metrics["unaligned_messages"], res.metrics["filled_messages"]) == (0, 0)
+    assert res.metrics["silent_samples"] == 2
+    est = pd.read_parquet(tmp_path / "t" / "estimates.parquet")
+    off = est[~est.ready & (est.k > 0)][["k", "agent"]].values.tolist()
+    assert off == [[k_n - 1, 2]]  # step 0 is MF-DSMO's first: no agent is ready there
     assert _between(True, False, 0.5, False) is True and _between("a", "b", 0.9, False) == "a"
     assert _between(4, 6, 0.4, True) == 5 and _between(4, 6, 0.25, False) == 4.5
     assert _between([0.0, 1.0], [2.0, 3.0], 0.5, False) == [1.0, 2.0]
@@ -504,8 +599,8 @@ def test_a_tidy_log_whose_first_step_lost_a_row_needs_its_agents_named(
 ) -> None:
     """With a tolerance, a CSV whose first step lost agent 0's row: the agents found there
     are two, so agent 0's next row is refused (exit 4) with the way round, naming the agents
-    in the mapping; named, the first step (nothing before it to fill from) is dropped and
-    the other 399 are diagnosed."""
+    in the mapping; named, agent 0 is silent at the first step (nothing before it to fill
+    from) and all 400 steps are diagnosed."""
     rows = [(k * PERIOD_NS + i, f"robot{i}", float(run["u"][k, i]), float(run["y"][k, i]))
             for k in range(len(run["u"])) for i in range(3) if (k, i) != (0, 0)]  # fmt: skip
     csv = tmp_path / "first.csv"
@@ -516,7 +611,8 @@ def test_a_tidy_log_whose_first_step_lost_a_row_needs_its_agents_named(
     assert "agents = [...]" in str(res.error)
     named = Mapping(tolerance=1e-4, agent_labels=("robot0", "robot1", "robot2"))
     res = replay(open_log(csv, named), tmp_path / "b", PAIR)
-    assert res.error is None and res.steps == 399 and res.metrics["unaligned_messages"] == 2
+    assert res.error is None and res.steps == 400 and res.metrics["unaligned_messages"] == 0
+    assert res.metrics["silent_samples"] == 1
     assert res.metrics["agent_labels"] == ["robot0", "robot1", "robot2"]
     strict = Mapping(agent_labels=("robot0", "robot1", "robot2"))  # exactly those, untolerant
     with pytest.raises(LogError, match="are not the mapping's"):

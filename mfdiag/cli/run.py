@@ -252,6 +252,15 @@ def replay(
     if result.metrics["filled_messages"] and complete:
         typer.echo(f"mfdiag replay: note: {_filled_note(result.metrics['filled_messages'])}",
                    err=True)  # fmt: skip
+    if result.metrics["silent_samples"] and complete:
+        typer.echo(
+            f"mfdiag replay: note: {result.metrics['silent_samples']} agent-samples not "
+            "diagnosed: an agent's own messages were lost in more than 4 steps in a row, or "
+            'before its first (metrics.json: "silent_samples"; estimates.parquet: ready '
+            "false); the other agents went on, and LFD restarts an agent when it is back; the "
+            "paper's methods run on its last values",
+            err=True,
+        )
     if result.metrics["unaligned_messages"]:
         typer.echo(
             f"mfdiag replay: note: {result.metrics['unaligned_messages']} messages dropped: "
@@ -377,6 +386,13 @@ def calibrate(
         )
     if summary["filled_messages"] and not quiet:
         typer.echo(f"mfdiag calibrate: note: {_filled_note(summary['filled_messages'])}", err=True)
+    if summary["silent_steps"] and not quiet:
+        typer.echo(
+            f"mfdiag calibrate: note: {summary['silent_steps']} steps left out: an agent's own "
+            "messages were lost in more than 4 steps in a row there, or before its first (its "
+            "values would be held ones)",
+            err=True,
+        )
     if any(summary["input_delay"]) and not quiet:
         from mfdiag.pipeline.lfd import DMAX
 

@@ -5,12 +5,17 @@ completeness and decoding checks of docs/files.md.
 With a tolerance the alignment is approximate, in the manner of ROS message_filters'
 ApproximateTime policy but greedy: a step opens at its first message and takes the messages
 within the tolerance of it. A step that the next step's time closes before it is complete
-(an agent's message is lost) waits, up to ``MAX_WAIT`` steps, for a step that completes:
-then each lost field is interpolated linearly in time between its values before and after
+(an agent's message is lost) waits, up to ``MAX_WAIT`` steps, for its lost fields' next
+values: then each is interpolated linearly in time between its values before and after
 (a number; a flag or text keeps the value before), the waiting steps go on in order and
-the lost messages are counted (``fills``); a field that is null or NaN is lost too. Steps
-that would wait longer (an outage) are dropped until a step is complete again, as are a
-message older than the step being assembled and one repeated within a step, and their
+the lost messages are counted (``fills``); a field that is null or NaN is lost too. An
+agent whose own fields stay lost longer is *silent* from the first step it lost them (its
+messages have stopped: a robot offline): the other agents' steps go on, the silent agent's
+fields hold their last values, the step says which agents are silent
+(:attr:`LogStep.silent`), and the agent is back at the first step that has every field of
+its own. A field of no one agent (the reference, an array of all agents) lost that long
+is an outage of every agent: those steps are dropped until a step is complete again, as are
+a message older than the step being assembled and one repeated within a step, and their
 messages are counted (``unaligned``).
 """
 
@@ -18,7 +23,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Container
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -75,6 +80,16 @@ class Assembler:
         self.of_kind: dict[str, list[int]] = {}
         for i, b in enumerate(self.order):
             self.of_kind.setdefault(b.kind, []).append(i)
+        # each field's agent (a field of one agent), or None (the reference, an array)
+        self.agent_of = [b.agents if type(b.agents) is int else None for b in self.order]
+        self.of_agent: dict[int, list[int]] = {}
+        for i, a in enumerate(self.agent_of):
+            if a is not None:
+                self.of_agent.setdefault(a, []).append(i)
+        self.silent: set[int] = set()  # agents silent at the last step emitted
+        # (time, value) of the last real value of each field whose value in ``prev`` is not
+        # real (interpolated or held); every other field's is ``prev``'s
+        self.stale: dict[int, tuple[int, Any] | None] = {}
         self.k = 0
         self.t: int | None = None  # log time of the step being assembled
         self.t_done: int | None = None  # log time of the last step emitted
@@ -120,6 +135,7 @@ class Assembler:
     def take(self, bs: list[tuple[int, Binding]], t: int, msg: Any) -> tuple[LogStep, ...]:
         """:meth:`message` of a message already decoded, ``bs`` its channel's bindings (a
         tidy log's row is one, its agent the channel)."""
+        out: tuple[LogStep, ...] = ()  # steps that the close of the last one let out
         if self.t is None or abs(t - self.t) > self.tol:  # not the step being assembled
             late = self.t_done is not None and t <= self.t_done + self.tol
             if self.tol and (late or (self.t is not None and t < self.t)):
@@ -141,7 +157,7 @@ class Assembler:
                         "agent and the truth if mapped (per-agent clocks? --tolerance "
                         "SECONDS groups a step's messages)"
                     )
-                self._wait()
+                out = self._wait()
             self.t = t
         for i, b in bs:  # a field twice: a sample of the step is missing
             if self.slots[i] is not None:
@@ -165,13 +181,18 @@ class Assembler:
             self.filled += 1
         self.held += 1
         if self.filled < len(self.seen):
-            return ()
+            return out
         t = t if self.t is None else self.t
-        done = self._fill(t) if self.waiting else ()
+        if self.waiting or self.silent:  # the steps before it go first, and who is back
+            self.waiting.append((t, self.slots, self.held))
+            self.t = None
+            self._clear()
+            return (*out, *self._flush())
         step = self._emit(t, self.slots)
+        self._forget_stale()
         self.t = None
         self._clear()
-        return (*done, step)
+        return (*out, step)
 
     def _decode(self, cid: int, t: int, data: bytes) -> Any:
         decode = self.decode.get(cid)
@@ -232,45 +253,96 @@ class Assembler:
         self.unaligned += sum(held for _, _, held in self.waiting)
         self.waiting = []
 
-    def _wait(self) -> None:
+    def _wait(self) -> tuple[LogStep, ...]:
         """The next step's time closes the step being assembled before it is complete: it
-        waits to be filled, unless no step came before it to interpolate from. Beyond
-        ``MAX_WAIT`` waiting steps (an outage, not a lost message) they are all dropped,
-        and so is every step until one is complete again: a value is never interpolated
-        across more than ``MAX_WAIT`` steps."""
-        if self.prev is None or self.t is None:
-            self.gap = self.gap or self.k > 0
+        waits for its lost fields (:meth:`_flush`), and the steps that can go, go. A step
+        that has no more than half of the fields expected of it (those of the agents not
+        silent) lost no message: every agent's messages stopped at once (an outage), or the
+        tolerance cannot group the log's steps. It is dropped, and so are the steps waiting."""
+        expected = len(self.seen) - sum(len(self.of_agent[a]) for a in self.silent)
+        if 2 * self.filled <= expected:
             self._drop()
-            return
-        self.waiting.append((self.t, self.slots, self.held))
-        if len(self.waiting) > MAX_WAIT:
             self._drop_waiting()
-            self.prev, self.gap = None, True
+            self.prev, self.silent, self.stale = None, set(), {}
+            self.gap = self.gap or self.k > 0
+            return ()
+        self.waiting.append((self.t, self.slots, self.held))  # type: ignore[arg-type]
         self._clear()
+        return self._flush()
 
-    def _fill(self, t_next: int) -> tuple[LogStep, ...]:
-        """The waiting steps, each lost field interpolated in time between its value in the
-        last step emitted or the waiting step before and its next value, the step at
-        ``t_next`` now complete at the latest."""
-        assert self.prev is not None and self.t_done is not None
-        known = [(self.t_done, self.prev), *((t, v) for t, v, _ in self.waiting),
-                 (t_next, self.slots)]  # fmt: skip
-        lost: set[tuple[int, str]] = set()
-        for i in self.seen:
-            b = self.order[i]
-            before = 0
-            for j in range(1, len(known) - 1):
-                if known[j][1][i] is not None:
-                    before = j
+    def _last(self, i: int) -> tuple[int, Any] | None:
+        """(time, value) of field i's last real value, None if none since the last gap."""
+        if i in self.stale:
+            return self.stale[i]
+        if self.prev is None or self.t_done is None:
+            return None
+        return self.t_done, self.prev[i]
+
+    def _flush(self, final: bool = False) -> tuple[LogStep, ...]:
+        """The waiting steps that can go, oldest first. A lost field is interpolated
+        linearly in time between its last real value and its next one in a later waiting
+        step; a silent agent's fields hold their last values. The oldest step goes once each
+        of its lost fields is one or the other. With more than ``MAX_WAIT`` steps waiting
+        (or at the end of the log, ``final``) a lost field with no next value makes its
+        agent silent from that step; a lost field of no one agent, or every agent silent,
+        is an outage: every waiting step is dropped (a value is never interpolated across
+        more than ``MAX_WAIT`` steps)."""
+        out: list[LogStep] = []
+        while self.waiting:
+            force = final or len(self.waiting) > MAX_WAIT
+            t, slots, _ = self.waiting[0]
+            fills: list[tuple[int, int, tuple[int, Any]]] = []  # (field, its next step, last)
+            quiet = {a for a in self.silent
+                     if any(slots[i] is None for i in self.of_agent[a])}  # fmt: skip
+            outage = wait = False
+            for i in self.seen:
+                if slots[i] is not None or self.agent_of[i] in quiet:
                     continue
-                after = next(a for a in range(j + 1, len(known)) if known[a][1][i] is not None)
-                (t0, v0), (t, _), (t1, v1) = known[before], known[j], known[after]
-                known[j][1][i] = _between(v0[i], v1[i], (t - t0) / (t1 - t0), b.kind == "k")
-                lost.add((j, b.label.rpartition(":")[0]))
-        self.fills += len(lost)
-        steps = tuple(self._emit(t, v) for t, v, _ in self.waiting)
-        self.waiting = []
-        return steps
+                before = self._last(i)
+                after = next((j for j in range(1, len(self.waiting))
+                              if self.waiting[j][1][i] is not None), None)  # fmt: skip
+                agent = self.agent_of[i]
+                if before is not None and after is not None:
+                    fills.append((i, after, before))
+                elif agent is not None and (before is None or force):
+                    quiet.add(agent)  # its messages have stopped
+                elif before is None or force:
+                    outage = True  # a field of every agent: the steps cannot go on
+                    break
+                else:
+                    wait = True  # its next value may still come
+            if outage or len(quiet) == len(self.of_agent) > 0:
+                self._drop_waiting()
+                self.prev, self.silent, self.stale = None, set(), {}
+                self.gap = self.gap or self.k > 0
+                break
+            if wait:
+                break
+            self.waiting.pop(0)
+            fills = [f for f in fills if self.agent_of[f[0]] not in quiet]
+            for i, j, (t0, v0) in fills:
+                t1, later, _ = self.waiting[j - 1]
+                slots[i] = _between(v0, later[i], (t - t0) / (t1 - t0), self.order[i].kind == "k")
+            self.fills += len({self.order[i].label.rpartition(":")[0] for i, _, _ in fills})
+            fake = {i for i, _, _ in fills}
+            for a in quiet:  # a silent agent: its lost fields hold their last values
+                for i in self.of_agent[a]:
+                    if slots[i] is None:
+                        slots[i] = self.prev[i] if self.prev is not None else 0.0
+                        fake.add(i)
+            for i in fake:  # their last real values, kept before ``prev`` moves on
+                if i not in self.stale:
+                    self.stale[i] = self._last(i)
+            self._forget_stale(fake)
+            self.silent = quiet
+            out.append(self._emit(t, slots))
+        return tuple(out)
+
+    def _forget_stale(self, fake: Container[int] = ()) -> None:
+        """The fields real in the step just emitted have their last real value there."""
+        if self.stale:
+            for i in [i for i in self.stale if i not in fake]:
+                del self.stale[i]
 
     def _values(self, kind: str, t: int, slots: list[Any]) -> list[Any] | None:
         """The values of one kind for all agents, as a list of n, or None if not mapped."""
@@ -330,6 +402,9 @@ class Assembler:
                         "reading is a lost sample, filled)"
                     )
         step = LogStep(self.k, t, u_arr, y_arr, gap=self.gap)
+        if self.silent:
+            step.silent = np.zeros(self.n, dtype=bool)
+            step.silent[list(self.silent)] = True
         self.gap = False
         for kind in ("reference", "k"):
             idx = self.of_kind.get(kind)
@@ -359,14 +434,22 @@ class Assembler:
         self.t_done, self.prev = t, slots
         return step
 
-    def finish(self) -> None:
-        self._drop_waiting()  # no step after them to fill them from
+    def finish(self) -> tuple[LogStep, ...]:
+        """The steps still waiting at the end of the log: the step being assembled closes,
+        and an agent's fields lost with no value after them make it silent (a field of
+        every agent so lost drops them)."""
+        out: tuple[LogStep, ...] = ()
         if self.t is not None and self.tol:
-            self._drop()
-        elif self.t is not None:
+            out = self._wait()
+            self.t = None
+        if self.waiting:
+            out = (*out, *self._flush(final=True))
+        self._drop_waiting()
+        if self.t is not None:
             raise LogError(
                 f"{self.where(self.t)}: log ends inside a step; missing {self._missing()}"
             )
+        return out
 
 
 def _between(a: Any, b: Any, w: float, whole: bool) -> Any:

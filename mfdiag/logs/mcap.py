@@ -413,7 +413,7 @@ def _mcap_steps(
         else:
             raise LogError(f"{path}: log ends without its data-end record (cut?); "
                            "every complete chunk was replayed")  # fmt: skip
-        asm.finish()
+        yield from asm.finish()
         if expected and asm.k != expected:
             raise LogError(
                 f"{path}: the log ends after {asm.k} steps, its scenario has {expected}: "

@@ -64,6 +64,11 @@ class LogStep:
     gap: bool = False
     """Whether steps were dropped just before this one (an outage under --tolerance): the
     monitor's methods restart their lags here (:meth:`Monitor.restart`)."""
+    silent: NDArray[np.bool_] | None = None
+    """The agents whose own messages have stopped (under --tolerance: lost in more than
+    ``MAX_WAIT`` steps in a row, or before their first), or None: they are not diagnosed at
+    this step, their u and y are their last values (0 before their first) and the monitor
+    restarts them when they are back (:meth:`Monitor.silence`)."""
 
 
 # ----- JSON schemas of the mfdiag topics (Foxglove reads them) ----------------------------

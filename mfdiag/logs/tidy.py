@@ -205,7 +205,7 @@ def _assembled(
                 )
             yield from asm.take(bs, ts, {c: values[c][j] for c in fields})
         rows[0] += len(agents)
-    asm.finish()
+    yield from asm.finish()
     if cut_at is not None:
         raise _cut(path, cut_at, asm.k)
 

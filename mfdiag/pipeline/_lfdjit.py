@@ -147,17 +147,17 @@ def step(
     mo: np.ndarray,
     u: np.ndarray,
     y: np.ndarray,
-    ready: bool,
+    ready: np.ndarray,
     c: tuple[float, ...],
     out: np.ndarray,
     alarm: np.ndarray,
 ) -> None:  # pragma: no cover - compiled
     """One sample of (L1)-(L7) for every agent: state rows ``st`` (N, STATE) updated,
-    S / h, d and F̂ into ``out`` (3, N), the alarms into ``alarm`` (N,). Not ``ready``:
-    the lags take u and y, every output is 0."""
+    S / h, d and F̂ into ``out`` (3, N), the alarms into ``alarm`` (N,). An agent not
+    ``ready`` (N,): its lags take u and y, its outputs are 0."""
     for i in range(st.shape[0]):
         x = st[i]
-        if not ready:
+        if not ready[i]:
             out[0, i], out[1, i], out[2, i], alarm[i] = 0.0, 0.0, 0.0, False
             _push(x, u[i], y[i])
             continue
@@ -216,8 +216,10 @@ def alarms(
     k_n, n = u.shape
     st = np.zeros((n, STATE))
     out, alarm = np.empty((3, n)), np.empty((k_n, n), dtype=np.bool_)
+    ready = np.zeros(n, dtype=np.bool_)
     for k in range(k_n):
-        step(st, mo, u[k], y[k], k >= ready_from, c, out, alarm[k])
+        ready[:] = k >= ready_from
+        step(st, mo, u[k], y[k], ready, c, out, alarm[k])
     return alarm
 
 
@@ -229,7 +231,8 @@ def load() -> None:
     c = (0.2, 16.0, 0.3, 0.3, 4.0)
     st, mo = np.zeros((1, STATE)), np.zeros((1, MODEL))
     u = np.zeros((1, LMAX + 1))
-    step(st, IDLE, u[:, 0], u[:, 0], False, c, np.empty((3, 1)), np.empty(1, dtype=np.bool_))
+    off = np.zeros(1, dtype=np.bool_)
+    step(st, IDLE, u[:, 0], u[:, 0], off, c, np.empty((3, 1)), np.empty(1, dtype=np.bool_))
     channels(np.zeros((2, 1)), np.ones(1), c)
     simulate(mo, u, u)
     alarms(mo, np.zeros((2, 1)), np.zeros((2, 1)), c, LMAX)

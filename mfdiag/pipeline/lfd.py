@@ -278,8 +278,9 @@ class LFDResult:
     alarm: NDArray[np.bool_]
     fault_estimate: Array
     """F̂(k) (L7)."""
-    ready: bool
-    """False until calibrated (online: during the warm-up) and the input lags are filled."""
+    ready: bool | NDArray[np.bool_]
+    """False until calibrated (online: during the warm-up) and the input lags are filled;
+    per agent (N,) once an agent has been silent (:func:`lfd_silence`)."""
 
 
 # ----- calibration ------------------------------------------------------------------------
@@ -563,6 +564,12 @@ class LFDState:
     """The calibration's input delays (:attr:`LFDParams.delays`), None: all 0."""
     history: Array | None = None
     """With delays: the last DMAX + 1 inputs, (N, DMAX + 1), u(k) at column k mod (DMAX+1)."""
+    agent_from: NDArray[np.int64] | None = None
+    """The step each agent is ready from after a silence (:func:`lfd_silence`); None: no
+    agent has been silent, every agent is ready from ``ready_from``."""
+    flags: tuple[NDArray[np.bool_], NDArray[np.bool_]] = (np.zeros(0, bool), np.zeros(0, bool))
+    """Every agent not ready, and every agent ready: the step's flags while no agent has
+    been silent."""
 
 
 @cache
@@ -591,7 +598,8 @@ def lfd_init(params: LFDParams, n_agents: int, systems: int = 1) -> LFDState:
             f"{n_agents // systems}: calibrate on logs of this system"
         )
     s = LFDState(n_agents, params, 0, np.zeros((n_agents, _jit().STATE)), [], systems=systems,
-                 constants=_constants(params))  # fmt: skip
+                 constants=_constants(params),
+                 flags=(np.zeros(n_agents, bool), np.ones(n_agents, bool)))  # fmt: skip
     if cal.calibrated:
         _set(s, cal, params.skip + LMAX)  # ready where calibration data start
     return s
@@ -646,8 +654,12 @@ def lfd_step(p: LFDParams, s: LFDState, u: Array, y: Array) -> tuple[LFDState, L
     ready = not warming and k >= s.ready_from
     out, alarm = np.empty((3, s.n_agents)), np.empty(s.n_agents, dtype=bool)
     model = s.model if ready and s.model is not None else _jit().IDLE
-    _jit().step(s.lanes, model, u, y, ready, s.constants, out, alarm)
-    return s, LFDResult(out[0], out[1], alarm, out[2], ready)
+    if s.agent_from is None:
+        _jit().step(s.lanes, model, u, y, s.flags[ready], s.constants, out, alarm)
+        return s, LFDResult(out[0], out[1], alarm, out[2], ready)
+    flags = (s.agent_from <= k) & ready
+    _jit().step(s.lanes, model, u, y, flags, s.constants, out, alarm)
+    return s, LFDResult(out[0], out[1], alarm, out[2], flags)
 
 
 class LFD:
@@ -705,6 +717,24 @@ def lfd_restart(p: LFDParams, s: LFDState) -> LFDState:
     return s
 
 
+def lfd_silence(p: LFDParams, s: LFDState, agents: NDArray[np.bool_]) -> LFDState:
+    """``agents`` are silent at the next step (their messages stopped: docs/files.md): their
+    lags, EWMAs and evidence emptied, and each ready again once the lags of (L1) hold its
+    samples after its silence only (``LMAX`` steps after its last silent step, and its input
+    delay). An online calibration not yet done starts its warm-up again (its samples would
+    hold the silent agents' last values)."""
+    s.lanes[agents] = 0.0
+    if s.history is not None:
+        s.history[agents] = 0.0
+    if s.calibration is None:
+        s.warm = []
+    if s.agent_from is None:
+        s.agent_from = np.zeros(s.n_agents, dtype=np.int64)
+    late = 0 if s.delays is None else s.delays[agents]
+    s.agent_from[agents] = s.k + 1 + LMAX + late
+    return s
+
+
 def _detection(r: LFDResult) -> Detection:
     return Detection(r.score, 1.0, r.alarm, r.ready)
 
@@ -722,9 +752,12 @@ def _common() -> dict[str, Any]:
     def restart(params: tuple[LFDParams], state: LFDState) -> LFDState:
         return lfd_restart(params[0], state)
 
+    def silence(params: tuple[LFDParams], state: LFDState, agents: NDArray[np.bool_]) -> LFDState:
+        return lfd_silence(params[0], state, agents)
+
     return dict(tables=("lfd",), params=(LFDParams,), init=init, step=step, uses_graph=False,
                 uses_theta=False, init_lanes=init_lanes, calibrated=lambda p: p[0].calibrated,
-                restart=restart,
+                restart=restart, silence=silence,
                 per_step=False, equations="(L1)-(L7), docs/methods.md")  # fmt: skip
 
 

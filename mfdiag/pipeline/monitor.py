@@ -86,10 +86,11 @@ class MonitorResult:
     ready."""
     fault_estimate: Array
     """F̂(k)."""
-    ready: bool
+    ready: bool | NDArray[np.bool_]
     """Whether the detector is ready: False for MF-DSMO's first sample (nothing was
     predicted for it yet), during the Kalman filter's calibration window and LFD's
-    ``skip`` steps (and its online calibration when it has no calibration file)."""
+    ``skip`` steps (and its online calibration when it has no calibration file); per agent
+    (N,) once an agent has been silent (:meth:`Monitor.silence`)."""
 
 
 def lanes(params: MonitorParams) -> bool:
@@ -164,6 +165,16 @@ class Monitor:
             self._det_state = self._det.restart(p.tables(self._det), self._det_state)
         if not self._shared and self._est.restart is not None:
             self._est_state = self._est.restart(p.tables(self._est), self._est_state)
+
+    def silence(self, agents: NDArray[np.bool_]) -> None:
+        """The agents of the mask ``agents`` have no data at the next step (their messages
+        stopped): each method that can (``Method.silence``) empties their lags and waits to
+        refill them once they are back; the others run on their last values."""
+        p = self.params
+        if self._det.silence is not None:
+            self._det_state = self._det.silence(p.tables(self._det), self._det_state, agents)
+        if not self._shared and self._est.silence is not None:
+            self._est_state = self._est.silence(p.tables(self._est), self._est_state, agents)
 
     def step(self, k: int, u: ArrayLike, y: ArrayLike) -> MonitorResult:
         """Feed (k, u(k), y(k)) of every agent; k must be the next step, from 0.

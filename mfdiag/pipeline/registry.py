@@ -108,7 +108,8 @@ class Detection:
     residual: Array
     threshold: float
     alarm: NDArray[np.bool_]
-    ready: bool
+    ready: bool | NDArray[np.bool_]
+    """The step's, or per agent (N,) once an agent has been silent (:attr:`Method.silence`)."""
 
 
 class Uncalibrable(ValueError):
@@ -161,6 +162,12 @@ class Method:
     """``restart(params, state)``: the state after a gap in the data (steps lost), with the
     lags of the samples before it emptied, so the method waits to refill them rather than
     compare samples across the gap; None: the method runs on across it."""
+    silence: Callable[[Any, Any, Any], Any] | None = None
+    """``silence(params, state, agents)``: the state when the agents of the mask ``agents``
+    (N,) have no data at the next step (their messages stopped, :attr:`LogStep.silent`):
+    their lags emptied, each ready again once refilled after it is back, its readiness then
+    per agent in ``Detection.ready``; None: the method runs on the silent agents' last
+    values (their outputs are not diagnosed)."""
 
     def __post_init__(self) -> None:
         if self.role not in ROLES:

@@ -134,15 +134,27 @@ class _Block:
         self.output = np.empty((cap, n))  # true output where known, else y
         self.fault = np.empty((cap, n))
         self.faulty = np.empty((cap, n), bool)
+        # the samples not diagnosed: an agent silent, or not ready on its own after it
+        self.muted = np.zeros((cap, n), bool)
+        self.any_muted = False  # in the rows so far
 
     def add(self, step: LogStep, res: MonitorResult) -> None:
         i = self.rows
+        ready, muted = res.ready, step.silent
+        if isinstance(ready, np.ndarray):  # per agent, once an agent has been silent
+            muted = ~ready if muted is None else muted | ~ready
+            ready = bool(ready.any())
         self.k[i], self.t_ns[i], self.threshold[i], self.ready[i] = (
-            step.k, step.t_ns, res.threshold, res.ready
+            step.k, step.t_ns, res.threshold, ready
         )  # fmt: skip
         self.residual[i], self.alarm[i], self.fault_estimate[i] = (
             res.residual, res.alarm, res.fault_estimate
         )  # fmt: skip
+        if muted is not None and muted.any():  # no alarm, residual or estimate there
+            self.muted[i], self.any_muted = muted, True
+            self.residual[i, muted], self.alarm[i, muted], self.fault_estimate[i, muted] = (
+                0.0, False, 0.0
+            )  # fmt: skip
         self.reference[i] = step.reference
         self.u[i], self.y[i] = step.u, step.y
         self.output[i] = step.y if step.output is None else step.output
@@ -155,14 +167,27 @@ class _Block:
         """Copies of the filled rows of what the output files hold."""
         m = self.rows
         names = ("k", "t_ns", "threshold", "ready", "residual", "alarm", "fault_estimate")
-        return {name: getattr(self, name)[:m].copy() for name in names}
+        out = {name: getattr(self, name)[:m].copy() for name in names}
+        if self.any_muted:
+            out["muted"] = self.muted[:m].copy()
+        return out
 
     def score(self, score: StreamScore, truth: bool, start: int) -> None:
         """Add the rows with k >= ``start`` to ``score``."""
         m = self.rows
-        _score_rows(score, truth, start, self.k[:m], self.alarm[:m], self.ready[:m],
+        ready: NDArray[np.bool_] = self.ready[:m]
+        if self.any_muted:  # per sample
+            ready = ready[:, None] & ~self.muted[:m]
+        _score_rows(score, truth, start, self.k[:m], self.alarm[:m], ready,
                     self.fault_estimate[:m], self.output[:m], self.reference[:m],
                     self.fault[:m], self.faulty[:m], self.u[:m], self.y[:m])  # fmt: skip
+
+    def clear(self) -> None:
+        """Empty, for the next rows."""
+        self.rows = 0
+        if self.any_muted:
+            self.muted[:] = False
+            self.any_muted = False
 
 
 def _score_rows(
@@ -172,15 +197,17 @@ def _score_rows(
 ) -> None:  # fmt: skip
     """Add consecutive rows (steps) with k >= ``start`` to ``score``: the truth (``fault``,
     ``faulty``) counts where ``truth``; the inputs ``u`` and outputs ``y`` against the
-    calibration's range (:func:`_envelope`)."""
+    calibration's range (:func:`_envelope`). ``ready``: per step, or per sample ``(B, N)``
+    where some were not diagnosed (a silent agent's; they count in no figure)."""
     i, m = int(np.searchsorted(k, start)), len(k)
     if i >= m:
         return
     score.update(int(k[i]), alarm[i:m], ready[i:m], faulty[i:m] if truth and faulty is not None
                  else None)  # fmt: skip
+    keep = ready[i:m] if ready.ndim == 2 else None
     if truth and fault is not None:
-        score.update_estimate(estimate[i:m], fault[i:m])
-    score.update_tracking(output[i:m], reference[i:m])
+        score.update_estimate(estimate[i:m], fault[i:m], keep)
+    score.update_tracking(output[i:m], reference[i:m], keep)
     score.update_envelope(int(k[i]), u[i:m], y[i:m], alarm[i:m], ready[i:m])
 
 
@@ -363,13 +390,13 @@ def replay_into(
                 block.score(score, source.has_truth, opts.score_from)
                 outputs.write(block.arrays())
         finally:  # never write a block twice, even if Ctrl-C lands mid-write
-            block.rows = 0
+            block.clear()
 
     pacer = _Pacer(opts.rate) if opts.rate else None
     times: list[int] | None = [] if opts.monitor_params.lfd.period_ns else None
     error: LogError | None = None
     interrupted = False
-    done = gaps = 0
+    done = gaps = silent = 0
     # overflow in a stage gives a non-finite diagnosis, which stops the replay below with
     # one line; numpy's warnings would only add noise to stderr
     try:
@@ -390,6 +417,9 @@ def replay_into(
                 if step.gap:  # steps were lost: no lag spans the gap
                     monitor.restart()
                     gaps += 1
+                if step.silent is not None:  # agents whose messages stopped
+                    monitor.silence(step.silent)
+                    silent += int(step.silent.sum())
                 try:
                     res = monitor.step(step.k - opts.start, step.u, step.y)
                 except ValueError as exc:  # e.g. an online calibration the data cannot support
@@ -425,13 +455,13 @@ def replay_into(
             EXIT_BAD_INPUT,
         )
     metrics = _metrics(source, opts, calibration(opts.monitor_params), score, done, error,
-                       interrupted, gaps)  # fmt: skip
+                       interrupted, gaps, silent)  # fmt: skip
     return ReplayResult(metrics, done, error, interrupted, files)
 
 
 def _metrics(
     source: Source, opts: ReplayOptions, cal: dict[str, str], score: StreamScore, done: int,
-    error: LogError | None, interrupted: bool, gaps: int = 0,
+    error: LogError | None, interrupted: bool, gaps: int = 0, silent: int = 0,
 ) -> dict[str, Any]:  # fmt: skip
     """The content of metrics.json (docs/files.md); ``cal``: :func:`calibration`."""
     n = source.n_agents
@@ -449,6 +479,7 @@ def _metrics(
         "unaligned_messages": source.unaligned(),
         "filled_messages": source.filled(),
         "gaps": gaps,
+        "silent_samples": silent,
         "calibration": cal,
         "envelope": score.envelope(),
         "detector": opts.detector,

@@ -107,14 +107,15 @@ class StreamScore:
         ready: NDArray[np.bool_],
         faulty: NDArray[np.bool_] | None,
     ) -> None:
-        """Steps ``k0 …``: alarms ``(B, N)``, ready ``(B,)``, truth flags ``(B, N)`` or None."""
+        """Steps ``k0 …``: alarms ``(B, N)``, ready ``(B,)`` or per sample ``(B, N)``, truth
+        flags ``(B, N)`` or None."""
         b = len(alarm)
         self.steps += b
         self.alarms += alarm.sum(axis=0)
         if faulty is None:
             return
         self.truth = True
-        r = ready[:, None]
+        r = ready if ready.ndim == 2 else ready[:, None]
         self.healthy += (~faulty & r).sum(axis=0)
         self.false += (alarm & ~faulty & r).sum(axis=0)
         self.under_fault += (faulty & r).sum(axis=0)
@@ -151,18 +152,29 @@ class StreamScore:
                 self.detected[a] += 1
                 self.delay_sum[a] += k0 + int(hits[j]) - self.episode_start[a]
 
-    def update_estimate(self, estimate: NDArray[np.float64], fault: NDArray[np.float64]) -> None:
-        """Estimates against the true fault, both ``(B, N)``."""
+    def update_estimate(
+        self, estimate: NDArray[np.float64], fault: NDArray[np.float64],
+        keep: NDArray[np.bool_] | None = None,
+    ) -> None:  # fmt: skip
+        """Estimates against the true fault, both ``(B, N)``; ``keep``: the samples that
+        count ``(B, N)``, None: all."""
+        if keep is not None:  # adding 0 leaves a sum as it was
+            estimate, fault = np.where(keep, estimate, 0.0), np.where(keep, fault, 0.0)
         d = estimate - fault
         self.est_sq += _over_time(d * d)
         self.fault_sq += _over_time(fault * fault)
-        self.est_count += len(d)
+        self.est_count += len(d) if keep is None else keep.sum(axis=0)
 
-    def update_tracking(self, output: NDArray[np.float64], reference: NDArray[np.float64]) -> None:
+    def update_tracking(
+        self, output: NDArray[np.float64], reference: NDArray[np.float64],
+        keep: NDArray[np.bool_] | None = None,
+    ) -> None:  # fmt: skip
         """Outputs ``(B, N)`` against the reference, ``(B,)`` or one per agent ``(B, N)``;
-        samples without one are skipped."""
+        samples without one, or not in ``keep`` ``(B, N)``, are skipped."""
         ref = reference if reference.ndim == 2 else reference[:, None]
         has = np.broadcast_to(np.isfinite(ref), output.shape)
+        if keep is not None:
+            has = has & keep
         d = np.where(has, output - ref, 0.0)  # adding 0 leaves a sum as it was
         self.track_sq += _over_time(d * d)
         self.track_count += has.sum(axis=0)
@@ -184,15 +196,15 @@ class StreamScore:
         alarm: NDArray[np.bool_], ready: NDArray[np.bool_],
     ) -> None:  # fmt: skip
         """Steps ``k0 …``: inputs, outputs and alarms ``(B, N)`` against the envelope, where
-        the detector is ready (``(B,)``: a run's first transient, which a calibration
-        skips too, does not count)."""
+        the detector is ready (``(B,)`` or per sample ``(B, N)``: a run's first transient,
+        which a calibration skips too, does not count)."""
         if self.window < 0:
             return
         gap = np.maximum(
             _beyond(np.maximum(self.u_low - u, u - self.u_high), self.u_high - self.u_low),
             _beyond(np.maximum(self.y_low - y, y - self.y_high), self.y_high - self.y_low),
         )
-        gap = np.where(ready[:, None], gap, 0.0)
+        gap = np.where(ready if ready.ndim == 2 else ready[:, None], gap, 0.0)
         out = gap > 0
         self.outside += out.sum(axis=0)
         self.beyond = np.maximum(self.beyond, gap.max(axis=0))

@@ -75,8 +75,12 @@ Block = dict[str, NDArray[Any]]
 
 
 def estimate_columns(b: Block, n: int) -> dict[str, NDArray[Any]]:
-    """The columns of estimates.parquet for a block: one row per step and agent."""
+    """The columns of estimates.parquet for a block: one row per step and agent; ``ready``
+    per sample, False where it was not diagnosed (``muted``: a silent agent's)."""
     m = len(b["k"])
+    ready = np.repeat(b["ready"], n)
+    if "muted" in b:
+        ready &= ~b["muted"].ravel()
     return {
         "k": np.repeat(b["k"], n),
         "t_ns": np.repeat(b["t_ns"], n),
@@ -85,7 +89,7 @@ def estimate_columns(b: Block, n: int) -> dict[str, NDArray[Any]]:
         "threshold": np.repeat(b["threshold"], n),
         "alarm": b["alarm"].ravel(),
         "fault_estimate": b["fault_estimate"].ravel(),
-        "ready": np.repeat(b["ready"], n),
+        "ready": ready,
     }
 
 
@@ -93,7 +97,8 @@ class DiagnosisWriter:
     """``estimates.parquet``, ``alarms.parquet`` and ``diagnosis.mcap``, block by block.
 
     A block holds consecutive steps: ``k``, ``t_ns``, ``threshold``, ``ready`` of shape
-    ``(B,)`` and ``residual``, ``alarm``, ``fault_estimate`` of shape ``(B, N)``. Files are
+    ``(B,)`` and ``residual``, ``alarm``, ``fault_estimate`` of shape ``(B, N)``, and, where
+    some samples were not diagnosed (a silent agent's), ``muted`` ``(B, N)``. Files are
     written under ``.tmp`` names and renamed by :meth:`close`.
     """
 
