@@ -124,6 +124,27 @@ def test_ready_only_after_online_warmup() -> None:
     assert not any(ready[:150]) and all(ready[150:])
 
 
+def test_a_silence_in_the_warmup_cuts_it_into_stretches() -> None:
+    """Agent 1 silent at steps 100-103 of the online warm-up: those steps are left out, the
+    90 samples before are kept as a run of their own, and the warm-up ends once the
+    stretch after holds MIN_SAMPLES = 80 (170 samples in all, 140 asked): ready from step
+    184 (starting over, it would be 244), calibrated as on the two stretches; agent 1's
+    lags refilled long before."""
+    sc = Scenario.paper()
+    r = simulate(sc)
+    det = LFD(LFDParams(), 3)
+    silent = np.array([False, True, False])
+    ready = []
+    for k in range(200):
+        if 100 <= k <= 103:
+            det.state = lfd.lfd_silence(det.params, det.state, silent)
+        ready.append(bool(np.all(det.step(r.u[k], r.y[k]).ready)))
+    assert ready.index(True) == 184 and all(ready[184:])
+    want = calibrate([(r.u[10:100], r.y[10:100]), (r.u[104:184], r.y[104:184])],
+                     dataclasses.replace(LFDParams(), skip=0))  # fmt: skip
+    assert det.calibration == want
+
+
 def test_paper_setup_defaults() -> None:
     """The paper's setup with the defaults: alarms within 5 steps, none before, and half
     of MF-DFOSME's estimation RMSE (0.0234) at most."""

@@ -189,6 +189,9 @@ def test_header_stamp_aligns_what_log_time_cannot(
     _write(log, run, fleet=False, jitter_ns=50_000, latency_ns=3_000_000)
     res = replay(open_log(log, Mapping(**AGENTS, tolerance=1e-4)), tmp_path / "logtime", PAIR)
     assert res.metrics["unaligned_messages"] > 600 and res.steps < 200
+    res = replay(open_log(log, Mapping(**AGENTS, tolerance=1e-9)), tmp_path / "none", PAIR)
+    assert res.steps == 0 and res.error is not None and res.error.exit_code == 3
+    assert "every step was dropped" in str(res.error) and "check --tolerance" in str(res.error)
     mapping = Mapping(**AGENTS, tolerance=1e-4, time_field="header.stamp")
     res = replay(open_log(log, mapping), tmp_path / "stamp", PAIR)
     assert res.error is None and res.steps == 400 and res.metrics["unaligned_messages"] == 0

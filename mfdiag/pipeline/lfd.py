@@ -51,7 +51,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from functools import cache
 from typing import Any
 
@@ -550,7 +550,7 @@ class LFDState:
     """One row per agent: its lags of u and of x (L2), and the evidence of (L3)-(L6)
     (the columns of :mod:`mfdiag.pipeline._lfdjit`)."""
     warm: list[tuple[Array, Array]]
-    """Online calibration samples."""
+    """Online calibration samples since the last gap or silence."""
     calibration: LFDParams | None = None
     """The calibration in force: the file's, or the one learnt online."""
     model: Array | None = None
@@ -570,6 +570,13 @@ class LFDState:
     flags: tuple[NDArray[np.bool_], NDArray[np.bool_]] = (np.zeros(0, bool), np.zeros(0, bool))
     """Every agent not ready, and every agent ready: the step's flags while no agent has
     been silent."""
+    warm_runs: list[tuple[Array, Array]] = field(default_factory=list)
+    """The online calibration's stretches before the last gap or silence, (K, N) each, K
+    at least ``MIN_SAMPLES`` (:func:`_cut_warmup`)."""
+    warm_held: int = 0
+    """The samples in ``warm_runs``."""
+    warm_from: int = 0
+    """The first step whose sample the warm-up may take (after a silent one)."""
 
 
 @cache
@@ -640,13 +647,13 @@ def lfd_step(p: LFDParams, s: LFDState, u: Array, y: Array) -> tuple[LFDState, L
     u = np.ascontiguousarray(u, dtype=np.float64)
     y = np.ascontiguousarray(y, dtype=np.float64)
     warming = s.calibration is None  # calibrating online: no sample of it is diagnosed
-    if warming and k >= p.skip:
+    if warming and k >= p.skip and k >= s.warm_from:
         s.warm.append((u, y))
-        if len(s.warm) == p.warmup:
-            us, ys = (np.array(v) for v in zip(*s.warm, strict=True))
-            s.warm = []
+        if len(s.warm) + s.warm_held >= p.warmup and len(s.warm) >= MIN_SAMPLES:
+            runs = [*s.warm_runs, _stretch(s.warm)]
+            s.warm, s.warm_runs, s.warm_held = [], [], 0
             # ready from k + 1 (an online calibration has no input delay)
-            _set(s, calibrate([(us, ys)], replace(p, skip=0), s.systems), s.k)
+            _set(s, calibrate(runs, replace(p, skip=0), s.systems), s.k)
     if s.delays is not None and s.history is not None:  # the delay line: ũ_i(k) = u_i(k - d_i)
         s.history[:, k % (DMAX + 1)] = u
         u = s.history[np.arange(s.n_agents), (k - s.delays) % (DMAX + 1)]
@@ -702,13 +709,28 @@ class LFD:
         return out
 
 
+def _stretch(warm: list[tuple[Array, Array]]) -> tuple[Array, Array]:
+    us, ys = (np.array(v) for v in zip(*warm, strict=True))
+    return us, ys
+
+
+def _cut_warmup(s: LFDState) -> None:
+    """The online warm-up's stretch ends (a gap, a silence): kept as a calibration run of
+    its own if it has ``MIN_SAMPLES`` (so no model is fitted across the cut), else let go;
+    the warm-up goes on with the next stretch."""
+    if len(s.warm) >= MIN_SAMPLES:
+        s.warm_runs.append(_stretch(s.warm))
+        s.warm_held += len(s.warm)
+    s.warm = []
+
+
 def lfd_restart(p: LFDParams, s: LFDState) -> LFDState:
     """After a gap: the lags, EWMAs and evidence emptied, ready again once the lags of
     (L1) hold samples after the gap only (``LMAX`` steps); an online calibration not yet
-    done starts its warm-up again. The calibration is kept."""
+    done ends its stretch there (:func:`_cut_warmup`). The calibration is kept."""
     s.lanes = np.zeros_like(s.lanes)
     if s.calibration is None:
-        s.warm = []
+        _cut_warmup(s)
     else:
         late = 0 if s.delays is None else int(s.delays.max())
         s.ready_from = max(s.ready_from, s.k + LMAX + late)
@@ -721,13 +743,14 @@ def lfd_silence(p: LFDParams, s: LFDState, agents: NDArray[np.bool_]) -> LFDStat
     """``agents`` are silent at the next step (their messages stopped: docs/files.md): their
     lags, EWMAs and evidence emptied, and each ready again once the lags of (L1) hold its
     samples after its silence only (``LMAX`` steps after its last silent step, and its input
-    delay). An online calibration not yet done starts its warm-up again (its samples would
-    hold the silent agents' last values)."""
+    delay). An online calibration not yet done leaves the step out (its sample holds the
+    silent agents' last values) and ends its stretch there (:func:`_cut_warmup`)."""
     s.lanes[agents] = 0.0
     if s.history is not None:
         s.history[agents] = 0.0
     if s.calibration is None:
-        s.warm = []
+        _cut_warmup(s)
+        s.warm_from = s.k + 1
     if s.agent_from is None:
         s.agent_from = np.zeros(s.n_agents, dtype=np.int64)
     late = 0 if s.delays is None else s.delays[agents]

@@ -448,11 +448,18 @@ def replay_into(
             files = outputs.close()
     if done == 0 and error is None and not interrupted:
         # nothing diagnosed is never a success: a mapping that binds no message of the
-        # log, or a --start past its end
+        # log, a --start past its end, or a tolerance that groups no step
+        dropped = source.unaligned()
+        hint = (
+            f"every step was dropped ({dropped} messages): a step needs more than half of its "
+            "fields within --tolerance of its first message; check --tolerance (or "
+            "--time-field)"
+            if dropped
+            else "check that the mapping's topics and fields are in the log and that --start "
+            "is before its end"
+        )
         error = LogError(
-            f"{source.path}: no step to diagnose (from step {opts.start}); check that the "
-            "mapping's topics and fields are in the log and that --start is before its end",
-            EXIT_BAD_INPUT,
+            f"{source.path}: no step to diagnose (from step {opts.start}); {hint}", EXIT_BAD_INPUT
         )
     metrics = _metrics(source, opts, calibration(opts.monitor_params), score, done, error,
                        interrupted, gaps, silent)  # fmt: skip
