@@ -258,6 +258,14 @@ def test_lost_messages_are_filled_in_time_and_counted(
     assert off[-14:] == list(range(300, 314))
     assert est[(est.agent != 1) & est.k.between(300, 313)].ready.all()
     assert not est[~est.ready].alarm.any()
+    # Foxglove's log topic says when it fell silent and when it was back
+    from mcap.reader import make_reader
+
+    with open(tmp_path / "tol" / "diagnosis.mcap", "rb") as f:
+        said = [json.loads(m.data)["message"] for _, _, m in
+                make_reader(f).iter_messages(topics=["/mfdiag/alarms"])]  # fmt: skip
+    edges = [m.split(": its")[0] for m in said if "silent from" in m or "back at" in m]
+    assert edges == ["agent 1: silent from k=300", "agent 1: back at k=306"]
 
 
 def test_a_tolerance_of_half_the_period_is_refused(

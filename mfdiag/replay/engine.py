@@ -136,6 +136,7 @@ class _Block:
         self.faulty = np.empty((cap, n), bool)
         # the samples not diagnosed: an agent silent, or not ready on its own after it
         self.muted = np.zeros((cap, n), bool)
+        self.silent = np.zeros((cap, n), bool)  # the agents silent (LogStep.silent)
         self.any_muted = False  # in the rows so far
 
     def add(self, step: LogStep, res: MonitorResult) -> None:
@@ -150,6 +151,8 @@ class _Block:
         self.residual[i], self.alarm[i], self.fault_estimate[i] = (
             res.residual, res.alarm, res.fault_estimate
         )  # fmt: skip
+        if step.silent is not None:
+            self.silent[i] = step.silent
         if muted is not None and muted.any():  # no alarm, residual or estimate there
             self.muted[i], self.any_muted = muted, True
             self.residual[i, muted], self.alarm[i, muted], self.fault_estimate[i, muted] = (
@@ -169,7 +172,7 @@ class _Block:
         names = ("k", "t_ns", "threshold", "ready", "residual", "alarm", "fault_estimate")
         out = {name: getattr(self, name)[:m].copy() for name in names}
         if self.any_muted:
-            out["muted"] = self.muted[:m].copy()
+            out["muted"], out["silent"] = self.muted[:m].copy(), self.silent[:m].copy()
         return out
 
     def score(self, score: StreamScore, truth: bool, start: int) -> None:
@@ -186,7 +189,7 @@ class _Block:
         """Empty, for the next rows."""
         self.rows = 0
         if self.any_muted:
-            self.muted[:] = False
+            self.muted[:] = self.silent[:] = False
             self.any_muted = False
 
 

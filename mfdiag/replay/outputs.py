@@ -98,7 +98,8 @@ class DiagnosisWriter:
 
     A block holds consecutive steps: ``k``, ``t_ns``, ``threshold``, ``ready`` of shape
     ``(B,)`` and ``residual``, ``alarm``, ``fault_estimate`` of shape ``(B, N)``, and, where
-    some samples were not diagnosed (a silent agent's), ``muted`` ``(B, N)``. Files are
+    some samples were not diagnosed, ``muted`` ``(B, N)`` and the silent agents ``silent``
+    ``(B, N)`` (a silent agent is muted, and so is one refilling its lags after). Files are
     written under ``.tmp`` names and renamed by :meth:`close`.
     """
 
@@ -155,6 +156,7 @@ class DiagnosisWriter:
         self.alarm_ch = w.register_channel(TOPIC_ALARMS, "json", log)
         self.mcap = w
         self._alarm_prev = np.zeros(n, dtype=bool)
+        self._silent_prev = np.zeros(n, dtype=bool)
         self.off_delay = OFF_DELAY
         # agent -> (k, t_ns, |r|, threshold) of its last clear, in the order of k
         self._clearing: OrderedDict[int, tuple[int, int, float, float]] = OrderedDict()
@@ -187,6 +189,13 @@ class DiagnosisWriter:
         thr, rdy = b["threshold"].tolist(), b["ready"].tolist()
         on, r_at = alarm[rows, agents].tolist(), b["residual"][rows, agents].tolist()
         logs = self._episodes(rows.tolist(), agents.tolist(), ks, ts, on, r_at, thr)
+        silent = b.get("silent")
+        if silent is not None or self._silent_prev.any():  # an agent falls silent, is back
+            now = silent if silent is not None else np.zeros((m, self.n), dtype=bool)
+            edges = np.nonzero(now != np.vstack([self._silent_prev, now[:-1]]))
+            self._silent_prev = now[-1].copy()
+            for r, a in zip(*(v.tolist() for v in edges), strict=True):
+                logs.setdefault(r, []).append(self._silence(ks[r], ts[r], a, bool(now[r, a])))
         # the rows go to orjson as arrays: the same bytes as their lists, without the lists
         res, est = np.ascontiguousarray(b["residual"]), np.ascontiguousarray(b["fault_estimate"])
         al = np.ascontiguousarray(alarm)
@@ -248,16 +257,30 @@ class DiagnosisWriter:
 
     def _log(self, k: int, t_ns: int, agent: int, raised: bool, r: float, thr: float,
              off: int = 0) -> dict[str, Any]:  # fmt: skip
-        sec, nsec = divmod(t_ns, 1_000_000_000)
         text = (
             f"|r|={abs(r):.4g} > {thr:.4g}"
             if raised
             else f"|r|={abs(r):.4g} <= {thr:.4g}, and off for {off} steps since"
         )
+        what = "raised" if raised else "cleared"
+        return self._foxglove(t_ns, raised, f"agent {agent}: alarm {what} at k={k}, {text}")
+
+    def _silence(self, k: int, t_ns: int, agent: int, silent: bool) -> dict[str, Any]:
+        text = (
+            f"agent {agent}: silent from k={k}: its messages stopped (lost in more than 4 "
+            "steps in a row); not diagnosed until it is back"
+            if silent
+            else f"agent {agent}: back at k={k}: its messages came again"
+        )
+        return self._foxglove(t_ns, silent, text)
+
+    def _foxglove(self, t_ns: int, warning: bool, message: str) -> dict[str, Any]:
+        """A foxglove.Log message at ``t_ns``: WARNING, or INFO."""
+        sec, nsec = divmod(t_ns, 1_000_000_000)
         return {
             "timestamp": {"sec": sec, "nsec": nsec},
-            "level": 3 if raised else 2,  # WARNING, INFO
-            "message": f"agent {agent}: alarm {'raised' if raised else 'cleared'} at k={k}, {text}",
+            "level": 3 if warning else 2,
+            "message": message,
             "name": f"mfdiag.{self.method}",
             "file": "",
             "line": 0,
