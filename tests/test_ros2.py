@@ -442,21 +442,28 @@ def test_a_fleet_with_lost_messages_goes_on_at_every_step(tmp_path: Path) -> Non
     assert window[window.agent != 7].ready.all()
 
 
-def test_with_two_agents_a_lost_message_is_an_outage(
+def test_a_step_with_half_its_fields_is_an_outage_unless_one_had_all_of_them_just_before(
     run: dict[str, np.ndarray], tmp_path: Path
 ) -> None:
-    """Two agents, agent 1's message of step 10 lost: step 10 has half its fields, as every
-    step of a log would whose tolerance cannot group its two agents' messages, so it is
-    dropped as an outage (not filled), and the step after it says so."""
-    log = _json_log(tmp_path / "two.mcap", (
-        (i, k * PERIOD_NS + i, k * PERIOD_NS, {"u": float(run["u"][k, i]),
-                                                "y": float(run["y"][k, i])})
-        for k in range(30) for i in range(2) if (k, i) != (10, 1)
-    ))  # fmt: skip
-    two = Mapping(u=AGENTS["u"][:2], y=AGENTS["y"][:2], tolerance=1e-6)
-    steps = list(open_log(log, two).steps)
-    assert len(steps) == 29 and [st.k for st in steps if st.gap] == [10]
-    assert steps[10].t_ns == 11 * PERIOD_NS and all(st.silent is None for st in steps)
+    """Two agents, agent 1's message of step 10 lost: step 10 has half its fields, but step
+    9 had all of them, so the lost one is filled. With agent 1's messages 3 ms late and a
+    tolerance of 0.1 ms, every step holds one agent's message and none had both: the
+    tolerance cannot group the log, and every step is dropped (not filled into steps of
+    one agent each)."""
+    two = Mapping(u=AGENTS["u"][:2], y=AGENTS["y"][:2], tolerance=1e-4)
+
+    def log(name: str, late_ns: int, lost: set[tuple[int, int]]) -> Path:
+        return _json_log(tmp_path / name, (
+            (i, k * PERIOD_NS + i * late_ns, k * PERIOD_NS,
+             {"u": float(run["u"][k, i]), "y": float(run["y"][k, i])})
+            for k in range(30) for i in range(2) if (k, i) not in lost
+        ))  # fmt: skip
+
+    steps = list(open_log(log("lost.mcap", 1, {(10, 1)}), two).steps)
+    assert len(steps) == 30 and not any(st.gap or st.silent is not None for st in steps)
+    assert steps[10].y[1] == pytest.approx((run["y"][9, 1] + run["y"][11, 1]) / 2)
+    res = replay(open_log(log("late.mcap", 3_000_000, set()), two), tmp_path / "late", PAIR)
+    assert res.steps == 0 and "check --tolerance" in str(res.error)
 
 
 def test_a_lost_message_at_either_end_of_the_log_makes_its_agent_silent_there(

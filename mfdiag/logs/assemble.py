@@ -87,6 +87,8 @@ class Assembler:
             if a is not None:
                 self.of_agent.setdefault(a, []).append(i)
         self.silent: set[int] = set()  # agents silent at the last step emitted
+        self.closed = 0  # steps closed (complete or not) so far
+        self.whole: int | None = None  # the last closed with every field of its agents
         # (time, value) of the last real value of each field whose value in ``prev`` is not
         # real (interpolated or held); every other field's is ``prev``'s
         self.stale: dict[int, tuple[int, Any] | None] = {}
@@ -183,6 +185,7 @@ class Assembler:
         if self.filled < len(self.seen):
             return out
         t = t if self.t is None else self.t
+        self.whole, self.closed = self.closed, self.closed + 1
         if self.waiting or self.silent:  # the steps before it go first, and who is back
             self.waiting.append((t, self.slots, self.held))
             self.t = None
@@ -257,10 +260,16 @@ class Assembler:
         """The next step's time closes the step being assembled before it is complete: it
         waits for its lost fields (:meth:`_flush`), and the steps that can go, go. A step
         that has no more than half of the fields expected of it (those of the agents not
-        silent) lost no message: every agent's messages stopped at once (an outage), or the
+        silent), with no step that had them all among the ``MAX_WAIT`` closed before it,
+        lost no message: every agent's messages stopped at once (an outage), or the
         tolerance cannot group the log's steps. It is dropped, and so are the steps waiting."""
         expected = len(self.seen) - sum(len(self.of_agent[a]) for a in self.silent)
-        if 2 * self.filled <= expected:
+        closed = self.closed
+        self.closed += 1
+        if self.filled >= expected:
+            self.whole = closed
+        near = self.whole is not None and closed - self.whole <= MAX_WAIT
+        if 2 * self.filled <= expected and not near:
             self._drop()
             self._drop_waiting()
             self.prev, self.silent, self.stale = None, set(), {}
