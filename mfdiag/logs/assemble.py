@@ -266,7 +266,7 @@ class Assembler:
         expected = len(self.seen) - sum(len(self.of_agent[a]) for a in self.silent)
         closed = self.closed
         self.closed += 1
-        if self.filled >= expected:
+        if all(self.slots[i] is not None for i in self.seen if self.agent_of[i] not in self.silent):
             self.whole = closed
         near = self.whole is not None and closed - self.whole <= MAX_WAIT
         if 2 * self.filled <= expected and not near:
