@@ -241,6 +241,36 @@ def test_diagnosis_messages_are_json_of_the_rows(tmp_path: Path) -> None:
         assert json.loads(got)["residual"] == res[i].tolist()
 
 
+def test_samples_not_diagnosed_count_in_no_figure() -> None:
+    """Agent 1's samples of steps 10-19 muted (silent): detection, estimation, tracking and
+    the envelope leave them out, and count every other sample as without them (estimation
+    and tracking every step, detection the ready ones)."""
+    from mfdiag.replay.engine import _score_rows
+    from mfdiag.replay.metrics import StreamScore
+
+    rng = np.random.default_rng(0)
+    b, n = 40, 3
+    k, ready = np.arange(b), np.arange(b) >= 5
+    alarm, faulty = rng.random((b, n)) < 0.3, rng.random((b, n)) < 0.5
+    est, fault, out = (rng.normal(size=(b, n)) for _ in range(3))
+    ref = rng.normal(size=b)
+    muted = np.zeros((b, n), bool)
+    muted[10:20, 1] = True
+    got = StreamScore(n)
+    _score_rows(got, True, 0, k, alarm, ready, est, out, ref, fault, faulty, out, out, muted)
+    keep = ~muted
+    assert got.estimation_rmse() == pytest.approx(np.sqrt(((est - fault) ** 2)[keep].mean()))
+    assert got.tracking_rmse() == pytest.approx(np.sqrt(((out - ref[:, None]) ** 2)[keep].mean()))
+    r = ready[:, None] & keep
+    det = got.detection()
+    assert det["false_alarm_rate"] == pytest.approx(
+        (alarm & ~faulty & r).sum() / (~faulty & r).sum(), abs=1e-6
+    )
+    assert det["missed_detection_rate"] == pytest.approx(
+        (faulty & ~alarm & r).sum() / (faulty & r).sum(), abs=1e-6
+    )
+
+
 def test_start_end_window(logdir: Path, tmp_path: Path) -> None:
     res = replay(
         open_log(logdir / "log.mcap"),

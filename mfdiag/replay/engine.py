@@ -178,12 +178,10 @@ class _Block:
     def score(self, score: StreamScore, truth: bool, start: int) -> None:
         """Add the rows with k >= ``start`` to ``score``."""
         m = self.rows
-        ready: NDArray[np.bool_] = self.ready[:m]
-        if self.any_muted:  # per sample
-            ready = ready[:, None] & ~self.muted[:m]
-        _score_rows(score, truth, start, self.k[:m], self.alarm[:m], ready,
+        _score_rows(score, truth, start, self.k[:m], self.alarm[:m], self.ready[:m],
                     self.fault_estimate[:m], self.output[:m], self.reference[:m],
-                    self.fault[:m], self.faulty[:m], self.u[:m], self.y[:m])  # fmt: skip
+                    self.fault[:m], self.faulty[:m], self.u[:m], self.y[:m],
+                    self.muted[:m] if self.any_muted else None)  # fmt: skip
 
     def clear(self) -> None:
         """Empty, for the next rows."""
@@ -197,21 +195,23 @@ def _score_rows(
     score: StreamScore, truth: bool, start: int, k: NDArray[np.int64], alarm: NDArray[np.bool_],
     ready: NDArray[np.bool_], estimate: Array, output: Array, reference: Array,
     fault: Array | None, faulty: NDArray[np.bool_] | None, u: Array, y: Array,
+    muted: NDArray[np.bool_] | None = None,
 ) -> None:  # fmt: skip
     """Add consecutive rows (steps) with k >= ``start`` to ``score``: the truth (``fault``,
     ``faulty``) counts where ``truth``; the inputs ``u`` and outputs ``y`` against the
-    calibration's range (:func:`_envelope`). ``ready``: per step, or per sample ``(B, N)``
-    where some were not diagnosed (a silent agent's; they count in no figure)."""
+    calibration's range (:func:`_envelope`). ``muted`` ``(B, N)``: samples not diagnosed
+    (a silent agent's), which count in no figure."""
     i, m = int(np.searchsorted(k, start)), len(k)
     if i >= m:
         return
-    score.update(int(k[i]), alarm[i:m], ready[i:m], faulty[i:m] if truth and faulty is not None
+    keep = None if muted is None else ~muted[i:m]
+    r = ready[i:m] if keep is None else ready[i:m, None] & keep  # per sample
+    score.update(int(k[i]), alarm[i:m], r, faulty[i:m] if truth and faulty is not None
                  else None)  # fmt: skip
-    keep = ready[i:m] if ready.ndim == 2 else None
     if truth and fault is not None:
         score.update_estimate(estimate[i:m], fault[i:m], keep)
     score.update_tracking(output[i:m], reference[i:m], keep)
-    score.update_envelope(int(k[i]), u[i:m], y[i:m], alarm[i:m], ready[i:m])
+    score.update_envelope(int(k[i]), u[i:m], y[i:m], alarm[i:m], r)
 
 
 def _envelope(
