@@ -128,7 +128,7 @@ def test_a_silence_in_the_warmup_cuts_it_into_stretches() -> None:
     """Agent 1 silent at steps 100-103 of the online warm-up: those steps are left out, the
     90 samples before are kept as a run of their own, and the warm-up ends once the
     stretch after holds MIN_SAMPLES = 80 (170 samples in all, 140 asked): ready from step
-    184 (starting over, it would be 244), calibrated as on the two stretches; agent 1's
+    184 (starting over, as at 17be153, 243), calibrated as on the two stretches; agent 1's
     lags refilled long before."""
     sc = Scenario.paper()
     r = simulate(sc)

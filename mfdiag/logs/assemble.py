@@ -256,6 +256,13 @@ class Assembler:
         self.unaligned += sum(held for _, _, held in self.waiting)
         self.waiting = []
 
+    def _outage(self) -> None:
+        """Every agent's messages stopped: the waiting steps dropped, nothing before to
+        interpolate from, and the next step emitted says so (``gap``)."""
+        self._drop_waiting()
+        self.prev, self.silent, self.stale = None, set(), {}
+        self.gap = self.gap or self.k > 0
+
     def _wait(self) -> tuple[LogStep, ...]:
         """The next step's time closes the step being assembled before it is complete: it
         waits for its lost fields (:meth:`_flush`), and the steps that can go, go. A step
@@ -271,9 +278,7 @@ class Assembler:
         near = self.whole is not None and closed - self.whole <= MAX_WAIT
         if 2 * self.filled <= expected and not near:
             self._drop()
-            self._drop_waiting()
-            self.prev, self.silent, self.stale = None, set(), {}
-            self.gap = self.gap or self.k > 0
+            self._outage()
             return ()
         self.waiting.append((self.t, self.slots, self.held))  # type: ignore[arg-type]
         self._clear()
@@ -321,9 +326,7 @@ class Assembler:
                 else:
                     wait = True  # its next value may still come
             if outage or len(quiet) == len(self.of_agent) > 0:
-                self._drop_waiting()
-                self.prev, self.silent, self.stale = None, set(), {}
-                self.gap = self.gap or self.k > 0
+                self._outage()
                 break
             if wait:
                 break

@@ -573,8 +573,6 @@ class LFDState:
     warm_runs: list[tuple[Array, Array]] = field(default_factory=list)
     """The online calibration's stretches before the last gap or silence, (K, N) each, K
     at least ``MIN_SAMPLES`` (:func:`_cut_warmup`)."""
-    warm_held: int = 0
-    """The samples in ``warm_runs``."""
     warm_from: int = 0
     """The first step whose sample the warm-up may take (after a silent one)."""
 
@@ -649,9 +647,10 @@ def lfd_step(p: LFDParams, s: LFDState, u: Array, y: Array) -> tuple[LFDState, L
     warming = s.calibration is None  # calibrating online: no sample of it is diagnosed
     if warming and k >= p.skip and k >= s.warm_from:
         s.warm.append((u, y))
-        if len(s.warm) + s.warm_held >= p.warmup and len(s.warm) >= MIN_SAMPLES:
+        held = sum(len(us) for us, _ in s.warm_runs)
+        if len(s.warm) + held >= p.warmup and len(s.warm) >= MIN_SAMPLES:
             runs = [*s.warm_runs, _stretch(s.warm)]
-            s.warm, s.warm_runs, s.warm_held = [], [], 0
+            s.warm, s.warm_runs = [], []
             # ready from k + 1 (an online calibration has no input delay)
             _set(s, calibrate(runs, replace(p, skip=0), s.systems), s.k)
     if s.delays is not None and s.history is not None:  # the delay line: ũ_i(k) = u_i(k - d_i)
@@ -661,12 +660,10 @@ def lfd_step(p: LFDParams, s: LFDState, u: Array, y: Array) -> tuple[LFDState, L
     ready = not warming and k >= s.ready_from
     out, alarm = np.empty((3, s.n_agents)), np.empty(s.n_agents, dtype=bool)
     model = s.model if ready and s.model is not None else _jit().IDLE
-    if s.agent_from is None:
-        _jit().step(s.lanes, model, u, y, s.flags[ready], s.constants, out, alarm)
-        return s, LFDResult(out[0], out[1], alarm, out[2], ready)
-    flags = (s.agent_from <= k) & ready
+    # each agent's flag: all alike until one has been silent, then its own
+    flags = s.flags[ready] if s.agent_from is None else (s.agent_from <= k) & ready
     _jit().step(s.lanes, model, u, y, flags, s.constants, out, alarm)
-    return s, LFDResult(out[0], out[1], alarm, out[2], flags)
+    return s, LFDResult(out[0], out[1], alarm, out[2], ready if s.agent_from is None else flags)
 
 
 class LFD:
@@ -720,7 +717,6 @@ def _cut_warmup(s: LFDState) -> None:
     the warm-up goes on with the next stretch."""
     if len(s.warm) >= MIN_SAMPLES:
         s.warm_runs.append(_stretch(s.warm))
-        s.warm_held += len(s.warm)
     s.warm = []
 
 

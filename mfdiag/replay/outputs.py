@@ -171,7 +171,7 @@ class DiagnosisWriter:
         self.est_pq.write_table(_arrow.table(estimate_columns(b, self.n), self.est_schema))
         # an event wherever an agent's alarm flag changes
         alarm = b["alarm"]
-        rows, agents = np.nonzero(alarm != np.vstack([self._alarm_prev, alarm[:-1]]))
+        rows, agents = _changes(alarm, self._alarm_prev)
         self._alarm_prev = alarm[-1].copy()
         if len(rows):
             ev = {
@@ -192,7 +192,7 @@ class DiagnosisWriter:
         silent = b.get("silent")
         if silent is not None or self._silent_prev.any():  # an agent falls silent, is back
             now = silent if silent is not None else np.zeros((m, self.n), dtype=bool)
-            edges = np.nonzero(now != np.vstack([self._silent_prev, now[:-1]]))
+            edges = _changes(now, self._silent_prev)
             self._silent_prev = now[-1].copy()
             for r, a in zip(*(v.tolist() for v in edges), strict=True):
                 logs.setdefault(r, []).append(self._silence(ks[r], ts[r], a, bool(now[r, a])))
@@ -305,6 +305,13 @@ class DiagnosisWriter:
         self.mcap_file.close()
         for path in self.tmp.values():
             path.unlink(missing_ok=True)
+
+
+def _changes(flags: NDArray[np.bool_], before: NDArray[np.bool_]) -> tuple[Any, Any]:
+    """(rows, agents) where a block's flags ``(B, N)`` change, ``before`` the last row of
+    the block before."""
+    rows, agents = np.nonzero(flags != np.vstack([before, flags[:-1]]))
+    return rows, agents
 
 
 class BackgroundWriter:
