@@ -12,6 +12,11 @@ peak RSS is its own:
   outputs (estimates.parquet, alarms.parquet, diagnosis.mcap, metrics.json). Peak RSS is
   given for the replay process (VmHWM) and for its forked output-writer process
   (ru_maxrss, which counts the pages it shares with the replay process).
+
+Each run is simulated once and written twice: with JSON messages (``mfdiag simulate``'s
+default) and with ROS 2 CDR ones (``--encoding cdr``), the same data. The CDR log is
+replayed with ``--encoding cdr`` (diagnosis.mcap's diagnosis topic as CDR too) and its ratio
+is to its own file's floor.
 """
 
 from __future__ import annotations
@@ -41,7 +46,7 @@ def make_log(cache: Path, n: int, steps: int) -> Path:
     from mfdiag.pipeline.topology import Topology
 
     out = cache / f"n{n}-k{steps}"
-    if (out / "log.mcap").exists():
+    if (out / "cdr" / "log.mcap").exists():
         return out / "log.mcap"
     if n == 3:
         sc = dataclasses.replace(Scenario.paper(), n_steps=steps)
@@ -59,9 +64,12 @@ def make_log(cache: Path, n: int, steps: int) -> Path:
         )
     print(f"simulating {sc.name}: {n} agents, {steps} steps ...", file=sys.stderr)
     w = LogWriter(out, sc.log_meta("mf-dsmc"))
+    w_cdr = LogWriter(out / "cdr", sc.log_meta("mf-dsmc"), encoding="cdr", parquet=False)
     for s in closed_loop(sc):
         w.write(s)
+        w_cdr.write(s)
     w.close()
+    w_cdr.close()
     return out / "log.mcap"
 
 
@@ -93,10 +101,10 @@ REPLAY = (
     + """
 import json, resource, sys, time
 from pathlib import Path
-from mfdiag.replay.engine import replay
+from mfdiag.replay.engine import ReplayOptions, replay
 from mfdiag.logs import open_log
 t = time.perf_counter()
-res = replay(open_log(Path(sys.argv[1])), Path(sys.argv[2]))
+res = replay(open_log(Path(sys.argv[1])), Path(sys.argv[2]), ReplayOptions(encoding=sys.argv[3]))
 dt = time.perf_counter() - t
 assert res.error is None
 # the forked writer's peak counts the pages it shares with this process at fork time
@@ -124,29 +132,34 @@ def main() -> None:
     rows = []
     for name, log in logs.items():
         n, k = cases[name]
-        ordered = run(FLOOR, str(log), "ordered")
-        unordered = run(FLOOR, str(log), "file")
-        with tempfile.TemporaryDirectory() as tmp:
-            rep = run(REPLAY, str(log), tmp)
-            with tempfile.TemporaryDirectory() as tmp2:
-                rep_pq = run(REPLAY, str(log.with_suffix(".parquet")), tmp2)
-        floor = min(ordered["seconds"], unordered["seconds"])
-        rows.append(
-            (
-                name,
-                f"{log.stat().st_size / 1e6:.0f} MB",
-                f"{ordered['seconds']:.2f} s / {unordered['seconds']:.2f} s",
-                f"{rep['seconds']:.2f} s",
-                f"{rep['seconds'] / floor:.2f}x",
-                f"{n * k / rep['seconds'] / 1e6:.2f} M",
-                f"{rep_pq['seconds']:.2f} s",
-                f"{rep['rss_mb']:.0f} MB + {rep['writer_rss_mb']:.0f} MB",
-                f"{ordered['rss_mb']:.0f} MB",
+        for enc, path in (("json", log), ("cdr", log.parent / "cdr" / "log.mcap")):
+            ordered = run(FLOOR, str(path), "ordered")
+            unordered = run(FLOOR, str(path), "file")
+            with tempfile.TemporaryDirectory() as tmp:
+                rep = run(REPLAY, str(path), tmp, enc)
+            floor = min(ordered["seconds"], unordered["seconds"])
+            rows.append(
+                (
+                    name,
+                    enc,
+                    f"{path.stat().st_size / 1e6:.0f} MB",
+                    f"{ordered['seconds']:.2f} s / {unordered['seconds']:.2f} s",
+                    f"{rep['seconds']:.2f} s",
+                    f"{rep['seconds'] / floor:.2f}x",
+                    f"{n * k / rep['seconds'] / 1e6:.2f} M",
+                    f"{rep['rss_mb']:.0f} MB + {rep['writer_rss_mb']:.0f} MB",
+                    f"{ordered['rss_mb']:.0f} MB",
+                )
             )
-        )
+        with tempfile.TemporaryDirectory() as tmp:
+            rep = run(REPLAY, str(log.with_suffix(".parquet")), tmp, "json")
+        rows.append((name, "Parquet", f"{log.with_suffix('.parquet').stat().st_size / 1e6:.0f} MB",
+                     "", f"{rep['seconds']:.2f} s", "", f"{n * k / rep['seconds'] / 1e6:.2f} M",
+                     f"{rep['rss_mb']:.0f} MB + {rep['writer_rss_mb']:.0f} MB", ""))  # fmt: skip
     head = (
-        "log", "MCAP size", "floor: mcap reader (log-time / file order)",
-        "replay MCAP", "replay / fastest floor", "agent-samples/s", "replay Parquet",
+        "log", "messages (and diagnosis.mcap)", "size",
+        "floor: mcap reader (log-time / file order)",
+        "replay", "replay / fastest floor", "agent-samples/s",
         "peak RSS replay + writer", "peak RSS floor",
     )  # fmt: skip
     print("| " + " | ".join(head) + " |")

@@ -43,6 +43,7 @@ else:  # the choices --help lists and a bad value is exit 2 for, from the method
     Controller = Literal[names("controller")]
     Target = Literal[(*ALIASES, *TARGETS)]
 Tuner = Literal["cmaes", "ddpg"]
+Encoding = Literal["json", "cdr"]  # mfdiag.logs.records.LOG_ENCODINGS
 FigureFormat = Literal["png", "svg", "pdf"]
 
 HELP = """mfdiag: model-free distributed control and fault diagnosis of multi-agent systems.

@@ -16,6 +16,7 @@ from mfdiag.cli._app import (
     AgentsOption,
     Controller,
     Detector,
+    Encoding,
     Estimator,
     FaultColOption,
     FaultOption,
@@ -68,6 +69,10 @@ def simulate(
     chunk_size: Annotated[
         int, typer.Option(help="MCAP chunk size in bytes (a cut log loses at most one chunk).")
     ] = 256 * 1024,
+    encoding: Annotated[
+        Encoding,
+        typer.Option(help="MCAP messages as JSON, or as ROS 2 CDR (smaller, far faster to read)."),
+    ] = "json",
     params: ParamsOption = None,
     quiet: Annotated[bool, typer.Option(help="No progress or summary on stderr.")] = False,
 ) -> None:
@@ -79,7 +84,8 @@ def simulate(
 
     sc = _params("simulate", params).apply(_scenario(scenario, steps, seed, period))
     try:
-        writer = LogWriter(out, sc.log_meta(controller), live=realtime, chunk_size=chunk_size)
+        writer = LogWriter(out, sc.log_meta(controller), live=realtime, chunk_size=chunk_size,
+                           encoding=encoding)  # fmt: skip
     except OSError as exc:
         raise _fail(
             "simulate", f"cannot write to {out}: {exc.strerror or exc}; choose another --out"
@@ -142,6 +148,10 @@ def replay(
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print metrics.json on stdout.")] = False,
     quiet: Annotated[bool, typer.Option(help="No progress bar or summary.")] = False,
+    encoding: Annotated[
+        Encoding,
+        typer.Option(help="diagnosis.mcap's diagnosis topic as JSON, or as ROS 2 CDR (faster)."),
+    ] = "json",
     mapping: MappingFileOption = None,
     u: UOption = None,
     y: YOption = None,
@@ -176,6 +186,7 @@ def replay(
             start=start,
             end=end,
             rate=rate,
+            encoding=encoding,
             monitor=_params("replay", params).monitor,
         )
     except ValueError as exc:

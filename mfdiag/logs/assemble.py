@@ -356,8 +356,9 @@ class Assembler:
             for i in [i for i in self.stale if i not in fake]:
                 del self.stale[i]
 
-    def _values(self, kind: str, t: int, slots: list[Any]) -> list[Any] | None:
-        """The values of one kind for all agents, as a list of n, or None if not mapped."""
+    def _values(self, kind: str, t: int, slots: list[Any]) -> list[Any] | np.ndarray | None:
+        """The values of one kind for all agents, as a list (or a CDR array) of n, or None if
+        not mapped."""
         idx = self.of_kind.get(kind)
         if not idx:
             return None
@@ -368,7 +369,9 @@ class Assembler:
         )
         if self.n == 1 and type(v) in (int, float, bool):  # one agent's field: its number
             v = [v]  # (the field of all agents would hold an array of one)
-        if type(v) is not list or len(v) != self.n:
+        if type(v) is list and len(v) == self.n:
+            return v
+        if type(v) is not np.ndarray or v.ndim != 1 or len(v) != self.n:  # (a CDR array)
             label = self.order[idx[0]].label
             topic = label.rpartition(":")[0]
             if v is None and topic not in self.topics:  # a typo in the mapping, most often
@@ -396,8 +399,11 @@ class Assembler:
         u, y = self._values("u", t, slots), self._values("y", t, slots)
         assert u is not None and y is not None
         try:
-            finite = math.isfinite(sum(u) + sum(y))
             u_arr, y_arr = np.array(u, dtype=np.float64), np.array(y, dtype=np.float64)
+            if type(u) is list and type(y) is list:  # sum: fast on a short list
+                finite = math.isfinite(sum(u) + sum(y))
+            else:
+                finite = bool(np.isfinite(u_arr).all() and np.isfinite(y_arr).all())
         except (TypeError, ValueError):
             bad = next(str(v) for v in [*u, *y] if not isinstance(v, int | float))
             raise LogError(
@@ -473,4 +479,8 @@ def _between(a: Any, b: Any, w: float, whole: bool) -> Any:
         return round(v) if whole else v
     if type(a) is list and type(b) is list and len(a) == len(b):
         return [_between(x, z, w, whole) for x, z in zip(a, b, strict=True)]
+    if type(a) is np.ndarray and type(b) is np.ndarray and a.shape == b.shape:  # CDR arrays
+        if a.dtype.kind in "iuf" and b.dtype.kind in "iuf":
+            v = a + (b - a) * w
+            return np.round(v) if whole else v
     return b if a is None else a

@@ -2,15 +2,18 @@
 
 JSON messages (mfdiag's own and most foreign JSON logs) are decoded on the replay's hot path
 by the assembler itself; this module gives everything else a decoder per channel: ROS 2
-CDR messages with a ``ros2msg`` schema, through the maintained ``mcap-ros2-support``
-decoder (docs/files.md, "Logs from ROS 2"). A field path ``state.y[2]`` reads JSON objects
-and arrays and decoded ROS 2 messages alike.
+CDR messages with a ``ros2msg`` schema (mfdiag's own CDR logs among them), by the numpy
+decoder of :mod:`mfdiag.logs.cdr`, or for a schema it does not read through the
+maintained ``mcap-ros2-support`` decoder (docs/files.md, "Logs from ROS 2"). A field path
+``state.y[2]`` reads JSON objects and arrays and decoded ROS 2 messages alike.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from typing import Any
+
+import numpy as np
 
 __all__ = ["ENCODINGS", "Decoders", "getter"]
 
@@ -31,6 +34,7 @@ class Decoders:
     def __init__(self) -> None:
         self.schemas: dict[int, Any] = {}
         self._factory: Any = None
+        self._compiled: dict[int, Any] = {}  # schema id: numpy decoder, or False (none)
 
     def schema(self, record: Any) -> None:
         self.schemas[record.id] = record
@@ -46,6 +50,20 @@ class Decoders:
                     f"channel {channel.topic!r}: CDR messages need a ros2msg schema, got "
                     f"{getattr(schema, 'encoding', 'none')!r}"
                 )
+            fast = self._compiled.get(schema.id)
+            if fast is None:
+                from mfdiag.logs.cdr import compile_decoder
+
+                try:
+                    fast = compile_decoder(schema.name, schema.data.decode())
+                except Exception as exc:  # the ROS parser's own errors: a bad schema
+                    raise ValueError(
+                        f"channel {channel.topic!r}: its ros2msg schema {schema.name!r} "
+                        f"cannot be read ({exc})"
+                    ) from None
+                self._compiled[schema.id] = fast or False
+            if fast:
+                return fast
             if self._factory is None:
                 from mcap_ros2.decoder import DecoderFactory
 
@@ -61,9 +79,9 @@ class Decoders:
 
 
 def getter(path: str) -> Callable[[Any], Any]:
-    """A function reading ``a.b[2].c`` from a decoded message: JSON objects by key, arrays
-    by index, decoded ROS 2 messages by attribute. A missing field raises KeyError,
-    IndexError, TypeError or AttributeError."""
+    """A function reading ``a.b[2].c`` from a decoded message: JSON objects (and the dicts
+    of :mod:`mfdiag.logs.cdr`) by key, arrays by index, decoded ROS 2 messages by attribute.
+    A missing field raises KeyError, IndexError, TypeError or AttributeError."""
     keys: list[str | int] = []
     for part in path.split("."):
         name, _, rest = part.partition("[")
@@ -86,6 +104,7 @@ def getter(path: str) -> Callable[[Any], Any]:
     def get(m: Any) -> Any:
         for key in keys:
             m = step(m, key)
-        return m
+        # an element of a CDR array (numpy): the Python number JSON would give
+        return m.item() if isinstance(m, np.generic) else m
 
     return get

@@ -300,7 +300,7 @@ def _fleet_size(path: Path, pending: list[tuple[int, int, bytes]], spec: str) ->
             for cid, _, data in found:
                 if cid in ids:
                     value = get(ids[cid](data))
-                    return len(value) if isinstance(value, list | tuple) else 0
+                    return len(value) if isinstance(value, list | tuple | np.ndarray) else 0
     except Exception:  # a peek only: the replay itself reports a damaged record
         return 0
     return 0

@@ -98,6 +98,18 @@ TRUTH_SCHEMA = {
     },
     "required": ["k", "fault", "faulty"],
 }
+#: the same two topics as ROS 2 messages (``--encoding cdr``): (type, name) of each field,
+#: as the ros2msg schemas ``mfdiag/msg/AgentIO`` and ``mfdiag/msg/Truth`` declare them
+IO_FIELDS = (("int64", "k"), ("float64[]", "u"), ("float64[]", "y"), ("float64", "reference"))
+TRUTH_FIELDS = (("int64", "k"), ("float64[]", "fault"), ("bool[]", "faulty"),
+                ("float64[]", "output"))  # fmt: skip
+#: log message encodings: the MCAP schema and message encodings of each (docs/files.md)
+LOG_ENCODINGS = {"json": ("jsonschema", "json"), "cdr": ("ros2msg", "cdr")}
+
+
+def ros2msg(fields: tuple[tuple[str, str], ...]) -> bytes:
+    """A ros2msg schema's text for ``fields``."""
+    return "".join(f"{kind} {name}\n" for kind, name in fields).encode()
 
 
 def parquet_schema(extra: dict[bytes, bytes]) -> Any:

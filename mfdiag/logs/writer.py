@@ -18,15 +18,19 @@ from numpy.typing import NDArray
 from mfdiag import __version__
 from mfdiag.logs.records import (
     CHUNK_SIZE,
+    IO_FIELDS,
     IO_SCHEMA,
+    LOG_ENCODINGS,
     METADATA_NAME,
     PROFILE,
     TOPIC_IO,
     TOPIC_TRUTH,
+    TRUTH_FIELDS,
     TRUTH_SCHEMA,
     dump_message,
     metadata_digest,
     parquet_schema,
+    ros2msg,
 )
 
 Array = NDArray[np.float64]
@@ -87,6 +91,10 @@ class LogWriter:
     Both files are written under ``.tmp`` names and renamed by :meth:`close`, except that
     with ``live=True`` the MCAP file is written under its final name and flushed after
     every step, so that ``mfdiag replay --follow`` can read it as it grows.
+
+    ``encoding``: the MCAP messages as JSON (``json``, the default) or as ROS 2 CDR
+    (``cdr``: ros2msg schemas, the same fields; smaller and far faster to read at fleet
+    scale, docs/files.md).
     """
 
     def __init__(
@@ -98,6 +106,7 @@ class LogWriter:
         chunk_size: int = CHUNK_SIZE,
         batch_steps: int | None = None,
         parquet: bool = True,
+        encoding: str = "json",
     ) -> None:
         import pyarrow.parquet as pq
         from mcap.writer import CompressionType, Writer
@@ -127,15 +136,21 @@ class LogWriter:
         )
         self._mcap.start(profile=PROFILE, library=f"mfdiag {__version__}")
         self._mcap.add_metadata(METADATA_NAME, self.metadata)
-        enc = "jsonschema"
-        io_schema = self._mcap.register_schema(
-            "mfdiag.AgentIO", enc, json.dumps(IO_SCHEMA).encode()
-        )
-        truth_schema = self._mcap.register_schema(
-            "mfdiag.Truth", enc, json.dumps(TRUTH_SCHEMA).encode()
-        )
-        self._io = self._mcap.register_channel(TOPIC_IO, "json", io_schema)
-        self._truth = self._mcap.register_channel(TOPIC_TRUTH, "json", truth_schema)
+        schema_enc, msg_enc = LOG_ENCODINGS[encoding]
+        if encoding == "cdr":
+            from mfdiag.logs.cdr import encoder
+
+            self._dump_io, self._dump_truth = encoder(IO_FIELDS), encoder(TRUTH_FIELDS)
+            schemas = [("mfdiag/msg/AgentIO", ros2msg(IO_FIELDS)),
+                       ("mfdiag/msg/Truth", ros2msg(TRUTH_FIELDS))]  # fmt: skip
+        else:
+            self._dump_io = self._dump_truth = dump_message
+            schemas = [("mfdiag.AgentIO", json.dumps(IO_SCHEMA).encode()),
+                       ("mfdiag.Truth", json.dumps(TRUTH_SCHEMA).encode())]  # fmt: skip
+        io_schema, truth_schema = (self._mcap.register_schema(name, schema_enc, text)
+                                   for name, text in schemas)  # fmt: skip
+        self._io = self._mcap.register_channel(TOPIC_IO, msg_enc, io_schema)
+        self._truth = self._mcap.register_channel(TOPIC_TRUTH, msg_enc, truth_schema)
         self._schema = parquet_schema({b"mfdiag": json.dumps(self.metadata).encode()})
         self._pq = (
             pq.ParquetWriter(
@@ -151,8 +166,8 @@ class LogWriter:
         t_ns = s.k * self._period_ns
         io = {"k": s.k, "u": s.u, "y": s.y, "reference": s.reference}
         truth = {"k": s.k, "fault": s.fault, "faulty": s.faulty, "output": s.o}
-        self._mcap.add_message(self._io, t_ns, dump_message(io), t_ns, s.k)
-        self._mcap.add_message(self._truth, t_ns, dump_message(truth), t_ns, s.k)
+        self._mcap.add_message(self._io, t_ns, self._dump_io(io), t_ns, s.k)
+        self._mcap.add_message(self._truth, t_ns, self._dump_truth(truth), t_ns, s.k)
         if self._live:
             self._mcap.flush()
         if self._pq is not None:

@@ -27,6 +27,7 @@ from mfdiag._config import to_dict
 from mfdiag._io import write_text
 from mfdiag.exits import EXIT_BAD_INPUT
 from mfdiag.logs import LogError, LogStep, Source
+from mfdiag.logs.records import LOG_ENCODINGS
 from mfdiag.pipeline.lfd import LFDParams, calibration_of, same_period
 from mfdiag.pipeline.monitor import (
     DetectorName,
@@ -85,12 +86,17 @@ class ReplayOptions:
     """Metrics count steps k >= this only (every step is still diagnosed and written)."""
     background_writer: bool = True
     """Write the outputs from a second process (Linux), beside reading and diagnosing."""
+    encoding: str = "json"
+    """diagnosis.mcap's diagnosis topic as ``json`` or ROS 2 ``cdr`` (docs/files.md)."""
     monitor: MonitorParams = field(default_factory=MonitorParams)
 
     def __post_init__(self) -> None:
         self.monitor_params  # noqa: B018 - MonitorParams checks the detector and estimator
         if self.start < 0 or (self.end is not None and self.end <= self.start):
             raise ValueError(f"need 0 <= start < end, got start={self.start}, end={self.end}")
+        if self.encoding not in LOG_ENCODINGS:
+            raise ValueError(f"encoding must be one of {', '.join(LOG_ENCODINGS)}, got "
+                             f"{self.encoding!r}")  # fmt: skip
         if self.rate is not None and not (RATES[0] <= self.rate <= RATES[1]):
             raise ValueError(
                 f"rate must be a multiple of log time from {RATES[0]:g} to {RATES[1]:g}, "
@@ -291,7 +297,7 @@ def replay(
         source = dataclasses.replace(source, steps=itertools.chain(_again(head, error), rest))
     background = opts.background_writer and BackgroundWriter.available()
     writer = (BackgroundWriter if background else DiagnosisWriter)(
-        out, source.n_agents, opts.detector, _meta(source, opts)
+        out, source.n_agents, opts.detector, _meta(source, opts), opts.encoding
     )
     return _with_metrics(replay_into(source, writer, opts, on_progress, monitor), out)
 
@@ -343,7 +349,7 @@ def replay_all(
     Ctrl-C propagates, its runs not yet written leaving no ``.tmp`` file behind (those done
     are complete, without metrics.json)."""
     opts = options or ReplayOptions()
-    sinks = [DiagnosisWriter(out, s.n_agents, opts.detector, _meta(s, opts))
+    sinks = [DiagnosisWriter(out, s.n_agents, opts.detector, _meta(s, opts), opts.encoding)
              for s, out in zip(sources, outs, strict=True)]  # fmt: skip
     try:
         results = replay_many(sources, sinks, opts)

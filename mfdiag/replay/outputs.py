@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mfdiag import __version__
-from mfdiag.logs.records import METADATA_NAME, PROFILE, dump_message, json_array
+from mfdiag.logs.records import METADATA_NAME, PROFILE, dump_message, json_array, ros2msg
 
 Array = NDArray[np.float64]
 
@@ -61,6 +61,13 @@ DIAGNOSIS_SCHEMA = {
     },
 }
 
+#: the diagnosis topic as a ROS 2 message (``--encoding cdr``): the fields of
+#: DIAGNOSIS_SCHEMA, (type, name), as the ros2msg schema ``mfdiag/msg/Diagnosis`` declares them
+DIAGNOSIS_FIELDS = (
+    ("int64", "k"), ("float64[]", "residual"), ("float64", "threshold"), ("bool[]", "alarm"),
+    ("float64[]", "fault_estimate"), ("bool", "ready"),
+)  # fmt: skip
+
 #: the columns of estimates.parquet dictionary-encoded: those that repeat (a step's k, t_ns
 #: and threshold over its agents, the agent over steps). The others (residual, F̂, the
 #: flags) are written plain: with pyarrow's default, every column a dictionary first, 2 M
@@ -100,10 +107,13 @@ class DiagnosisWriter:
     ``(B,)`` and ``residual``, ``alarm``, ``fault_estimate`` of shape ``(B, N)``, and, where
     some samples were not diagnosed, ``muted`` ``(B, N)`` and the silent agents ``silent``
     ``(B, N)`` (a silent agent is muted, and so is one refilling its lags after). Files are
-    written under ``.tmp`` names and renamed by :meth:`close`.
+    written under ``.tmp`` names and renamed by :meth:`close`. ``encoding``: the diagnosis
+    topic of diagnosis.mcap as JSON or as ROS 2 CDR (the alarm log stays JSON).
     """
 
-    def __init__(self, out: Path, n: int, method: str, meta: dict[str, str]) -> None:
+    def __init__(
+        self, out: Path, n: int, method: str, meta: dict[str, str], encoding: str = "json"
+    ) -> None:
         import pyarrow as pa
         import pyarrow.parquet as pq
         from mcap.writer import CompressionType, Writer
@@ -143,16 +153,28 @@ class DiagnosisWriter:
             self.tmp["alarms.parquet"], self.alarm_schema, write_page_checksum=True
         )
         self.mcap_file: IO[bytes] = open(self.tmp["diagnosis.mcap"], "wb")
-        w = Writer(self.mcap_file, compression=CompressionType.ZSTD)
+        # CDR chunks in LZ4: on 2,600 steps of 1,000 agents (a scratch timing) 0.14 ms a
+        # step against zstd's 0.23, into 19.3 MB against 17.3 MB; JSON's text stays zstd
+        # (LZ4 made it 1.76x the size)
+        lz4 = encoding == "cdr"
+        w = Writer(self.mcap_file, compression=CompressionType.LZ4 if lz4 else CompressionType.ZSTD)
         w.start(profile=PROFILE, library=f"mfdiag {__version__}")
         w.add_metadata(METADATA_NAME, meta)
-        diag = w.register_schema(
-            "mfdiag.Diagnosis", "jsonschema", json.dumps(DIAGNOSIS_SCHEMA).encode()
-        )
+        if encoding == "cdr":
+            from mfdiag.logs.cdr import encoder
+
+            diag_schema = ("mfdiag/msg/Diagnosis", "ros2msg", ros2msg(DIAGNOSIS_FIELDS))
+            self._dump_diag = encoder(DIAGNOSIS_FIELDS)
+        else:
+            diag_schema = ("mfdiag.Diagnosis", "jsonschema", json.dumps(DIAGNOSIS_SCHEMA).encode())
+            self._dump_diag = dump_message
+        diag = w.register_schema(*diag_schema)
         log = w.register_schema(
             "foxglove.Log", "jsonschema", json.dumps(FOXGLOVE_LOG_SCHEMA).encode()
         )
-        self.diag_ch = w.register_channel(TOPIC_DIAGNOSIS, "json", diag)
+        self.diag_ch = w.register_channel(
+            TOPIC_DIAGNOSIS, "cdr" if encoding == "cdr" else "json", diag
+        )
         self.alarm_ch = w.register_channel(TOPIC_ALARMS, "json", log)
         self.mcap = w
         self._alarm_prev = np.zeros(n, dtype=bool)
@@ -199,7 +221,7 @@ class DiagnosisWriter:
         # the rows go to orjson as arrays: the same bytes as their lists, without the lists
         res, est = np.ascontiguousarray(b["residual"]), np.ascontiguousarray(b["fault_estimate"])
         al = np.ascontiguousarray(alarm)
-        dumps, add, diag = dump_message, self.mcap.add_message, self.diag_ch
+        dumps, add, diag = self._dump_diag, self.mcap.add_message, self.diag_ch
         for i in range(m):
             msg = {"k": ks[i], "residual": res[i], "threshold": thr[i], "alarm": al[i],
                    "fault_estimate": est[i], "ready": rdy[i]}  # fmt: skip
@@ -324,15 +346,18 @@ class BackgroundWriter:
     """
 
     def __init__(
-        self, out: Path, n: int, method: str, meta: dict[str, str], depth: int = 4
-    ) -> None:
+        self, out: Path, n: int, method: str, meta: dict[str, str], encoding: str = "json",
+        depth: int = 4,
+    ) -> None:  # fmt: skip
         import multiprocessing as mp
 
         ctx = mp.get_context("fork")
         self._queue: Any = ctx.Queue(maxsize=depth)
         self._reply: Any = ctx.Queue()
         self._proc = ctx.Process(
-            target=_writer_main, args=(out, n, method, meta, self._queue, self._reply), daemon=True
+            target=_writer_main,
+            args=(out, n, method, meta, encoding, self._queue, self._reply),
+            daemon=True,
         )
         self._proc.start()
 
@@ -364,7 +389,7 @@ class BackgroundWriter:
 
 
 def _writer_main(
-    out: Path, n: int, method: str, meta: dict[str, str], blocks: Any, reply: Any
+    out: Path, n: int, method: str, meta: dict[str, str], encoding: str, blocks: Any, reply: Any
 ) -> None:
     import signal
 
@@ -376,7 +401,7 @@ def _writer_main(
             signal.signal(getattr(signal, name), signal.SIG_IGN)
     die_with_parent()  # and if the parent is killed outright, we die with it
     try:
-        w = DiagnosisWriter(out, n, method, meta)
+        w = DiagnosisWriter(out, n, method, meta, encoding)
         while True:
             b = blocks.get()
             if not b:

@@ -1,0 +1,252 @@
+"""ROS 2 CDR messages with numpy: a decoder compiled from a ``ros2msg`` schema, and the
+encoder of mfdiag's own CDR logs (docs/files.md, "Logs from ROS 2" and "MCAP layout").
+
+CDR is OMG's Common Data Representation (XCDR1, as ROS 2's default RMWs write it): a
+4-byte encapsulation header whose second byte is odd for little-endian, then the fields in
+order, each primitive aligned to its own size (at most 8) counted from the end of the
+header; a sequence (``T[]``, ``T[<=N]``) and a string are a uint32 length first (a string's
+counts its NUL), a fixed array (``T[N]``) is its elements alone. ``mcap-ros2-support``
+decodes an array element by element; here an array of numbers is one ``np.frombuffer``,
+which is what makes a fleet topic of 1,000 agents' floats cheap to read. The values are
+those ``mcap-ros2-support`` decodes (a test compares them on every primitive type): nested
+messages are dicts, arrays of numbers and flags numpy arrays, strings ``str``.
+
+A schema with a type this decoder does not read (``wstring``, ROS 1's ``time``) makes
+:func:`compile_decoder` return None: the caller falls back to ``mcap-ros2-support``.
+"""
+
+from __future__ import annotations
+
+import re
+import struct
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+__all__ = ["compile_decoder", "encoder"]
+
+#: primitive type -> (numpy dtype code without byte order, size in bytes)
+PRIMITIVES = {
+    "bool": ("u1", 1),
+    "byte": ("u1", 1),
+    "char": ("i1", 1),
+    "int8": ("i1", 1),
+    "uint8": ("u1", 1),
+    "int16": ("i2", 2),
+    "uint16": ("u2", 2),
+    "int32": ("i4", 4),
+    "uint32": ("u4", 4),
+    "int64": ("i8", 8),
+    "uint64": ("u8", 8),
+    "float32": ("f4", 4),
+    "float64": ("f8", 8),
+}
+_STRUCT = {"u1": "B", "i1": "b", "i2": "h", "u2": "H", "i4": "i", "u4": "I", "i8": "q",
+           "u8": "Q", "f4": "f", "f8": "d"}  # fmt: skip
+#: as mcap-ros2-support, these two are known without their definition in the schema
+_BUILTIN = {"builtin_interfaces/Time": (("uint32", "sec"), ("uint32", "nanosec")),
+            "builtin_interfaces/Duration": (("uint32", "sec"), ("uint32", "nanosec"))}  # fmt: skip
+
+#: reads a value at an offset of the message: (value, next offset)
+Read = Callable[[bytes, int], tuple[Any, int]]
+
+
+class Unsupported(Exception):
+    """A schema with a type this decoder does not read."""
+
+
+def _msgdefs(name: str, text: str) -> dict[str, Any]:
+    """The message definitions of a concatenated ros2msg schema by full and short name, as
+    ``mcap-ros2-support`` splits it (``===`` lines, ``MSG: pkg/Name``), parsed by the ROS
+    parser it vendors."""
+    from mcap_ros2._vendor.rosidl_adapter.parser import parse_message_string
+
+    defs: dict[str, Any] = {}
+    text = "\n".join(s for s in text.splitlines() if s.strip())
+    for part in re.split(r"^={3,}$", text, flags=re.MULTILINE):
+        part = part.strip()
+        match = re.match(r"^MSG:\s+(\S+)$", part, flags=re.MULTILINE)
+        if match:
+            name = match.group(1)
+            part = re.sub(r"^MSG:\s+(\S+)$", "", part, flags=re.MULTILINE)
+        pkg, msg = name.split("/")[0], name.split("/")[-1]
+        defs[name] = defs[f"{pkg}/{msg}"] = parse_message_string(pkg, msg, part)
+    return defs
+
+
+def _align(off: int, size: int) -> int:
+    return off + (-(off - 4) % size)
+
+
+def _prim(kind: str, le: bool, array: int | None) -> Read:
+    """A primitive, or an array of them: ``array`` None (one), -1 (a sequence), N (fixed)."""
+    code, size = PRIMITIVES[kind]
+    order = "<" if le else ">"
+    if array is None:
+        unpack = struct.Struct(order + _STRUCT[code]).unpack_from
+        flag = kind == "bool"
+
+        def one(b: bytes, off: int) -> tuple[Any, int]:
+            off = _align(off, size) if size > 1 else off
+            v = unpack(b, off)[0]
+            return (v != 0 if flag else v), off + size
+
+        return one
+    dtype = np.dtype(order + code)
+    native = dtype.newbyteorder("=")
+    length = struct.Struct(order + "I").unpack_from
+
+    def many(b: bytes, off: int) -> tuple[Any, int]:
+        n = array
+        if n < 0:
+            off = _align(off, 4)
+            n = length(b, off)[0]
+            off += 4
+        if n and size > 1:
+            off = _align(off, size)
+        v = np.frombuffer(b, dtype, n, off)
+        off += n * size
+        if kind == "bool":
+            return v != 0, off
+        return (v if dtype.isnative else v.astype(native)), off
+
+    return many
+
+
+def _string(le: bool) -> Read:
+    length = struct.Struct(("<" if le else ">") + "I").unpack_from
+
+    def read(b: bytes, off: int) -> tuple[str, int]:
+        off = _align(off, 4)
+        n = length(b, off)[0]
+        off += 4
+        if n > len(b) - off:
+            raise ValueError(f"a string of {n} bytes runs past the message's end")
+        # NUL-terminated; writers differ on whether an empty one is length 0 or 1
+        return (b[off : off + n - 1].decode() if n > 1 else ""), off + n
+
+    return read
+
+
+def _repeat(item: Read, array: int, le: bool) -> Read:
+    length = struct.Struct(("<" if le else ">") + "I").unpack_from
+
+    def read(b: bytes, off: int) -> tuple[list[Any], int]:
+        n = array
+        if n < 0:
+            off = _align(off, 4)
+            n = length(b, off)[0]
+            off += 4
+        out = []
+        for _ in range(n):
+            v, off = item(b, off)
+            out.append(v)
+        return out, off
+
+    return read
+
+
+def _struct(msgdef: Any, defs: dict[str, Any], le: bool) -> Read:
+    fields: list[tuple[str, Read]] = []
+    if not msgdef.fields:  # ROS 2 writes an empty message as one uint8 (legacy IDL)
+        fields.append(("", _prim("uint8", le, None)))
+    for f in msgdef.fields:
+        t = f.type
+        array = None
+        if t.is_array:
+            array = t.array_size if t.is_fixed_size_array() else -1
+        if t.is_primitive_type():
+            if t.type == "string":
+                read = _string(le)
+                fields.append((f.name, read if array is None else _repeat(read, array, le)))
+            elif t.type in PRIMITIVES:
+                fields.append((f.name, _prim(t.type, le, array)))
+            else:
+                raise Unsupported(t.type)
+            continue
+        full = f"{t.pkg_name}/{t.type}"
+        if full in defs:
+            read = _struct(defs[full], defs, le)
+        elif full in _BUILTIN:
+            read = _flat(_BUILTIN[full], le)
+        else:  # mcap-ros2-support says which
+            raise Unsupported(f"no definition of {full} (field {f.name}) in the schema")
+        fields.append((f.name, read if array is None else _repeat(read, array, le)))
+
+    def read_struct(b: bytes, off: int) -> tuple[dict[str, Any], int]:
+        out = {}
+        for name, read in fields:
+            out[name], off = read(b, off)
+        out.pop("", None)
+        return out, off
+
+    return read_struct
+
+
+def _flat(fields: Sequence[tuple[str, str]], le: bool) -> Read:
+    reads = [(name, _prim(kind, le, None)) for kind, name in fields]
+
+    def read(b: bytes, off: int) -> tuple[dict[str, Any], int]:
+        out = {}
+        for name, r in reads:
+            out[name], off = r(b, off)
+        return out, off
+
+    return read
+
+
+def compile_decoder(name: str, text: str) -> Callable[[bytes], dict[str, Any]] | None:
+    """A function ``bytes -> dict`` decoding CDR messages of the ros2msg schema ``name``
+    (its text ``text``), or None if the schema has a type it does not read. A damaged
+    message raises ValueError or struct.error."""
+    defs = _msgdefs(name, text)
+    try:
+        top = defs[name]
+        readers = {le: _struct(top, defs, le) for le in (True, False)}
+    except Unsupported:
+        return None
+    le_read, be_read = readers[True], readers[False]
+
+    def decode(b: bytes) -> dict[str, Any]:
+        if len(b) < 4:
+            raise ValueError(f"{len(b)} bytes, less than the 4 of a CDR header")
+        return (le_read if b[1] & 1 else be_read)(b, 4)[0]
+
+    return decode
+
+
+def encoder(fields: Sequence[tuple[str, str]]) -> Callable[[dict[str, Any]], bytes]:
+    """A function ``dict -> bytes``: little-endian CDR of a flat message whose fields are
+    ``(type, name)``, a type a primitive number (a Python number) or a sequence of them
+    (``float64[]``: a numpy array or a list), as ``mcap-ros2-support`` would write it (a
+    test compares the bytes)."""
+    plan = []
+    for kind, name in fields:
+        base = kind.removesuffix("[]")
+        code, size = PRIMITIVES[base]
+        plan.append((name, kind.endswith("[]"), np.dtype("<" + code), size))
+
+    def encode(msg: dict[str, Any]) -> bytes:
+        parts = [b"\x00\x01\x00\x00"]
+        off = 4
+        for name, seq, dtype, size in plan:
+            if seq:
+                arr = np.asarray(msg[name]).astype(dtype, copy=False)
+                pad = -(off - 4) % 4
+                parts.append(b"\x00" * pad + struct.pack("<I", len(arr)))
+                off += pad + 4
+                if len(arr) and size > 1:
+                    pad = -(off - 4) % size
+                    parts.append(b"\x00" * pad)
+                    off += pad
+                parts.append(arr.tobytes())
+                off += len(arr) * size
+            else:
+                pad = -(off - 4) % size
+                v = msg[name]
+                parts.append(b"\x00" * pad + struct.pack("<" + _STRUCT[dtype.str[1:]], v))
+                off += pad + size
+        return b"".join(parts)
+
+    return encode

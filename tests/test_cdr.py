@@ -1,0 +1,282 @@
+"""mfdiag's numpy CDR decoder and encoder against mcap-ros2-support, the maintained one:
+the same values on every primitive type, nested and array kind, in both byte orders; the
+same bytes written; and an mfdiag log written as CDR replays to the JSON log's diagnoses."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from io import BytesIO
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from mfdiag.logs.cdr import compile_decoder, encoder
+from mfdiag.logs.records import IO_FIELDS, TRUTH_FIELDS, ros2msg
+
+RICH = """std_msgs/Header header
+bool flag
+byte b
+char c
+int8 i8
+uint8 u8
+int16 i16
+uint16 u16
+int32 i32
+uint32 u32
+int64 i64
+uint64 u64
+float32 f32
+float64 f64
+string s
+string<=10 bounded_s
+float64[] seq
+float32[3] fixed
+int16[<=4] bounded
+bool[] flags
+uint8[] raw
+int64[] longs
+string[] names
+geometry/Point[] points
+geometry/Point origin
+Empty nothing
+int32 CONST=5
+float64 with_default 1.5
+================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+================================================================================
+MSG: builtin_interfaces/Time
+int32 sec
+uint32 nanosec
+================================================================================
+MSG: geometry/Point
+float64 x
+float64 y
+float64 z
+================================================================================
+MSG: pkg/Empty
+"""
+NAME = "pkg/msg/Rich"
+
+
+def _message(rng: np.random.Generator, n: int) -> dict[str, Any]:
+    """A message of RICH; ``n`` sets the sequences' lengths (0: all empty)."""
+    f = lambda: float(rng.normal())  # noqa: E731
+    return {
+        "header": {"stamp": {"sec": int(rng.integers(-5, 5)), "nanosec": 7}, "frame_id": "a" * n},
+        "flag": bool(n % 2), "b": 200, "c": -3, "i8": -100, "u8": 250, "i16": -30000,
+        "u16": 60000, "i32": -(2**31), "u32": 2**32 - 1, "i64": -(2**63), "u64": 2**64 - 1,
+        "f32": 0.5, "f64": f(), "s": "é" * n, "bounded_s": "",
+        "seq": [f() for _ in range(n)], "fixed": [0.25, -1.0, 3.0],
+        "bounded": [1, -2, 3][: min(n, 3)], "flags": [bool(i % 2) for i in range(n)],
+        "raw": bytes(range(n)), "longs": [int(x) for x in rng.integers(-9, 9, n)],
+        "names": ["x" * i for i in range(n)],
+        "points": [{"x": f(), "y": f(), "z": f()} for _ in range(n)],
+        "origin": {"x": f(), "y": f(), "z": f()}, "nothing": {}, "with_default": f(),
+    }  # fmt: skip
+
+
+def _plain(v: Any) -> Any:
+    """A decoded value as plain Python: mcap-ros2-support's message objects, and our
+    dicts and numpy arrays, alike."""
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, bytes):
+        return list(v)
+    if isinstance(v, list):
+        return [_plain(x) for x in v]
+    if hasattr(v, "__slots__"):
+        return {k: _plain(getattr(v, k)) for k in v.__slots__}
+    return v
+
+
+def _encode(msg: dict[str, Any], little: bool) -> bytes:
+    """The message written by mcap-ros2-support's own CDR writer, in either byte order."""
+    from mcap_ros2._cdr import CdrWriter, EncapsulationKind
+    from mcap_ros2._dynamic import _for_each_msgdef, _write_complex_type
+
+    defs: dict[str, Any] = {}
+    _for_each_msgdef(NAME, RICH, lambda full, short, d: defs.update({full: d, short: d}))
+    out = BytesIO()
+    kind = EncapsulationKind.CDR_LE if little else EncapsulationKind.CDR_BE
+    top = defs[NAME]
+    _write_complex_type(top.msg_name, top.fields, defs, msg, CdrWriter(out, kind))
+    return out.getvalue()
+
+
+@pytest.mark.parametrize("little", [True, False])
+def test_decoder_reads_what_mcap_ros2_reads(little: bool) -> None:
+    from mcap.records import Schema
+    from mcap_ros2.decoder import DecoderFactory
+
+    schema = Schema(id=1, name=NAME, encoding="ros2msg", data=RICH.encode())
+    theirs = DecoderFactory().decoder_for("cdr", schema)
+    ours = compile_decoder(NAME, RICH)
+    assert theirs is not None and ours is not None
+    rng = np.random.default_rng(3)
+    for n in (0, 1, 2, 3, 5):  # lengths that leave every alignment case
+        data = _encode(_message(rng, n), little)
+        assert data[1] == (1 if little else 0)
+        got, want = _plain(ours(data)), _plain(theirs(data))
+        want.pop("structure_needs_at_least_one_member", None)
+        want["nothing"].pop("structure_needs_at_least_one_member", None)
+        assert got == want
+        assert got["seq"] and type(ours(data)["seq"]) is np.ndarray if n else True
+
+
+def test_damaged_message_is_an_error_not_garbage() -> None:
+    ours = compile_decoder(NAME, RICH)
+    assert ours is not None
+    data = _encode(_message(np.random.default_rng(0), 3), True)
+    for cut in (2, 10, len(data) // 2, len(data) - 1):
+        with pytest.raises((ValueError, Exception)) as exc:
+            ours(data[:cut])
+        assert not isinstance(exc.value, KeyError | AttributeError)
+
+
+def test_unsupported_type_falls_back() -> None:
+    assert compile_decoder("a/msg/W", "wstring w\n") is None
+
+
+def test_encoder_writes_mcap_ros2s_bytes() -> None:
+    from mcap_ros2._dynamic import serialize_dynamic
+
+    rng = np.random.default_rng(1)
+    for fields, name in ((IO_FIELDS, "mfdiag/msg/AgentIO"), (TRUTH_FIELDS, "mfdiag/msg/Truth")):
+        theirs = serialize_dynamic(name, ros2msg(fields).decode())[name]
+        for n in (1, 2, 3, 1000):
+            msg: dict[str, Any] = {}
+            for kind, field in fields:
+                if kind == "bool[]":
+                    msg[field] = rng.random(n) < 0.5
+                elif kind.endswith("[]"):
+                    msg[field] = rng.normal(size=n)
+                else:
+                    msg[field] = 7 if kind.startswith("int") else float(rng.normal())
+            plain = {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in msg.items()}
+            assert encoder(fields)(msg) == theirs(plain)
+
+
+def test_cdr_log_replays_to_the_json_logs_diagnoses(tmp_path: Path) -> None:
+    """A log written as CDR holds the very doubles of the JSON log: replay gives the same
+    estimates, alarms and metrics, bit for bit; and it is smaller."""
+    import pandas as pd
+
+    from mfdiag.datasets.scenario import Scenario, closed_loop
+    from mfdiag.logs import LogWriter, open_log
+    from mfdiag.replay.engine import replay
+
+    sc = dataclasses.replace(Scenario.paper(), n_steps=1500)
+    for enc in ("json", "cdr"):
+        w = LogWriter(tmp_path / enc, sc.log_meta("mf-dsmc"), encoding=enc, parquet=False)
+        for s in closed_loop(sc):
+            w.write(s)
+        w.close()
+        res = replay(open_log(tmp_path / enc / "log.mcap"), tmp_path / f"out-{enc}")
+        assert res.error is None and res.steps == 1500
+    for name in ("estimates.parquet", "alarms.parquet"):
+        a, b = (pd.read_parquet(tmp_path / f"out-{e}" / name) for e in ("json", "cdr"))
+        pd.testing.assert_frame_equal(a, b)
+    m = {e: json.loads((tmp_path / f"out-{e}" / "metrics.json").read_text())
+         for e in ("json", "cdr")}  # fmt: skip
+    assert m["json"].pop("log").endswith("json/log.mcap")  # the one difference: its path
+    assert m["cdr"].pop("log").endswith("cdr/log.mcap")
+    assert m["json"] == m["cdr"] and m["json"]["methods"]["lfd"]["detected_episodes"] == 3
+    size = {e: (tmp_path / e / "log.mcap").stat().st_size for e in ("json", "cdr")}
+    assert size["cdr"] < size["json"]
+
+
+def test_cli_encoding_cdr_end_to_end(tmp_path: Path) -> None:
+    """``simulate --encoding cdr`` and ``replay --encoding cdr``: ROS 2 channels that the
+    maintained decoder reads, the diagnosis topic holding the estimates rows; a bad
+    encoding is a usage error."""
+    import pandas as pd
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from typer.testing import CliRunner
+
+    from mfdiag.cli import app
+
+    run = CliRunner(env={"TERM": "dumb"})
+    res = run.invoke(app, ["simulate", "--out", str(tmp_path / "s"), "--steps", "300",
+                           "--encoding", "cdr", "--quiet"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    out = tmp_path / "r"
+    res = run.invoke(app, ["replay", str(tmp_path / "s" / "log.mcap"), "--out", str(out),
+                           "--encoding", "cdr", "--quiet"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    est = pd.read_parquet(out / "estimates.parquet")
+    with open(tmp_path / "s" / "log.mcap", "rb") as f:
+        encodings = {ch.topic: ch.message_encoding
+                     for ch in make_reader(f).get_summary().channels.values()}  # fmt: skip
+    assert encodings == {"/mfdiag/io": "cdr", "/mfdiag/truth": "cdr"}
+    seen = 0
+    with open(out / "diagnosis.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _, ch, _, msg in reader.iter_decoded_messages(topics=["/mfdiag/diagnosis"]):
+            assert ch.message_encoding == "cdr"
+            rows = est[est.k == msg.k]
+            assert np.array_equal(msg.residual, rows.residual.to_numpy())
+            assert np.array_equal(msg.fault_estimate, rows.fault_estimate.to_numpy())
+            assert msg.alarm == rows.alarm.tolist() and msg.ready == bool(rows.ready.iloc[0])
+            seen += 1
+    assert seen == 300
+    res = run.invoke(app, ["replay", str(tmp_path / "s" / "log.mcap"), "--out", str(out),
+                           "--encoding", "xml"])  # fmt: skip
+    assert res.exit_code == 2
+
+
+def test_lost_fleet_messages_fill_alike_from_cdr_and_json(tmp_path: Path) -> None:
+    """Fleet topics (arrays of all agents) with lost messages: the numpy arrays of a CDR
+    log are interpolated as the JSON log's lists are, to the same steps and values, with
+    the flags held."""
+    from mcap.writer import Writer
+    from mcap_ros2.writer import Writer as Ros2Writer
+
+    from mfdiag.logs import Mapping, open_log
+
+    rng = np.random.default_rng(5)
+    n, steps, period = 6, 60, 100_000_000
+    lost = {(7, "/meas"), (20, "/meas"), (21, "/meas"), (40, "/cmd")}
+    data = {"/cmd": {"u": rng.normal(size=(steps, n)), "bad": rng.random((steps, n)) < 0.5},
+            "/meas": {"y": rng.normal(size=(steps, n))}}  # fmt: skip
+    msgdef = {"/cmd": "float64[] u\nbool[] bad\n", "/meas": "float64[] y\n"}
+
+    def messages() -> list[tuple[int, str, dict[str, Any]]]:
+        return [(k, topic, {f: v[k].tolist() for f, v in fields.items()})
+                for k in range(steps) for topic, fields in data.items()
+                if (k, topic) not in lost]  # fmt: skip
+
+    with open(tmp_path / "cdr.mcap", "wb") as f:
+        w = Ros2Writer(f)
+        schemas = {
+            t: w.register_msgdef(f"fleet/M{i}", d) for i, (t, d) in enumerate(msgdef.items())
+        }
+        for k, topic, msg in messages():
+            w.write_message(topic, schemas[topic], msg, log_time=k * period)
+        w.finish()
+    with open(tmp_path / "json.mcap", "wb") as f:
+        jw = Writer(f)
+        jw.start()
+        sid = jw.register_schema("M", "jsonschema", b"{}")
+        chans = {t: jw.register_channel(t, "json", sid) for t in msgdef}
+        for k, topic, msg in messages():
+            jw.add_message(chans[topic], k * period, json.dumps(msg).encode(), k * period)
+        jw.finish()
+    mapping = Mapping(u=("/cmd:u",), y=("/meas:y",), faulty=("/cmd:bad",), tolerance=1e-4)
+    got = {e: list(open_log(tmp_path / f"{e}.mcap", mapping).steps) for e in ("cdr", "json")}
+    assert len(got["cdr"]) == len(got["json"]) == steps
+    for a, b in zip(got["cdr"], got["json"], strict=True):
+        assert a.k == b.k and a.t_ns == b.t_ns and a.silent is None and b.silent is None
+        assert np.array_equal(a.u, b.u) and np.array_equal(a.y, b.y)
+        assert np.array_equal(a.faulty, b.faulty)
+    y, u, bad = data["/meas"]["y"], data["/cmd"]["u"], data["/cmd"]["bad"]
+    assert np.allclose(got["cdr"][20].y, y[19] + (y[22] - y[19]) / 3)  # 20, 21 lost
+    assert np.allclose(got["cdr"][40].u, (u[39] + u[41]) / 2)
+    assert np.array_equal(got["cdr"][40].faulty, bad[39])  # a flag keeps the value before
