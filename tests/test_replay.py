@@ -965,3 +965,31 @@ def test_diagnose_equals_replay_on_the_same_data(logdir: Path, tmp_path: Path) -
         mfdiag.diagnose(frame.drop(columns="u"), columns={"time": "time", "agent": "robot"})
     with pytest.raises(ValueError, match="detector must be one of"):
         mfdiag.diagnose(frame, detector="nope", columns={"time": "time", "agent": "robot"})
+
+
+def test_parquet_reader_memory_does_not_grow_with_the_log(tmp_path: Path) -> None:
+    """Reading a Parquet log holds about one row group's data, not the file's: pyarrow's
+    peak allocation reading a log of 24 row groups is within 1.5x that of a log of 4 (8.8 MB
+    both; with pyarrow's default pre_buffer, 44.6 MB against 13.5 MB)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    n, group = 3, 65_536
+    rng = np.random.default_rng(0)
+
+    def peak(groups: int) -> int:
+        steps = groups * group // n
+        k = np.repeat(np.arange(steps, dtype=np.int64), n)
+        path = tmp_path / f"log{groups}.parquet"
+        pq.write_table(pa.table({"t_ns": k * 10_000_000, "agent": np.tile(np.arange(n), steps),
+                                 "u": rng.normal(size=n * steps), "y": rng.normal(size=n * steps)}),
+                       path, row_group_size=group)  # fmt: skip
+        top, i = 0, 0
+        for i, _ in enumerate(open_log(path).steps):
+            if i % 1000 == 0:
+                top = max(top, pa.total_allocated_bytes())
+        assert i == steps - 1
+        return top
+
+    small, large = peak(4), peak(24)
+    assert large < 1.5 * small, (small, large)

@@ -44,8 +44,11 @@ def open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) -> 
             import pyarrow.parquet as pq
 
             # a page whose CRC does not match is an error (exit 4), not wrong numbers; pages
-            # written without a CRC (other writers' default) cannot be checked
-            pf = pq.ParquetFile(path, page_checksum_verification=True)
+            # written without a CRC (other writers' default) cannot be checked. pre_buffer
+            # (pyarrow's default) buffers each row group's reads ahead for the whole
+            # iteration: reading a 1M-step log, pyarrow's allocation rose to 121 MB against
+            # 11 MB without it (a scratch check), so the replay's memory grew with the log
+            pf = pq.ParquetFile(path, page_checksum_verification=True, pre_buffer=False)
             schema = pf.schema_arrow
             total = pf.metadata.num_rows
             raw_meta = (schema.metadata or {}).get(b"mfdiag")
