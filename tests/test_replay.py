@@ -213,6 +213,40 @@ def test_alarm_episodes_do_not_depend_on_blocks(tmp_path: Path, n: int) -> None:
         assert t == 10 * (k if raised else k + OFF_DELAY - 1)
 
 
+@pytest.mark.parametrize("size", [40, 3])
+def test_an_alarm_holds_across_samples_not_diagnosed(tmp_path: Path, size: int) -> None:
+    """Agent 1 alarmed from step 2, silent over steps 5-9 (muted: alarm false there),
+    alarmed again when back and clear from step 13; agent 2 alarmed from step 20 over a
+    restart of every agent (steps 22-25 not ready), off from the first ready step. The
+    events are those of the diagnosed samples alone, in one block or in blocks of 3: no
+    "cleared" at a silence or a restart, no second "raised" after it."""
+    m, n = 40, 3
+    alarm = np.zeros((m, n), bool)
+    alarm[2:13, 1] = True
+    alarm[20:22, 2] = True
+    muted = np.zeros((m, n), bool)
+    muted[5:10, 1] = True
+    alarm[muted] = False
+    ready = np.ones(m, bool)
+    ready[22:26] = False
+    b = {"k": np.arange(m), "t_ns": np.arange(m) * 10, "threshold": np.ones(m),
+         "ready": ready, "residual": np.where(alarm, 2.0, 0.1), "alarm": alarm,
+         "fault_estimate": np.zeros((m, n)), "muted": muted, "silent": muted.copy()}  # fmt: skip
+    w = DiagnosisWriter(tmp_path, n, "lfd", {})
+    for i in range(0, m, size):
+        w.write({key: v[i : i + size] for key, v in b.items()})
+    w.close()
+    ev = pd.read_parquet(tmp_path / "alarms.parquet")
+    assert list(zip(ev.k, ev.agent, ev.event, strict=True)) == [
+        (2, 1, "raised"), (13, 1, "cleared"), (20, 2, "raised"), (26, 2, "cleared")
+    ]  # fmt: skip
+    with open(tmp_path / "diagnosis.mcap", "rb") as f:
+        logs = [json.loads(msg.data)["message"] for _, _, msg in
+                make_reader(f).iter_messages(topics=["/mfdiag/alarms"])]  # fmt: skip
+    assert sum("alarm raised" in t for t in logs) == 2  # one episode each
+    assert sum("silent from" in t for t in logs) == sum("back at" in t for t in logs) == 1
+
+
 def test_diagnosis_messages_are_json_of_the_rows(tmp_path: Path) -> None:
     """Each diagnosis.mcap message is the JSON of its step's rows as lists (the writer
     hands orjson the arrays, not lists): the same bytes, so every double reads back."""

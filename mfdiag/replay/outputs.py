@@ -193,14 +193,19 @@ class DiagnosisWriter:
         self.est_pq.write_table(_arrow.table(estimate_columns(b, self.n), self.est_schema))
         # an event wherever an agent's alarm flag changes
         alarm = b["alarm"]
-        rows, agents = _changes(alarm, self._alarm_prev)
-        self._alarm_prev = alarm[-1].copy()
+        # an event only where the agent is diagnosed: across its samples that are not
+        # (not ready, silent, refilling its lags) its last diagnosed flag holds, so a
+        # silence or a restart is no "cleared"
+        off = ~b["ready"][:, None] | b["muted"] if "muted" in b else ~b["ready"][:, None]
+        held = _held(alarm, off, self._alarm_prev)
+        rows, agents = _changes(held, self._alarm_prev)
+        self._alarm_prev = held[-1].copy()
         if len(rows):
             ev = {
                 "k": b["k"][rows],
                 "t_ns": b["t_ns"][rows],
                 "agent": agents.astype(np.int32),
-                "event": _arrow.text(np.where(alarm[rows, agents], "raised", "cleared").tolist()),
+                "event": _arrow.text(np.where(held[rows, agents], "raised", "cleared").tolist()),
                 "residual": b["residual"][rows, agents],
                 "threshold": b["threshold"][rows],
                 "method": _arrow.repeat(self.method, len(rows)),
@@ -209,7 +214,7 @@ class DiagnosisWriter:
         # MCAP: one diagnosis message per step, then that step's alarm episode messages
         ks, ts = b["k"].tolist(), b["t_ns"].tolist()
         thr, rdy = b["threshold"].tolist(), b["ready"].tolist()
-        on, r_at = alarm[rows, agents].tolist(), b["residual"][rows, agents].tolist()
+        on, r_at = held[rows, agents].tolist(), b["residual"][rows, agents].tolist()
         logs = self._episodes(rows.tolist(), agents.tolist(), ks, ts, on, r_at, thr)
         silent = b.get("silent")
         if silent is not None or self._silent_prev.any():  # an agent falls silent, is back
@@ -327,6 +332,17 @@ class DiagnosisWriter:
         self.mcap_file.close()
         for path in self.tmp.values():
             path.unlink(missing_ok=True)
+
+
+def _held(flags: NDArray[np.bool_], off: NDArray[np.bool_], before: NDArray[np.bool_]) -> Any:
+    """A block's flags ``(B, N)`` with each sample where ``off`` is set taking its agent's
+    last flag where it is not (``before``: the last row of the block before)."""
+    if not off.any():
+        return flags
+    rows = np.arange(len(flags))[:, None]
+    last = np.maximum.accumulate(np.where(off, -1, rows), axis=0)
+    taken = flags[np.maximum(last, 0), np.arange(flags.shape[1])]
+    return np.where(last >= 0, taken, before)
 
 
 def _changes(flags: NDArray[np.bool_], before: NDArray[np.bool_]) -> tuple[Any, Any]:
