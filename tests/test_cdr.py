@@ -234,8 +234,8 @@ def test_cli_encoding_cdr_end_to_end(tmp_path: Path) -> None:
 
 def test_lost_fleet_messages_fill_alike_from_cdr_and_json(tmp_path: Path) -> None:
     """Fleet topics (arrays of all agents) with lost messages: the numpy arrays of a CDR
-    log are interpolated as the JSON log's lists are, to the same steps and values, with
-    the flags held."""
+    log are interpolated as the JSON log's lists are, to the same steps and values (a
+    float32 array in doubles), with the flags held."""
     from mcap.writer import Writer
     from mcap_ros2.writer import Writer as Ros2Writer
 
@@ -244,9 +244,11 @@ def test_lost_fleet_messages_fill_alike_from_cdr_and_json(tmp_path: Path) -> Non
     rng = np.random.default_rng(5)
     n, steps, period = 6, 60, 100_000_000
     lost = {(7, "/meas"), (20, "/meas"), (21, "/meas"), (40, "/cmd")}
+    single = rng.normal(size=(steps, n)).astype(np.float32).astype(float)
     data = {"/cmd": {"u": rng.normal(size=(steps, n)), "bad": rng.random((steps, n)) < 0.5},
-            "/meas": {"y": rng.normal(size=(steps, n))}}  # fmt: skip
-    msgdef = {"/cmd": "float64[] u\nbool[] bad\n", "/meas": "float64[] y\n"}
+            "/meas": {"y": single}}  # fmt: skip
+    # y as float32 (a sensor's single precision): filled in doubles, as the JSON numbers are
+    msgdef = {"/cmd": "float64[] u\nbool[] bad\n", "/meas": "float32[] y\n"}
 
     def messages() -> list[tuple[int, str, dict[str, Any]]]:
         return [(k, topic, {f: v[k].tolist() for f, v in fields.items()})

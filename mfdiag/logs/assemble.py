@@ -480,7 +480,8 @@ def _between(a: Any, b: Any, w: float, whole: bool) -> Any:
     if type(a) is list and type(b) is list and len(a) == len(b):
         return [_between(x, z, w, whole) for x, z in zip(a, b, strict=True)]
     if type(a) is np.ndarray and type(b) is np.ndarray and a.shape == b.shape:  # CDR arrays
-        if a.dtype.kind in "iuf" and b.dtype.kind in "iuf":
+        if a.dtype.kind in "iuf" and b.dtype.kind in "iuf":  # in doubles, as lists of numbers
+            a, b = a.astype(np.float64), b.astype(np.float64)
             v = a + (b - a) * w
             return np.round(v) if whole else v
     return b if a is None else a
