@@ -12,11 +12,13 @@ from typing import Any
 
 import numpy as np
 import pytest
+from test_ros2 import TIME  # std_msgs/Header and builtin_interfaces/Time
 
 from mfdiag.logs.cdr import compile_decoder, encoder
 from mfdiag.logs.records import IO_FIELDS, TRUTH_FIELDS, ros2msg
 
-RICH = """std_msgs/Header header
+RICH = (
+    """std_msgs/Header header
 bool flag
 byte b
 char c
@@ -44,14 +46,9 @@ geometry/Point origin
 Empty nothing
 int32 CONST=5
 float64 with_default 1.5
-================================================================================
-MSG: std_msgs/Header
-builtin_interfaces/Time stamp
-string frame_id
-================================================================================
-MSG: builtin_interfaces/Time
-int32 sec
-uint32 nanosec
+"""
+    + TIME.rstrip("\n")
+    + """
 ================================================================================
 MSG: geometry/Point
 float64 x
@@ -60,6 +57,7 @@ float64 z
 ================================================================================
 MSG: pkg/Empty
 """
+)
 NAME = "pkg/msg/Rich"
 
 
