@@ -221,6 +221,20 @@ def test_info_validate_and_mcap(serial: Path, tmp_path: Path) -> None:
     assert len(logs) == 4
     rep = runner.invoke(app, ["replay", str(logs[0]), "--out", str(tmp_path / "r"), "--json"])
     assert rep.exit_code == 0 and json.loads(rep.stdout)["steps"] == 300
+    # --encoding cdr: the same logs as ROS 2 messages, replayed to the same metrics
+    from mcap.reader import make_reader
+
+    res = runner.invoke(app, ["datasets", "generate", str(small), "--out", str(tmp_path / "c"),
+                              "--workers", "1", "--mcap", "--encoding", "cdr"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    cdr = tmp_path / "c" / "mcap" / logs[0].parent.name / "log.mcap"
+    with open(cdr, "rb") as f:
+        channels = make_reader(f).get_summary().channels.values()
+        assert {ch.message_encoding for ch in channels} == {"cdr"}
+    rep_cdr = runner.invoke(app, ["replay", str(cdr), "--out", str(tmp_path / "rc"), "--json"])
+    assert rep_cdr.exit_code == 0
+    got, want = json.loads(rep_cdr.stdout), json.loads(rep.stdout)
+    assert got.pop("log") != want.pop("log") and got == want
 
 
 def test_partition_filters_agree_in_pyarrow_duckdb_and_polars(serial: Path) -> None:

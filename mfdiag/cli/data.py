@@ -15,6 +15,7 @@ from mfdiag.cli._app import (
     DETECTOR_HELP,
     ESTIMATOR_HELP,
     Detector,
+    Encoding,
     Estimator,
     ParamsOption,
     WorkersOption,
@@ -45,6 +46,9 @@ def datasets_generate(
         str | None, typer.Option(help="Dask scheduler address (needs mfdiag[dask]).")
     ] = None,
     mcap: Annotated[bool, typer.Option(help="Also write one MCAP log per scenario.")] = False,
+    encoding: Annotated[
+        Encoding, typer.Option(help="With --mcap: the logs' messages as JSON or ROS 2 CDR.")
+    ] = "json",
     memory_mb: Annotated[float, typer.Option(help="Memory one task may use.")] = 2048.0,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
@@ -85,9 +89,12 @@ def datasets_generate(
             with Progress(*columns, console=Console(stderr=True)) as bar:
                 job = bar.add_task("scenarios", total=total)
                 manifest = generate(grid, out, workers=n_workers, client=client, mcap=mcap,
+                                    encoding=encoding,
                                     on_task=lambda k: bar.advance(job, k))  # fmt: skip
         else:
-            manifest = generate(grid, out, workers=n_workers, client=client, mcap=mcap)
+            manifest = generate(
+                grid, out, workers=n_workers, client=client, mcap=mcap, encoding=encoding
+            )
     typer.echo(
         f"{manifest['scenarios']} scenarios ({manifest['diverged']} diverged), "
         f"{manifest['rows']:,} rows in {len(manifest['files'])} files under {out}",

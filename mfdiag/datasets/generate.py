@@ -267,8 +267,10 @@ def task_of(path: str) -> str:
     return Path(path).name.removeprefix("part-").removesuffix(".parquet")
 
 
-def run_task(spec_dict: dict[str, Any], task: Task, out: Path, mcap: bool) -> dict[str, Any]:
-    """Simulate one task's batch and write its files; returns its manifest rows."""
+def run_task(spec_dict: dict[str, Any], task: Task, out: Path, mcap: bool,
+             encoding: str = "json") -> dict[str, Any]:  # fmt: skip
+    """Simulate one task's batch and write its files (with ``mcap``, a log per scenario,
+    its messages in ``encoding``); returns its manifest rows."""
     import pyarrow.parquet as pq
 
     from mfdiag import _arrow
@@ -328,7 +330,7 @@ def run_task(spec_dict: dict[str, Any], task: Task, out: Path, mcap: bool) -> di
         for i in idx:
             rows[i]["file"] = str(name)
     if mcap:
-        _write_mcap(out, scs, task, arr, ref, loop.diverged_at)
+        _write_mcap(out, scs, task, arr, ref, loop.diverged_at, encoding)
     marker = {"task": task.id, "files": files, "scenarios": rows}
     (out / "tasks").mkdir(parents=True, exist_ok=True)
     write_text(out / "tasks" / f"{task.id}.json", json.dumps(marker, sort_keys=True) + "\n")
@@ -336,14 +338,14 @@ def run_task(spec_dict: dict[str, Any], task: Task, out: Path, mcap: bool) -> di
 
 
 def _write_mcap(out: Path, scs: list[Scenario], task: Task, arr: dict[str, Any], ref: list[float],
-                diverged: Any) -> None:  # fmt: skip
+                diverged: Any, encoding: str) -> None:  # fmt: skip
     from mfdiag.logs import LogWriter, Row
 
     for i, sc in enumerate(scs):
         if diverged[i] >= 0:
             continue
         meta = sc.log_meta(task.params[i]["controller"])
-        w = LogWriter(out / "mcap" / sc.name, meta, parquet=False)
+        w = LogWriter(out / "mcap" / sc.name, meta, parquet=False, encoding=encoding)
         for k in range(sc.n_steps):
             a = {c: v[i, k] for c, v in arr.items()}
             w.write(Row(k, a["u"], a["y"], a["o"], ref[k], a["fault"], a["faulty"]))
@@ -365,10 +367,12 @@ def generate(
     workers: int = 1,
     client: Any = None,
     mcap: bool = False,
+    encoding: str = "json",
     on_task: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
     """Run every task not yet done (serially, on ``workers`` processes, or on a Dask
     ``client``), then write ``manifest.json`` and ``scenarios.parquet``; returns the manifest.
+    ``mcap``: a log per scenario too, its messages as ``encoding`` (``json`` or ``cdr``).
 
     Raises ConfigError if ``out`` holds a run of a different spec.
     """
@@ -388,16 +392,16 @@ def generate(
         tmp.unlink()
     todo = [t for t in tasks(spec) if not task_done(out, out / "tasks" / f"{t.id}.json")]
     sd = spec.as_dict()
-    for n_done in _execute(todo, sd, out, mcap, workers, client):
+    for n_done in _execute(todo, sd, out, mcap, encoding, workers, client):
         if on_task is not None:
             on_task(n_done)
     return _finish(spec, out)
 
 
-def _execute(todo: list[Task], sd: dict[str, Any], out: Path, mcap: bool, workers: int,
-             client: Any) -> Iterable[int]:  # fmt: skip
+def _execute(todo: list[Task], sd: dict[str, Any], out: Path, mcap: bool, encoding: str,
+             workers: int, client: Any) -> Iterable[int]:  # fmt: skip
     """Run the tasks; yields the number of scenarios of each task as it completes."""
-    jobs = [(sd, t, out, mcap) for t in todo]
+    jobs = [(sd, t, out, mcap, encoding) for t in todo]
     for _, marker in run_jobs(run_task, jobs, workers, client, preload=PRELOAD):
         yield len(marker["scenarios"])
 
