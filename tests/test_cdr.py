@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import struct
 from io import BytesIO
 from pathlib import Path
 from typing import Any
@@ -133,9 +134,20 @@ def test_damaged_message_is_an_error_not_garbage() -> None:
     assert ours is not None
     data = _encode(_message(np.random.default_rng(0), 3), True)
     for cut in (2, 10, len(data) // 2, len(data) - 1):
-        with pytest.raises((ValueError, Exception)) as exc:
+        with pytest.raises((ValueError, struct.error)):
             ours(data[:cut])
-        assert not isinstance(exc.value, KeyError | AttributeError)
+
+
+def test_other_encapsulations_are_refused() -> None:
+    """XCDR2 aligns 8-byte values to 4 and a parameter list has another layout: read as
+    plain CDR their numbers would be wrong, so they are an error."""
+    ours = compile_decoder(NAME, RICH)
+    assert ours is not None
+    data = _encode(_message(np.random.default_rng(0), 3), True)
+    for kind, name in ((b"\x00\x07", "XCDR2"), (b"\x00\x03", "PL_CDR_LE"),
+                       (b"\x01\x00", "not a CDR")):  # fmt: skip
+        with pytest.raises(ValueError, match=name):
+            ours(kind + data[2:])
 
 
 def test_unsupported_type_falls_back() -> None:

@@ -12,7 +12,9 @@ those ``mcap-ros2-support`` decodes (a test compares them on every primitive typ
 messages are dicts, arrays of numbers and flags numpy arrays, strings ``str``.
 
 A schema with a type this decoder does not read (``wstring``, ROS 1's ``time``) makes
-:func:`compile_decoder` return None: the caller falls back to ``mcap-ros2-support``.
+:func:`compile_decoder` return None: the caller falls back to ``mcap-ros2-support``. A
+message in another encapsulation than plain CDR (XCDR2, a parameter list) is an error, where
+``mcap-ros2-support`` reads it as plain CDR.
 """
 
 from __future__ import annotations
@@ -47,6 +49,13 @@ _STRUCT = {"u1": "B", "i1": "b", "i2": "h", "u2": "H", "i4": "i", "u4": "I", "i8
 #: as mcap-ros2-support, these two are known without their definition in the schema
 _BUILTIN = {"builtin_interfaces/Time": (("uint32", "sec"), ("uint32", "nanosec")),
             "builtin_interfaces/Duration": (("uint32", "sec"), ("uint32", "nanosec"))}  # fmt: skip
+
+#: encapsulation identifiers other than plain CDR (0x0000 big-, 0x0001 little-endian), by
+#: the OMG DDS-XTypes 1.3 table (7.6.3.1.2): their layouts differ from plain CDR's (XCDR2
+#: aligns 8-byte values to 4), so they are refused rather than read wrong
+_KINDS = {2: "PL_CDR_BE", 3: "PL_CDR_LE", 6: "CDR2_BE (XCDR2)", 7: "CDR2_LE (XCDR2)",
+          8: "D_CDR2_BE (XCDR2)", 9: "D_CDR2_LE (XCDR2)", 10: "PL_CDR2_BE (XCDR2)",
+          11: "PL_CDR2_LE (XCDR2)"}  # fmt: skip
 
 #: reads a value at an offset of the message: (value, next offset)
 Read = Callable[[bytes, int], tuple[Any, int]]
@@ -211,7 +220,11 @@ def compile_decoder(name: str, text: str) -> Callable[[bytes], dict[str, Any]] |
     def decode(b: bytes) -> dict[str, Any]:
         if len(b) < 4:
             raise ValueError(f"{len(b)} bytes, less than the 4 of a CDR header")
-        return (le_read if b[1] & 1 else be_read)(b, 4)[0]
+        if b[0] or b[1] > 1:  # not plain CDR: its layout differs, its numbers would be wrong
+            kind = int.from_bytes(b[:2], "big")
+            what = _KINDS.get(kind, "not a CDR encapsulation")
+            raise ValueError(f"encapsulation 0x{kind:04x} ({what}), which is not read")
+        return (le_read if b[1] else be_read)(b, 4)[0]
 
     return decode
 
