@@ -292,3 +292,32 @@ def test_lost_fleet_messages_fill_alike_from_cdr_and_json(tmp_path: Path) -> Non
     assert np.allclose(got["cdr"][20].y, y[19] + (y[22] - y[19]) / 3)  # 20, 21 lost
     assert np.allclose(got["cdr"][40].u, (u[39] + u[41]) / 2)
     assert np.array_equal(got["cdr"][40].faulty, bad[39])  # a flag keeps the value before
+
+
+def test_an_xcdr2_log_is_exit_3_naming_it(tmp_path: Path) -> None:
+    """A ROS 2 log recorded in XCDR2: ``replay`` stops at its first message with exit 3,
+    naming the encapsulation and what to do, and no traceback."""
+    from mcap.writer import Writer
+    from typer.testing import CliRunner
+
+    from mfdiag.cli import app
+
+    fields = (("float64[]", "u"), ("float64[]", "y"))
+    plain = encoder(fields)
+    with open(tmp_path / "x.mcap", "wb") as f:
+        w = Writer(f)
+        w.start()
+        ch = w.register_channel("/fleet", "cdr", w.register_schema("f/msg/F", "ros2msg",
+                                                                    ros2msg(fields)))  # fmt: skip
+        for k in range(5):
+            body = plain({"u": np.ones(3), "y": np.zeros(3)})
+            w.add_message(ch, k * 10**8, b"\x00\x07" + body[2:], k * 10**8)
+        w.finish()
+    base = ["replay", str(tmp_path / "x.mcap"), "--u", "/fleet:u", "--y", "/fleet:y"]
+    for extra in ([], ["--agents", "3"]):  # the fleet's size read from it, or given
+        res = CliRunner(env={"TERM": "dumb"}).invoke(
+            app, [*base, *extra, "--out", str(tmp_path / "o")]
+        )
+        assert res.exit_code == 3, res.output
+        assert "XCDR2" in res.stderr and "plain CDR" in res.stderr
+        assert "Traceback" not in res.output

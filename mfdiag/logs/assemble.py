@@ -32,6 +32,7 @@ import numpy as np
 import orjson
 
 from mfdiag.exits import EXIT_BAD_INPUT
+from mfdiag.logs.cdr import Encapsulation
 from mfdiag.logs.decode import Decoders
 from mfdiag.logs.records import LogError, LogStep
 
@@ -202,6 +203,11 @@ class Assembler:
         if decode is not None:  # ROS 2 CDR (mfdiag.logs.decode)
             try:
                 return decode(data)
+            except Encapsulation as exc:  # not damage: a layout that is not read
+                raise LogError(
+                    f"{self.where(t)}: {exc}; record the log in plain CDR (XCDR1, ROS 2's default)",
+                    EXIT_BAD_INPUT,
+                ) from None
             except Exception as exc:  # the decoder's own errors: a damaged message
                 raise LogError(f"{self.where(t)}: message cannot be decoded ({exc})") from None
         try:

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["compile_decoder", "encoder"]
+__all__ = ["Encapsulation", "compile_decoder", "encoder"]
 
 #: primitive type -> (numpy dtype code without byte order, size in bytes)
 PRIMITIVES = {
@@ -63,6 +63,10 @@ Read = Callable[[bytes, int], tuple[Any, int]]
 
 class Unsupported(Exception):
     """A schema with a type this decoder does not read."""
+
+
+class Encapsulation(ValueError):
+    """A message in an encapsulation this decoder does not read (not plain CDR)."""
 
 
 def _msgdefs(name: str, text: str) -> dict[str, Any]:
@@ -223,7 +227,7 @@ def compile_decoder(name: str, text: str) -> Callable[[bytes], dict[str, Any]] |
         if b[0] or b[1] > 1:  # not plain CDR: its layout differs, its numbers would be wrong
             kind = int.from_bytes(b[:2], "big")
             what = _KINDS.get(kind, "not a CDR encapsulation")
-            raise ValueError(f"encapsulation 0x{kind:04x} ({what}), which is not read")
+            raise Encapsulation(f"encapsulation 0x{kind:04x} ({what}), which is not read")
         return (le_read if b[1] else be_read)(b, 4)[0]
 
     return decode

@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 
 from mfdiag.exits import EXIT_BAD_INPUT
 from mfdiag.logs.assemble import Assembler, Binding
+from mfdiag.logs.cdr import Encapsulation
 from mfdiag.logs.decode import Decoders, getter
 from mfdiag.logs.mapping import UNIT_NS, Mapping, default_topology, mapped_topology
 from mfdiag.logs.records import (
@@ -301,6 +302,11 @@ def _fleet_size(path: Path, pending: list[tuple[int, int, bytes]], spec: str) ->
                 if cid in ids:
                     value = get(ids[cid](data))
                     return len(value) if isinstance(value, list | tuple | np.ndarray) else 0
+    except Encapsulation as exc:  # not damage: what the replay would say at this message
+        raise LogError(
+            f"{path}: {spec}: {exc}; record the log in plain CDR (XCDR1, ROS 2's default)",
+            EXIT_BAD_INPUT,
+        ) from None
     except Exception:  # a peek only: the replay itself reports a damaged record
         return 0
     return 0
