@@ -321,3 +321,27 @@ def test_an_xcdr2_log_is_exit_3_naming_it(tmp_path: Path) -> None:
         assert res.exit_code == 3, res.output
         assert "XCDR2" in res.stderr and "plain CDR" in res.stderr
         assert "Traceback" not in res.output
+
+
+def test_a_bad_ros2msg_schema_is_one_line_exit_3(tmp_path: Path) -> None:
+    """A schema the ROS parser rejects: exit 3 naming the channel and the parser's reason,
+    and nothing else on stderr (the parser prints its errors before raising)."""
+    from mcap.writer import Writer
+    from typer.testing import CliRunner
+
+    from mfdiag.cli import app
+
+    with open(tmp_path / "b.mcap", "wb") as f:
+        w = Writer(f)
+        w.start()
+        schema = w.register_schema("f/msg/F", "ros2msg", b"float64[ u\nfloat64 y\n")
+        ch = w.register_channel("/fleet", "cdr", schema)
+        for k in range(3):
+            w.add_message(ch, k * 10**8, b"\x00\x01\x00\x00" + bytes(16), k * 10**8)
+        w.finish()
+    res = CliRunner(env={"TERM": "dumb"}).invoke(
+        app, ["replay", str(tmp_path / "b.mcap"), "--u", "/fleet:u", "--y", "/fleet:y",
+              "--agents", "1", "--out", str(tmp_path / "o")])  # fmt: skip
+    assert res.exit_code == 3
+    errors = [line for line in res.stderr.splitlines() if "note:" not in line]
+    assert len(errors) == 1 and "channel '/fleet'" in errors[0] and "cannot be read" in errors[0]

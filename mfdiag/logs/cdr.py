@@ -19,6 +19,8 @@ message in another encapsulation than plain CDR (XCDR2, a parameter list) is an 
 
 from __future__ import annotations
 
+import contextlib
+import io
 import re
 import struct
 from collections.abc import Callable, Sequence
@@ -84,7 +86,8 @@ def _msgdefs(name: str, text: str) -> dict[str, Any]:
             name = match.group(1)
             part = re.sub(r"^MSG:\s+(\S+)$", "", part, flags=re.MULTILINE)
         pkg, msg = name.split("/")[0], name.split("/")[-1]
-        defs[name] = defs[f"{pkg}/{msg}"] = parse_message_string(pkg, msg, part)
+        with contextlib.redirect_stderr(io.StringIO()):  # it prints its errors, then raises
+            defs[name] = defs[f"{pkg}/{msg}"] = parse_message_string(pkg, msg, part)
     return defs
 
 
