@@ -145,7 +145,7 @@ def test_other_encapsulations_are_refused() -> None:
     assert ours is not None
     data = _encode(_message(np.random.default_rng(0), 3), True)
     for kind, name in ((b"\x00\x07", "XCDR2"), (b"\x00\x03", "PL_CDR_LE"),
-                       (b"\x01\x00", "not a CDR")):  # fmt: skip
+                       (b"\x01\x00", "not a known CDR")):  # fmt: skip
         with pytest.raises(ValueError, match=name):
             ours(kind + data[2:])
 

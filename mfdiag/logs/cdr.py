@@ -53,8 +53,9 @@ _BUILTIN = {"builtin_interfaces/Time": (("uint32", "sec"), ("uint32", "nanosec")
             "builtin_interfaces/Duration": (("uint32", "sec"), ("uint32", "nanosec"))}  # fmt: skip
 
 #: encapsulation identifiers other than plain CDR (0x0000 big-, 0x0001 little-endian), by
-#: the OMG DDS-XTypes 1.3 table (7.6.3.1.2): their layouts differ from plain CDR's (XCDR2
-#: aligns 8-byte values to 4), so they are refused rather than read wrong
+#: the RTPS encapsulation identifiers of OMG DDS-XTypes 1.3, 7.6.2.1.2: their layouts
+#: differ from plain CDR's (XCDR2 aligns 8-byte values to 4), so they are refused rather
+#: than read wrong
 _KINDS = {2: "PL_CDR_BE", 3: "PL_CDR_LE", 6: "CDR2_BE (XCDR2)", 7: "CDR2_LE (XCDR2)",
           8: "D_CDR2_BE (XCDR2)", 9: "D_CDR2_LE (XCDR2)", 10: "PL_CDR2_BE (XCDR2)",
           11: "PL_CDR2_LE (XCDR2)"}  # fmt: skip
@@ -229,7 +230,7 @@ def compile_decoder(name: str, text: str) -> Callable[[bytes], dict[str, Any]] |
             raise ValueError(f"{len(b)} bytes, less than the 4 of a CDR header")
         if b[0] or b[1] > 1:  # not plain CDR: its layout differs, its numbers would be wrong
             kind = int.from_bytes(b[:2], "big")
-            what = _KINDS.get(kind, "not a CDR encapsulation")
+            what = _KINDS.get(kind, "not a known CDR encapsulation")
             raise Encapsulation(f"encapsulation 0x{kind:04x} ({what}), which is not read")
         return (le_read if b[1] else be_read)(b, 4)[0]
 
