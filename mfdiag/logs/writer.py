@@ -111,6 +111,9 @@ class LogWriter:
         import pyarrow.parquet as pq
         from mcap.writer import CompressionType, Writer
 
+        if encoding not in LOG_ENCODINGS:
+            raise ValueError(f"encoding must be one of {', '.join(LOG_ENCODINGS)}, got "
+                             f"{encoding!r}")  # fmt: skip
         out_dir.mkdir(parents=True, exist_ok=True)
         self.mcap_path = out_dir / "log.mcap"
         self.parquet_path = out_dir / "log.parquet"
