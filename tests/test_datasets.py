@@ -270,9 +270,9 @@ def test_resume_reruns_only_missing_or_damaged_tasks(
     calls: list[str] = []
     real = gen.run_task
 
-    def counted(sd: dict, task: gen.Task, o: Path, mcap: bool) -> dict:
+    def counted(sd: dict, task: gen.Task, o: Path, mcap: bool, encoding: str) -> dict:
         calls.append(task.id)
-        return real(sd, task, o, mcap)
+        return real(sd, task, o, mcap, encoding)
 
     monkeypatch.setattr(gen, "run_task", counted)
     generate(spec, out)
