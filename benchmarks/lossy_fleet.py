@@ -7,9 +7,9 @@ under u(k) = 0.5 (r(k) - y(k)) + 0.5 u(k-1) with a sine reference; its JSON mess
 and a fraction ``--lose`` of the messages is left out at random; robot 3's messages of
 steps 500-699 are left out too (offline). The log is replayed (``mfdiag replay
 --tolerance 0.003``, LFD calibrated online) and the figures of its metrics.json printed:
-steps diagnosed, gaps, messages filled and dropped, the silent agent-samples, and the
-replay's wall time. Against another version of mfdiag, run it with that version first on
-PYTHONPATH, from outside this checkout.
+steps diagnosed, gaps, messages filled and dropped, the silent agent-samples, LFD's alarm
+samples (every one false: no robot is faulty), and the replay's wall time. Against another
+version of mfdiag, run it with that version first on PYTHONPATH, from outside this checkout.
 
 Run: python benchmarks/lossy_fleet.py [--agents 200] [--steps 1000] [--lose 0.01]
 [--out DIR]. Prints figures; asserts nothing.
@@ -88,6 +88,13 @@ def main() -> None:
           f"{wall:.1f} s")  # fmt: skip
     for key in ("steps", "gaps", "silent_samples", "filled_messages", "unaligned_messages"):
         print(f"  {key}: {m.get(key, '(not in this version)')}")
+    # every robot is healthy: each alarm is a false one (LFD calibrated online, docs/methods.md)
+    alarms = m["methods"]["lfd"]["alarm_samples"]
+    print(
+        f"  LFD alarm samples (all false: no robot is faulty): {alarms}, "
+        f"{alarms / (args.agents * m['steps']):.2%} of all agent-samples (the warm-up and "
+        "silent ones included)"
+    )
     print(f"(logs in {d})")
 
 
