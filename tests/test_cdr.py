@@ -126,7 +126,7 @@ def test_decoder_reads_what_mcap_ros2_reads(little: bool) -> None:
         want.pop("structure_needs_at_least_one_member", None)
         want["nothing"].pop("structure_needs_at_least_one_member", None)
         assert got == want
-        assert got["seq"] and type(ours(data)["seq"]) is np.ndarray if n else True
+        assert type(ours(data)["seq"]) is np.ndarray  # an array of numbers: numpy
 
 
 def test_damaged_message_is_an_error_not_garbage() -> None:
