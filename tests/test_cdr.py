@@ -157,14 +157,19 @@ def test_unsupported_type_falls_back() -> None:
 def test_encoder_writes_mcap_ros2s_bytes() -> None:
     from mcap_ros2._dynamic import serialize_dynamic
 
+    from mfdiag.replay.outputs import DIAGNOSIS_FIELDS
+
     rng = np.random.default_rng(1)
-    for fields, name in ((IO_FIELDS, "mfdiag/msg/AgentIO"), (TRUTH_FIELDS, "mfdiag/msg/Truth")):
+    for fields, name in ((IO_FIELDS, "mfdiag/msg/AgentIO"), (TRUTH_FIELDS, "mfdiag/msg/Truth"),
+                         (DIAGNOSIS_FIELDS, "mfdiag/msg/Diagnosis")):  # fmt: skip
         theirs = serialize_dynamic(name, ros2msg(fields).decode())[name]
         for n in (1, 2, 3, 1000):
             msg: dict[str, Any] = {}
             for kind, field in fields:
                 if kind == "bool[]":
                     msg[field] = rng.random(n) < 0.5
+                elif kind == "bool":
+                    msg[field] = bool(n % 2)
                 elif kind.endswith("[]"):
                     msg[field] = rng.normal(size=n)
                 else:
