@@ -204,10 +204,7 @@ class Assembler:
             try:
                 return decode(data)
             except Encapsulation as exc:  # not damage: a layout that is not read
-                raise LogError(
-                    f"{self.where(t)}: {exc}; record the log in plain CDR (XCDR1, ROS 2's default)",
-                    EXIT_BAD_INPUT,
-                ) from None
+                raise LogError(f"{self.where(t)}: {exc}", EXIT_BAD_INPUT) from None
             except Exception as exc:  # the decoder's own errors: a damaged message
                 raise LogError(f"{self.where(t)}: message cannot be decoded ({exc})") from None
         try:

@@ -112,32 +112,29 @@ def _prim(kind: str, le: bool, array: int | None) -> Read:
         return one
     dtype = np.dtype(order + code)
     native = dtype.newbyteorder("=")
-    length = struct.Struct(order + "I").unpack_from
+    flag, swap = kind == "bool", not dtype.isnative
+    count = _prim("uint32", le, None)  # a sequence's length
 
     def many(b: bytes, off: int) -> tuple[Any, int]:
         n = array
         if n < 0:
-            off = _align(off, 4)
-            n = length(b, off)[0]
-            off += 4
+            n, off = count(b, off)
         if n and size > 1:
             off = _align(off, size)
         v = np.frombuffer(b, dtype, n, off)
         off += n * size
-        if kind == "bool":
+        if flag:
             return v != 0, off
-        return (v if dtype.isnative else v.astype(native)), off
+        return (v.astype(native) if swap else v), off
 
     return many
 
 
 def _string(le: bool) -> Read:
-    length = struct.Struct(("<" if le else ">") + "I").unpack_from
+    count = _prim("uint32", le, None)  # its length, the NUL counted
 
     def read(b: bytes, off: int) -> tuple[str, int]:
-        off = _align(off, 4)
-        n = length(b, off)[0]
-        off += 4
+        n, off = count(b, off)
         if n > len(b) - off:
             raise ValueError(f"a string of {n} bytes runs past the message's end")
         # NUL-terminated; writers differ on whether an empty one is length 0 or 1
@@ -147,14 +144,12 @@ def _string(le: bool) -> Read:
 
 
 def _repeat(item: Read, array: int, le: bool) -> Read:
-    length = struct.Struct(("<" if le else ">") + "I").unpack_from
+    count = _prim("uint32", le, None)  # a sequence's length
 
     def read(b: bytes, off: int) -> tuple[list[Any], int]:
         n = array
         if n < 0:
-            off = _align(off, 4)
-            n = length(b, off)[0]
-            off += 4
+            n, off = count(b, off)
         out = []
         for _ in range(n):
             v, off = item(b, off)
@@ -186,28 +181,21 @@ def _struct(msgdef: Any, defs: dict[str, Any], le: bool) -> Read:
         if full in defs:
             read = _struct(defs[full], defs, le)
         elif full in _BUILTIN:
-            read = _flat(_BUILTIN[full], le)
+            read = _fields([(name, _prim(kind, le, None)) for kind, name in _BUILTIN[full]])
         else:  # mcap-ros2-support says which
             raise Unsupported(f"no definition of {full} (field {f.name}) in the schema")
         fields.append((f.name, read if array is None else _repeat(read, array, le)))
-
-    def read_struct(b: bytes, off: int) -> tuple[dict[str, Any], int]:
-        out = {}
-        for name, read in fields:
-            out[name], off = read(b, off)
-        out.pop("", None)
-        return out, off
-
-    return read_struct
+    return _fields(fields)
 
 
-def _flat(fields: Sequence[tuple[str, str]], le: bool) -> Read:
-    reads = [(name, _prim(kind, le, None)) for kind, name in fields]
+def _fields(fields: list[tuple[str, Read]]) -> Read:
+    """A message of ``fields`` read in order, as a dict (a field named "" is left out)."""
 
     def read(b: bytes, off: int) -> tuple[dict[str, Any], int]:
         out = {}
-        for name, r in reads:
+        for name, r in fields:
             out[name], off = r(b, off)
+        out.pop("", None)
         return out, off
 
     return read
@@ -231,7 +219,10 @@ def compile_decoder(name: str, text: str) -> Callable[[bytes], dict[str, Any]] |
         if b[0] or b[1] > 1:  # not plain CDR: its layout differs, its numbers would be wrong
             kind = int.from_bytes(b[:2], "big")
             what = _KINDS.get(kind, "not a known CDR encapsulation")
-            raise Encapsulation(f"encapsulation 0x{kind:04x} ({what}), which is not read")
+            raise Encapsulation(
+                f"encapsulation 0x{kind:04x} ({what}), which is not read; record the log in "
+                "plain CDR (XCDR1, ROS 2's default)"
+            )
         return (le_read if b[1] else be_read)(b, 4)[0]
 
     return decode

@@ -303,10 +303,7 @@ def _fleet_size(path: Path, pending: list[tuple[int, int, bytes]], spec: str) ->
                     value = get(ids[cid](data))
                     return len(value) if isinstance(value, list | tuple | np.ndarray) else 0
     except Encapsulation as exc:  # not damage: what the replay would say at this message
-        raise LogError(
-            f"{path}: {spec}: {exc}; record the log in plain CDR (XCDR1, ROS 2's default)",
-            EXIT_BAD_INPUT,
-        ) from None
+        raise LogError(f"{path}: {spec}: {exc}", EXIT_BAD_INPUT) from None
     except Exception:  # a peek only: the replay itself reports a damaged record
         return 0
     return 0

@@ -112,6 +112,29 @@ def ros2msg(fields: tuple[tuple[str, str], ...]) -> bytes:
     return "".join(f"{kind} {name}\n" for kind, name in fields).encode()
 
 
+def check_encoding(encoding: str) -> None:
+    """A ValueError naming the known encodings, for any other."""
+    if encoding not in LOG_ENCODINGS:
+        raise ValueError(f"encoding must be one of {', '.join(LOG_ENCODINGS)}, got {encoding!r}")
+
+
+def topic_format(
+    encoding: str, schema: dict[str, Any], fields: tuple[tuple[str, str], ...]
+) -> tuple[tuple[str, str, bytes], str, Callable[[dict[str, Any]], bytes]]:
+    """How one of mfdiag's topics is written in ``encoding``: its schema record (name,
+    encoding, data), its message encoding, and the function encoding a message. JSON: the
+    JSON schema ``schema`` (its title ``mfdiag.X`` the name); CDR: the ros2msg schema
+    ``mfdiag/msg/X`` of ``fields``."""
+    check_encoding(encoding)
+    schema_enc, msg_enc = LOG_ENCODINGS[encoding]
+    if encoding == "cdr":
+        from mfdiag.logs.cdr import encoder
+
+        pkg, _, msg = schema["title"].partition(".")
+        return (f"{pkg}/msg/{msg}", schema_enc, ros2msg(fields)), msg_enc, encoder(fields)
+    return (schema["title"], schema_enc, json.dumps(schema).encode()), msg_enc, dump_message
+
+
 def parquet_schema(extra: dict[bytes, bytes]) -> Any:
     import pyarrow as pa
 

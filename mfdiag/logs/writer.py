@@ -20,17 +20,15 @@ from mfdiag.logs.records import (
     CHUNK_SIZE,
     IO_FIELDS,
     IO_SCHEMA,
-    LOG_ENCODINGS,
     METADATA_NAME,
     PROFILE,
     TOPIC_IO,
     TOPIC_TRUTH,
     TRUTH_FIELDS,
     TRUTH_SCHEMA,
-    dump_message,
     metadata_digest,
     parquet_schema,
-    ros2msg,
+    topic_format,
 )
 
 Array = NDArray[np.float64]
@@ -111,9 +109,8 @@ class LogWriter:
         import pyarrow.parquet as pq
         from mcap.writer import CompressionType, Writer
 
-        if encoding not in LOG_ENCODINGS:
-            raise ValueError(f"encoding must be one of {', '.join(LOG_ENCODINGS)}, got "
-                             f"{encoding!r}")  # fmt: skip
+        formats = [topic_format(encoding, IO_SCHEMA, IO_FIELDS),
+                   topic_format(encoding, TRUTH_SCHEMA, TRUTH_FIELDS)]  # fmt: skip
         out_dir.mkdir(parents=True, exist_ok=True)
         self.mcap_path = out_dir / "log.mcap"
         self.parquet_path = out_dir / "log.parquet"
@@ -139,21 +136,10 @@ class LogWriter:
         )
         self._mcap.start(profile=PROFILE, library=f"mfdiag {__version__}")
         self._mcap.add_metadata(METADATA_NAME, self.metadata)
-        schema_enc, msg_enc = LOG_ENCODINGS[encoding]
-        if encoding == "cdr":
-            from mfdiag.logs.cdr import encoder
-
-            self._dump_io, self._dump_truth = encoder(IO_FIELDS), encoder(TRUTH_FIELDS)
-            schemas = [("mfdiag/msg/AgentIO", ros2msg(IO_FIELDS)),
-                       ("mfdiag/msg/Truth", ros2msg(TRUTH_FIELDS))]  # fmt: skip
-        else:
-            self._dump_io = self._dump_truth = dump_message
-            schemas = [("mfdiag.AgentIO", json.dumps(IO_SCHEMA).encode()),
-                       ("mfdiag.Truth", json.dumps(TRUTH_SCHEMA).encode())]  # fmt: skip
-        io_schema, truth_schema = (self._mcap.register_schema(name, schema_enc, text)
-                                   for name, text in schemas)  # fmt: skip
-        self._io = self._mcap.register_channel(TOPIC_IO, msg_enc, io_schema)
-        self._truth = self._mcap.register_channel(TOPIC_TRUTH, msg_enc, truth_schema)
+        io_schema, truth_schema = (self._mcap.register_schema(*f[0]) for f in formats)
+        (_, io_enc, self._dump_io), (_, truth_enc, self._dump_truth) = formats
+        self._io = self._mcap.register_channel(TOPIC_IO, io_enc, io_schema)
+        self._truth = self._mcap.register_channel(TOPIC_TRUTH, truth_enc, truth_schema)
         self._schema = parquet_schema({b"mfdiag": json.dumps(self.metadata).encode()})
         self._pq = (
             pq.ParquetWriter(

@@ -27,7 +27,7 @@ from mfdiag._config import to_dict
 from mfdiag._io import write_text
 from mfdiag.exits import EXIT_BAD_INPUT
 from mfdiag.logs import LogError, LogStep, Source
-from mfdiag.logs.records import LOG_ENCODINGS
+from mfdiag.logs.records import check_encoding
 from mfdiag.pipeline.lfd import LFDParams, calibration_of, same_period
 from mfdiag.pipeline.monitor import (
     DetectorName,
@@ -94,9 +94,7 @@ class ReplayOptions:
         self.monitor_params  # noqa: B018 - MonitorParams checks the detector and estimator
         if self.start < 0 or (self.end is not None and self.end <= self.start):
             raise ValueError(f"need 0 <= start < end, got start={self.start}, end={self.end}")
-        if self.encoding not in LOG_ENCODINGS:
-            raise ValueError(f"encoding must be one of {', '.join(LOG_ENCODINGS)}, got "
-                             f"{self.encoding!r}")  # fmt: skip
+        check_encoding(self.encoding)
         if self.rate is not None and not (RATES[0] <= self.rate <= RATES[1]):
             raise ValueError(
                 f"rate must be a multiple of log time from {RATES[0]:g} to {RATES[1]:g}, "

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mfdiag import __version__
-from mfdiag.logs.records import METADATA_NAME, PROFILE, dump_message, json_array, ros2msg
+from mfdiag.logs.records import METADATA_NAME, PROFILE, dump_message, json_array, topic_format
 
 Array = NDArray[np.float64]
 
@@ -160,21 +160,14 @@ class DiagnosisWriter:
         w = Writer(self.mcap_file, compression=CompressionType.LZ4 if lz4 else CompressionType.ZSTD)
         w.start(profile=PROFILE, library=f"mfdiag {__version__}")
         w.add_metadata(METADATA_NAME, meta)
-        if encoding == "cdr":
-            from mfdiag.logs.cdr import encoder
-
-            diag_schema = ("mfdiag/msg/Diagnosis", "ros2msg", ros2msg(DIAGNOSIS_FIELDS))
-            self._dump_diag = encoder(DIAGNOSIS_FIELDS)
-        else:
-            diag_schema = ("mfdiag.Diagnosis", "jsonschema", json.dumps(DIAGNOSIS_SCHEMA).encode())
-            self._dump_diag = dump_message
+        diag_schema, diag_enc, self._dump_diag = topic_format(
+            encoding, DIAGNOSIS_SCHEMA, DIAGNOSIS_FIELDS
+        )
         diag = w.register_schema(*diag_schema)
         log = w.register_schema(
             "foxglove.Log", "jsonschema", json.dumps(FOXGLOVE_LOG_SCHEMA).encode()
         )
-        self.diag_ch = w.register_channel(
-            TOPIC_DIAGNOSIS, "cdr" if encoding == "cdr" else "json", diag
-        )
+        self.diag_ch = w.register_channel(TOPIC_DIAGNOSIS, diag_enc, diag)
         self.alarm_ch = w.register_channel(TOPIC_ALARMS, "json", log)
         self.mcap = w
         self._alarm_prev = np.zeros(n, dtype=bool)
