@@ -150,7 +150,8 @@ def test_an_interrupted_run_resumes_to_the_same_bytes(
 def test_no_pandas_in_dataset_jobs_or_a_parquet_replay(tmp_path: Path) -> None:
     """pyarrow imports pandas at its first conversion; generate, diagnose and the replay of
     one of mfdiag's Parquet logs convert with mfdiag._arrow, so none imports it (0.4 s a
-    process)."""
+    process). Nor scipy.sparse (0.2-0.5 s): the paper's 3-agent graph is held dense, and
+    the default methods (LFD) do not read the graph."""
     (tmp_path / "grid.toml").write_text(GRID)
     code = f"""
 import dataclasses, sys
@@ -168,8 +169,9 @@ w = LogWriter(d / "log", sc.log_meta("mf-dsmc"))
 for s in closed_loop(sc):
     w.write(s)
 w.close()
-print(replay(open_log(d / "log" / "log.parquet"), d / "rep").steps, "pandas" in sys.modules)
+steps = [replay(open_log(d / "log" / f"log.{{x}}"), d / x).steps for x in ("parquet", "mcap")]
+print(*steps, "pandas" in sys.modules, "scipy.sparse" in sys.modules)
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.split() == ["250", "False"]
+    assert out.stdout.split() == ["250", "250", "False", "False"]
     assert (tmp_path / "diag" / "metrics.parquet").is_file()

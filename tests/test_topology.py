@@ -5,6 +5,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.sparse.csgraph import breadth_first_order, connected_components
 
+from mfdiag._config import ConfigError
 from mfdiag.pipeline.topology import Topology
 
 
@@ -64,6 +65,51 @@ def test_bad_topologies(adjacency, pinning, message):
         Topology(adjacency, pinning)
 
 
+@settings(max_examples=80, deadline=None)
+@given(st.integers(2, 32), st.integers(0, 2**32 - 1))
+def test_dense_and_sparse_forms_give_the_same_bits(n: int, seed: int) -> None:
+    """A graph of at most DENSE_MAX agents is held dense, without scipy: every matrix,
+    sum, operator, radius and error it gives has the bits of the same graph given sparse
+    (non-integer weights, so that a different order of summing would show)."""
+    rng = np.random.default_rng(seed)
+    a = np.where(rng.random((n, n)) < 0.4, rng.uniform(0.01, 3.0, (n, n)), 0.0)
+    np.fill_diagonal(a, 0.0)
+    b = np.where(rng.random(n) < 0.3, rng.uniform(0.1, 2.0, n), 0.0)
+    b[rng.integers(n)] = 0.7
+    try:
+        dense = Topology(a, b)
+    except ValueError as exc:  # the same refusal, word for word
+        with pytest.raises(ValueError) as sparse_exc:
+            Topology(sp.csr_array(a), b)
+        assert str(sparse_exc.value) == str(exc)
+        return
+    sparse = Topology(sp.csr_array(a), b)
+    assert dense._dense is not None and sparse._dense is None
+    assert dense.degree.tobytes() == sparse.degree.tobytes()
+    for m in ("adjacency", "laplacian_pinned", "laplacian"):
+        assert getattr(dense, m).toarray().tobytes() == getattr(sparse, m).toarray().tobytes()
+    assert (
+        dense.observer_matrix().toarray().tobytes() == sparse.observer_matrix().toarray().tobytes()
+    )
+    assert dense._lb_t.flags.c_contiguous and dense._lb_t.tobytes() == sparse._lb_t.tobytes()
+    assert dense.pinned_radius == sparse.pinned_radius
+    assert dense.to_dict() == sparse.to_dict()
+    assert Topology.from_dict(dense.to_dict())._dense is not None
+    y = rng.normal(size=(4, n))
+    assert dense.distributed_error(y, 0.3).tobytes() == sparse.distributed_error(y, 0.3).tobytes()
+
+
+def test_repeated_or_out_of_range_edges_take_the_sparse_form() -> None:
+    """An edge list that names a pair twice is summed by scipy (in its order), and an
+    index out of range is scipy's error: the dense form is only for distinct pairs."""
+    twice = Topology.from_dict({"n_agents": 2, "edges": [[1, 0, 0.25], [1, 0, 0.5]],
+                                "pinning": [1, 0]})  # fmt: skip
+    assert twice._dense is None and twice.adjacency.toarray()[1, 0] == 0.75
+    with pytest.raises(ConfigError, match="topology"):
+        Topology.from_dict({"n_agents": 2, "edges": [[1, -1, 1.0]], "pinning": [1, 0]})
+    assert Topology.ring(32)._dense is not None and Topology.ring(33)._dense is None
+
+
 def test_large_sparse_ring():
     t = Topology.ring(10_000)
     assert sp.issparse(t.laplacian_pinned)
@@ -111,8 +157,6 @@ def test_named_topology_shapes():
 def test_sizes_are_checked_before_allocating() -> None:
     """A table declaring 10⁹ agents, or a random graph of 200,000, is refused before
     anything of its size is allocated (it would take GiB)."""
-    from mfdiag._config import ConfigError
-
     for table in ({"preset": "ring", "n": 10**9},
                   {"n_agents": 10**9, "edges": [[0, 1, 1.0]], "pinning": [1.0]},
                   {"preset": "random", "n": 200_000}):  # fmt: skip

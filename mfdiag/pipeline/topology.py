@@ -4,10 +4,14 @@
 ``pinning[i] = B_i > 0`` means agent *i* receives the reference. The Laplacian is
 ``L = D - A`` with ``D = diag(sum_j a_ij)`` and ``L_B = L + B`` (17).
 
-Matrices are held as ``scipy.sparse.csr_array`` so that N = 10,000 agents on a sparse
-graph costs O(edges) memory and time per step. The operators a stage applies every step
-come from :func:`step_operator`: dense below ``DENSE_MAX`` agents, where scipy's per-call
-overhead (about 5 µs) would dominate a 3-agent monitor step.
+Matrices are ``scipy.sparse.csr_array`` so that N = 10,000 agents on a sparse graph
+costs O(edges) memory and time per step. The operators a stage applies every step come
+from :func:`step_operator`: dense up to ``DENSE_MAX`` agents, where scipy's per-call
+overhead (about 5 µs) would dominate a 3-agent monitor step. A graph of at most
+``DENSE_MAX`` agents is checked and held as a dense array, its sparse matrices made on
+first use: scipy.sparse and its graph routines take 0.2–0.5 s to import, which a replay
+of a small fleet with methods that never read the graph (LFD) need not pay in every
+process. Both forms give the same bits (``tests/test_topology.py``).
 """
 
 from __future__ import annotations
@@ -66,43 +70,70 @@ class Topology:
     [[3.0, -1.0, -1.0], [-1.0, 2.0, -1.0], [-1.0, -1.0, 2.0]]
     """
 
-    adjacency: sp.csr_array
     pinning: NDArray[np.float64]
     degree: NDArray[np.float64] = field(init=False)
-    laplacian_pinned: sp.csr_array = field(init=False)
+    #: the adjacency as a dense array when the graph has at most DENSE_MAX agents and was
+    #: given dense (no scipy needed), else None
+    _dense: NDArray[np.float64] | None = field(init=False, repr=False)
 
     def __init__(self, adjacency: ArrayLike | sp.sparray, pinning: ArrayLike) -> None:
-        import scipy.sparse as sp
-
-        a = sp.csr_array(adjacency, dtype=np.float64)
-        a.eliminate_zeros()
         b = np.asarray(pinning, dtype=np.float64)
-        n = a.shape[0]
-        if a.shape != (n, n):
-            raise ValueError(f"adjacency must be square, got shape {a.shape}")
+        dense: NDArray[np.float64] | None = None
+        if not hasattr(adjacency, "tocsr"):  # not a scipy sparse array or matrix
+            dense = np.array(adjacency, dtype=np.float64)
+            if dense.ndim != 2 or dense.shape[0] > DENSE_MAX:
+                dense = None
+        if dense is not None:
+            shape, data, diagonal = dense.shape, dense[dense != 0], np.diagonal(dense)
+        else:
+            import scipy.sparse as sp
+
+            a = sp.csr_array(adjacency, dtype=np.float64)
+            a.eliminate_zeros()
+            shape, data, diagonal = a.shape, a.data, a.diagonal()
+        n = shape[0]
+        if shape != (n, n):
+            raise ValueError(f"adjacency must be square, got shape {shape}")
         if b.shape != (n,):
             raise ValueError(f"pinning must have shape ({n},), got {b.shape}")
         if n == 0:
             raise ValueError("adjacency must have at least one agent")
-        if not np.all(np.isfinite(a.data)) or np.any(a.data < 0):
+        if not np.all(np.isfinite(data)) or np.any(data < 0):
             raise ValueError("adjacency weights must be finite and non-negative")
-        if np.any(a.diagonal() != 0):
+        if np.any(diagonal != 0):
             raise ValueError("adjacency must have a zero diagonal (no self-loops)")
         if not np.all(np.isfinite(b)) or np.any(b < 0):
             raise ValueError("pinning gains must be finite and non-negative")
         if not np.any(b > 0):
             raise ValueError("no agent is pinned to the reference: set pinning[i] > 0 for one")
-        _check_spanning_tree(a, b)
-        deg = np.asarray(a.sum(axis=1)).ravel()
-        lap = sp.csr_array(sp.diags_array(deg + b) - a)
-        object.__setattr__(self, "adjacency", a)
+        if dense is not None:
+            _check_spanning_tree(_unreached_dense(dense, b))
+            deg = _row_sums(dense)
+        else:
+            _check_spanning_tree(_unreached_sparse(a, b))
+            deg = np.asarray(a.sum(axis=1)).ravel()
+            self.__dict__["adjacency"] = a  # the cached_property's value
         object.__setattr__(self, "pinning", b)
         object.__setattr__(self, "degree", deg)
-        object.__setattr__(self, "laplacian_pinned", lap)
+        object.__setattr__(self, "_dense", dense)
+
+    @cached_property
+    def adjacency(self) -> sp.csr_array:
+        """``A``, ``a_ij`` (sparse; made on first use for a graph held dense)."""
+        import scipy.sparse as sp
+
+        return sp.csr_array(self._dense)
+
+    @cached_property
+    def laplacian_pinned(self) -> sp.csr_array:
+        """``L_B = L + B`` (17), sparse."""
+        import scipy.sparse as sp
+
+        return sp.csr_array(sp.diags_array(self.degree + self.pinning) - self.adjacency)
 
     @property
     def n_agents(self) -> int:
-        return int(self.adjacency.shape[0])
+        return int(self.pinning.shape[0])
 
     @property
     def laplacian(self) -> sp.csr_array:
@@ -138,9 +169,16 @@ class Topology:
     @cached_property
     def _lb_t(self) -> Operator:
         """``L_Bᵀ`` as a step operator (cached: topologies are immutable)."""
+        if self._dense is not None:  # C order, as step_operator's toarray() gives it
+            return np.ascontiguousarray(self._laplacian_pinned_dense().T)
         import scipy.sparse as sp
 
         return step_operator(sp.csr_array(self.laplacian_pinned.T))
+
+    def _laplacian_pinned_dense(self) -> NDArray[np.float64]:
+        """``L_B`` of a graph held dense, the values of ``laplacian_pinned.toarray()``."""
+        assert self._dense is not None
+        return np.diag(self.degree + self.pinning) - self._dense
 
     @cached_property
     def pinned_radius(self) -> float:
@@ -153,15 +191,21 @@ class Topology:
     def permuted(self, perm: ArrayLike) -> Topology:
         """The same graph with agents renumbered: new agent ``i`` is old ``perm[i]``."""
         p = np.asarray(perm)
-        return Topology(self.adjacency[p][:, p], self.pinning[p])
+        a = self.adjacency if self._dense is None else self._dense
+        return Topology(a[p][:, p], self.pinning[p])
 
     # ----- files ---------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         """The ``edges`` form of :meth:`from_dict`: ``[i, j, a_ij]`` for each ``a_ij > 0``."""
-        import scipy.sparse as sp
+        if self._dense is not None:  # row-major, as the sparse form's entries
+            row, col = np.nonzero(self._dense)
+            data = self._dense[row, col]
+        else:
+            import scipy.sparse as sp
 
-        a = sp.coo_array(self.adjacency)
-        edges = [[int(i), int(j), float(w)] for i, j, w in zip(a.row, a.col, a.data, strict=True)]
+            a = sp.coo_array(self.adjacency)
+            row, col, data = a.row, a.col, a.data
+        edges = [[int(i), int(j), float(w)] for i, j, w in zip(row, col, data, strict=True)]
         return {"n_agents": self.n_agents, "edges": edges, "pinning": self.pinning.tolist()}
 
     @classmethod
@@ -178,8 +222,6 @@ class Topology:
         >>> Topology.from_dict({"laplacian": [[3, -1, -1], [-1, 2, -1], [-1, -1, 2]]}).pinning
         array([1., 0., 0.])
         """
-        import scipy.sparse as sp
-
         forms = {
             "preset": {"preset", "n", "pinned", "pin_every", "p", "seed"},
             "adjacency": {"adjacency", "pinning"},
@@ -216,7 +258,7 @@ class Topology:
                 return cls.from_laplacian(data["laplacian"])
             n = int(data["n_agents"])
             e = np.asarray(data["edges"], dtype=np.float64).reshape(-1, 3)
-            a = sp.csr_array((e[:, 2], (e[:, 0].astype(int), e[:, 1].astype(int))), shape=(n, n))
+            a = _from_edges(n, e[:, 0].astype(int), e[:, 1].astype(int), e[:, 2])
             return cls(a, data["pinning"])
         except ConfigError:
             raise
@@ -248,8 +290,6 @@ class Topology:
         >>> Topology.from_csv(str(f), ("west",), ("west", "east")).pinning.tolist()
         [1.0, 0.0]
         """
-        import scipy.sparse as sp
-
         try:
             with open(path, encoding="utf-8") as fh:
                 rows = [line.strip() for line in fh if line.strip()]
@@ -271,7 +311,7 @@ class Topology:
                     raise ValueError(
                         f"an edge names agent {max(i.max(), j.max())}, the log has {n}"
                     )
-                a = sp.csr_array((w, (i, j)), shape=(n, n))
+                a = _from_edges(n, i, j, w)
             else:
                 table = np.array([[float(v) for v in r.split(",")] for r in rows])
                 if table.ndim != 2 or table.size == 0:
@@ -375,10 +415,8 @@ class Topology:
     def _undirected(
         cls, n: int, a: NDArray[np.int_], b: NDArray[np.int_], pinned: tuple[int, ...]
     ) -> Topology:
-        import scipy.sparse as sp
-
         rows, cols = np.r_[a, b], np.r_[b, a]
-        adj = sp.csr_array((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+        adj = _from_edges(n, rows, cols, np.ones(len(rows)))
         if any(not 0 <= i < n for i in pinned) or not pinned:
             raise ValueError(f"pinned must list agents in [0, {n}), got {pinned}")
         pin = np.zeros(n)
@@ -403,12 +441,38 @@ class Topology:
         return cls(a, b)
 
 
-def _check_spanning_tree(a: sp.csr_array, b: NDArray[np.float64]) -> None:
-    """Lemma 1: every agent must be reachable from a pinned agent along information flow.
+def _from_edges(
+    n: int, i: NDArray[np.int_], j: NDArray[np.int_], w: NDArray[np.float64]
+) -> sp.csr_array | NDArray[np.float64]:
+    """The ``(n, n)`` adjacency with ``a[i, j] = w``: dense for a small graph whose pairs are
+    distinct and in range, else sparse (scipy sums repeated pairs, in its own order, and
+    says which index is out of range)."""
+    if n <= DENSE_MAX and (
+        not i.size or (min(i.min(), j.min()) >= 0 and max(i.max(), j.max()) < n)
+    ):
+        flat = i * n + j
+        if np.unique(flat).size == flat.size:
+            a = np.zeros((n, n))
+            a[i, j] = w
+            return a
+    import scipy.sparse as sp
 
-    Information flows j -> i when a_ij > 0, so search the transposed adjacency from a
-    virtual root joined to every pinned agent.
-    """
+    return sp.csr_array((w, (i, j)), shape=(n, n))
+
+
+def _unreached_dense(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.int_]:
+    """The agents no pinned agent reaches along information flow (j -> i when a_ij > 0)."""
+    reached = b > 0
+    while True:
+        grown = reached | (a[:, reached] > 0).any(axis=1)
+        if np.array_equal(grown, reached):
+            return np.flatnonzero(~reached)
+        reached = grown
+
+
+def _unreached_sparse(a: sp.csr_array, b: NDArray[np.float64]) -> NDArray[np.int_]:
+    """:func:`_unreached_dense` of a sparse adjacency: a breadth-first search of the
+    transposed adjacency from a virtual root joined to every pinned agent."""
     import scipy.sparse as sp
     from scipy.sparse.csgraph import breadth_first_order
 
@@ -424,7 +488,12 @@ def _check_spanning_tree(a: sp.csr_array, b: NDArray[np.float64]) -> None:
         format="csr",
     )
     reached = breadth_first_order(ext, root, directed=True, return_predecessors=False)
-    missing = np.setdiff1d(np.arange(n), reached)
+    return np.setdiff1d(np.arange(n), reached)
+
+
+def _check_spanning_tree(missing: NDArray[np.int_]) -> None:
+    """Lemma 1: every agent must be reachable from a pinned agent along information flow;
+    ``missing`` are the agents that are not."""
     if missing.size:
         shown = ", ".join(str(int(m)) for m in missing[:5])
         more = "" if missing.size <= 5 else f" and {missing.size - 5} more"
@@ -432,6 +501,19 @@ def _check_spanning_tree(a: sp.csr_array, b: NDArray[np.float64]) -> None:
             f"no spanning tree rooted at a pinned agent: agent(s) {shown}{more} receive no "
             "information from any pinned agent (Lemma 1); add edges or pin them"
         )
+
+
+def _row_sums(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Each row's sum of its non-zero entries, as scipy sums a CSR matrix's rows (one
+    ``np.add.reduceat`` over the entries in row-major order), to the same bits."""
+    nz = a != 0
+    counts = nz.sum(axis=1)
+    starts = np.r_[0, np.cumsum(counts)[:-1]]
+    out = np.zeros(a.shape[0])
+    rows = np.flatnonzero(counts)
+    if rows.size:
+        out[rows] = np.add.reduceat(a[nz], starts[rows])
+    return out
 
 
 def _pinned_radius(t: Topology) -> float:
@@ -449,18 +531,23 @@ def _pinned_radius(t: Topology) -> float:
     11 s, a scratch timing)."""
     import inspect
 
-    import scipy.sparse as sp
-
     d = t.diagonal_pinned
-    lb = sp.csr_array(t.laplacian_pinned)
-    symmetric = (abs(t.adjacency - t.adjacency.T) > 0).nnz == 0
     n = t.n_agents
-    if n <= 400:
-        dense = lb.toarray()
+    dense: NDArray[np.float64] | None
+    if t._dense is not None:  # no scipy: the values of the sparse branch's toarray()
+        dense, symmetric = t._laplacian_pinned_dense(), np.array_equal(t._dense, t._dense.T)
+    else:
+        import scipy.sparse as sp
+
+        lb = sp.csr_array(t.laplacian_pinned)
+        symmetric = (abs(t.adjacency - t.adjacency.T) > 0).nnz == 0
+        dense = lb.toarray() if n <= 400 else None
+    if dense is not None:
         if symmetric:
             s = 1.0 / np.sqrt(d)
             return float(np.abs(np.linalg.eigvalsh(dense * s[:, None] * s[None, :])).max())
         return float(np.abs(np.linalg.eigvals(dense / d[:, None])).max())
+    import scipy.sparse as sp
     from scipy.sparse.linalg import ArpackNoConvergence, eigs, eigsh
 
     kw: dict[str, Any] = dict(
