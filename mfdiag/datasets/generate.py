@@ -390,12 +390,13 @@ def generate(
         _write_json(spec_file, {"spec_hash": spec.digest, "spec": spec.as_dict()})
     for tmp in out.rglob("*.tmp"):  # leftovers of an interrupted run
         tmp.unlink()
-    todo = [t for t in tasks(spec) if not task_done(out, out / "tasks" / f"{t.id}.json")]
+    every = tasks(spec)  # made once: 0.04 s for a grid of 1,080
+    todo = [t for t in every if not task_done(out, out / "tasks" / f"{t.id}.json")]
     sd = spec.as_dict()
     for n_done in _execute(todo, sd, out, mcap, encoding, workers, client):
         if on_task is not None:
             on_task(n_done)
-    return _finish(spec, out)
+    return _finish(spec, out, every)
 
 
 def _execute(todo: list[Task], sd: dict[str, Any], out: Path, mcap: bool, encoding: str,
@@ -443,12 +444,12 @@ def task_done(out: Path, marker: Path, required: tuple[str, ...] = ()) -> bool:
     return ok
 
 
-def _finish(spec: GridSpec, out: Path) -> dict[str, Any]:
+def _finish(spec: GridSpec, out: Path, every: list[Task]) -> dict[str, Any]:
     import pyarrow.parquet as pq
 
     from mfdiag import _arrow
 
-    markers = [read_json(out / "tasks" / f"{t.id}.json", "a task marker") for t in tasks(spec)]
+    markers = [read_json(out / "tasks" / f"{t.id}.json", "a task marker") for t in every]
     scenarios = sorted((s for m in markers for s in m["scenarios"]), key=lambda s: s["id"])
     files = sorted((f for m in markers for f in m["files"]), key=lambda f: f["path"])
     manifest = {
