@@ -18,6 +18,7 @@ from mfdiag.exits import EXIT_DAMAGED_LOG
 from mfdiag.logs import LogError, LogStep, Source
 from mfdiag.pipeline.lfd import LFDParams, calibrate
 from mfdiag.pipeline.monitor import Monitor, MonitorParams, lanes
+from mfdiag.pipeline.registry import Uncalibrable
 from mfdiag.pipeline.topology import Topology
 from mfdiag.replay import engine
 from mfdiag.replay.engine import ReplayOptions, replay_all, replay_into, replay_many
@@ -54,6 +55,44 @@ def test_systems_side_by_side_calibrate_as_alone(runs: list, agents: int) -> Non
     assert [_part(together, g, agents) for g in range(len(us))] == alone
     with pytest.raises(ValueError, match="systems of equal size"):
         calibrate([(us[0], ys[0])], p, systems=2 * agents)
+
+
+def test_systems_with_the_same_data_calibrate_once(
+    runs: list, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Systems side by side whose data are the same bytes (a dataset's scenarios that
+    differ only after their warm-up) are calibrated once, each copy getting that
+    calibration; a failing system fails with all its copies, the error naming the first.
+    Every part still equals the system calibrated alone."""
+    from mfdiag.pipeline import lfd
+
+    p = LFDParams(skip=10)
+    order = [0, 1, 0, 2, 1, 0]  # six systems, three distinct
+    u = np.hstack([runs[i][0][:150] for i in order])
+    y = np.hstack([runs[i][1][:150] for i in order])
+    sizes: list[int] = []
+    real = lfd._calibrate
+
+    def spy(runs_: list, params: object, systems: int, *args: object) -> object:
+        sizes.append(systems)
+        return real(runs_, params, systems, *args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(lfd, "_calibrate", spy)
+    together = calibrate([(u, y)], p, systems=len(order))
+    monkeypatch.undo()
+    assert sizes == [6, 3]  # the distinct three, once each
+    alone = {i: calibrate([(runs[i][0][:150], runs[i][1][:150])], p) for i in set(order)}
+    assert [_part(together, g, 3) for g in range(len(order))] == [alone[i] for i in order]
+    bad = y.copy()
+    for g in (1, 4):  # system 1 and its copy 4 (both run 1): data no model fits, alike
+        bad[40:60, 3 * g + 1] = 1e300
+    with pytest.raises(Uncalibrable, match="system 1, agent 1") as exc:
+        calibrate([(u, bad)], p, systems=len(order))
+    assert exc.value.systems == (1, 4)
+    copies = [(np.hstack([runs[0][0][:150]] * 3), np.hstack([bad[:, 3:6]] * 3))]
+    with pytest.raises(Uncalibrable, match="system 0, agent 1") as exc:  # one distinct
+        calibrate(copies, p, systems=3)
+    assert exc.value.systems == (0, 1, 2)
 
 
 def test_monitor_runs_equal_monitors_alone(runs: list) -> None:

@@ -240,6 +240,13 @@ class LFDParams:
             return self
         return replace(self, **{k: getattr(self, k) * systems for k in _PER_AGENT})
 
+    def picked(self, agents: Sequence[int]) -> LFDParams:
+        """This calibration's ``agents``, in that order (an agent's entries repeated where
+        it is named twice)."""
+        picked: dict[str, Any] = {k: tuple(v[i] for i in agents)
+                                  for k in _PER_AGENT if (v := getattr(self, k))}  # fmt: skip
+        return replace(self, **picked)
+
     def uncalibrated(self) -> LFDParams:
         """These settings without the calibration."""
         empty: dict[str, Any] = {k: () for k in _PER_AGENT}
@@ -341,9 +348,16 @@ def _calibrate(
     params: LFDParams | None,
     systems: int,
     delay: NDArray[np.int64],
+    ids: Sequence[int] = (),
 ) -> tuple[LFDParams, Array]:
     """:func:`calibrate` with the agents' inputs delayed by ``delay``: the calibration and
-    each agent's held-out simulation error of its structure."""
+    each agent's held-out simulation error of its structure.
+
+    Systems side by side whose data (and delays) are the same bytes are calibrated once:
+    each system's calibration is its own, so a copy's would be the same bits. A dataset's
+    scenarios that differ only in their fault share the healthy warm-up of their seed (the
+    1,080 of docs/datasets.md's benchmark have 11 distinct ones). ``ids``: the systems'
+    numbers in the caller's order, for the error (default 0, 1, …)."""
     p = (params or LFDParams()).uncalibrated()
     if not runs:
         raise ValueError("calibration needs at least one run")
@@ -359,6 +373,25 @@ def _calibrate(
             f"calibration needs at least {MIN_SAMPLES} samples per run after the first {p.skip}, "
             f"got {min(lengths)}"
         )
+    named, ids = bool(ids), ids or range(systems)
+    first: dict[bytes, int] = {}  # a system's data -> the first system with them
+    of = [first.setdefault(b"".join([delay[g * n : (g + 1) * n].tobytes(),
+                                      *(v[:, g * n : (g + 1) * n].tobytes()
+                                        for u, y in runs for v in (u, y))]), g)
+          for g in range(systems)]  # fmt: skip
+    if len(first) < systems:
+        keep = sorted(first.values())
+        cols = [g * n + i for g in keep for i in range(n)]
+        try:
+            sub, sub_err = _calibrate([(u[:, cols], y[:, cols]) for u, y in runs], params,
+                                      len(keep), delay[cols], [ids[g] for g in keep])  # fmt: skip
+        except Uncalibrable as exc:  # every copy of a failing system fails
+            failed = {g for g in keep if ids[g] in exc.systems}
+            raise Uncalibrable(str(exc), tuple(sorted(ids[g] for g in range(systems)
+                                                      if of[g] in failed))) from None  # fmt: skip
+        pos = {g: j for j, g in enumerate(keep)}
+        copies = [pos[of[g]] * n + i for g in range(systems) for i in range(n)]
+        return sub.picked(copies), sub_err[copies]
     dmax = int(delay.max())
     # agent-first (M, K) segments: every statistic over time runs along the last axis
     us, ys, fold = [], [], []
@@ -403,9 +436,9 @@ def _calibrate(
         best, best_err = np.where(take, k, best), np.where(take, errs[k], best_err)
     if (best < 0).any():
         bad = np.flatnonzero(best < 0)
-        failing = tuple(sorted({int(i) // n for i in bad}))
+        failing = tuple(sorted({ids[int(i) // n] for i in bad}))
         where = f"agent {bad[0] % n}"
-        where = where if systems == 1 else f"system {bad[0] // n}, {where}"
+        where = where if systems == 1 and not named else f"system {ids[bad[0] // n]}, {where}"
         raise Uncalibrable(f"{where}: no data model fits the calibration data", failing)
     # (FOLDS, M, T): each agent's own structure
     fold_w = ws[best, :, np.arange(m)].transpose(1, 0, 2)
