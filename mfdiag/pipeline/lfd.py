@@ -378,8 +378,8 @@ def _calibrate(
     of = [first.setdefault(b"".join([delay[g * n : (g + 1) * n].tobytes(),
                                       *(v[:, g * n : (g + 1) * n].tobytes()
                                         for u, y in runs for v in (u, y))]), g)
-          for g in range(systems)]  # fmt: skip
-    if len(first) < systems:
+          for g in range(systems)] if systems > 1 else [0]  # fmt: skip
+    if systems > 1 and len(first) < systems:
         keep = sorted(first.values())
         cols = [g * n + i for g in keep for i in range(n)]
         try:
