@@ -5,10 +5,18 @@ grid) serially and on all cores, against `mfdiag replay` of one 100,000-step log
 paper's system; then the same dataset on a two-worker Dask LocalCluster, checked
 byte-identical to the serial output. Pairs of the default detector and estimator (lfd).
 
+That grid sweeps faults over 10 seeds, so its scenarios share 11 healthy warm-ups, and
+LFD calibrates each distinct one once (docs/methods.md). The same number of scenarios
+with a seed each (one fault, every warm-up its own) is diagnosed too, on all cores: the
+general case, with nothing shared.
+
+The machine's speed drifts between runs, so each diagnosis runs in pairs with the replay,
+one after the other, ``--repeat`` times (output directories removed before each run):
+the ratio of throughputs is taken pair by pair and its median and range printed, with the
+median wall times.
+
 Run: python benchmarks/bench_diagnose.py [--scenarios 1080] [--replay-steps 100000]
-[--repeat 3]. Each whole command runs ``--repeat`` times (its output directory removed
-before each run) and the median wall time is printed, with the spread. Prints figures;
-asserts nothing.
+[--repeat 5]. Prints figures; asserts nothing.
 """
 
 from __future__ import annotations
@@ -27,51 +35,83 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_datasets import grid_text, same_tree
 
 MFDIAG = [sys.executable, "-m", "mfdiag"]
+#: the general case: as many scenarios, one fault, each with its own seed (so its own
+#: warm-up); tasks of 64, about as many as the grid's data files
+OWN_SEEDS = """
+name = "own-seeds"
+n_steps = 400
+seeds = {seeds}
+partition_by = ["fault_kind"]
+batch_size = 64
+[axes]
+fault_kind = ["bias"]
+onset = [201]
+fault_agent = [1]
+noise_std = [0.01]
+"""
 
 
-def timed(out: Path, repeat: int, *args: str) -> tuple[float, str]:
-    """The median wall time of ``repeat`` runs of ``mfdiag ARGS --out OUT`` (OUT removed
-    before each), and the runs' range as text."""
-    times = []
-    for _ in range(repeat):
-        shutil.rmtree(out, ignore_errors=True)
-        t0 = time.perf_counter()
-        subprocess.run([*MFDIAG, *args, "--out", str(out)], check=True, stdout=subprocess.DEVNULL)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), f"{min(times):.1f}-{max(times):.1f} s over {repeat} runs"
+def wall(out: Path, *args: str) -> float:
+    """The wall time of one ``mfdiag ARGS --out OUT``, OUT removed before."""
+    shutil.rmtree(out, ignore_errors=True)
+    t0 = time.perf_counter()
+    subprocess.run([*MFDIAG, *args, "--out", str(out)], check=True, stdout=subprocess.DEVNULL,
+                   stderr=subprocess.DEVNULL)  # fmt: skip
+    return time.perf_counter() - t0
+
+
+def paired(d: Path, repeat: int, replay: list[str], diagnose: list[str],
+           work: tuple[int, int]) -> str:  # fmt: skip
+    """``repeat`` pairs of the replay and a diagnosis, ``work`` their agent-steps: the
+    diagnosis' throughput over the replay's, pair by pair (median and range), and the
+    median wall times."""
+    walls = [(wall(d / "r", *replay), wall(d / "diag", *diagnose)) for _ in range(repeat)]
+    ratios = sorted(work[1] / b / (work[0] / a) for a, b in walls)
+    a, b = (statistics.median(w[i] for w in walls) for i in (0, 1))
+    mid = statistics.median(ratios)
+    return (f"{b:.1f} s against the replay's {a:.1f} s (medians); {mid:.2f}× replay's "
+            f"throughput [{ratios[0]:.2f}–{ratios[-1]:.2f}] over {repeat} pairs")  # fmt: skip
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", type=int, default=1080)
     ap.add_argument("--replay-steps", type=int, default=100_000)
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
     cores = os.cpu_count() or 1
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
-        (d / "grid.toml").write_text(grid_text(args.scenarios))
-        subprocess.run([*MFDIAG, "datasets", "generate", str(d / "grid.toml"), "--out",
-                        str(d / "ds"), "--quiet"], check=True)  # fmt: skip
         import json
 
-        manifest = json.loads((d / "ds" / "manifest.json").read_text())
-        agent_steps = manifest["rows"]
+        def dataset(name: str, spec: str) -> tuple[int, int]:
+            """Generate it; its agent-steps and scenarios."""
+            (d / f"{name}.toml").write_text(spec)
+            subprocess.run([*MFDIAG, "datasets", "generate", str(d / f"{name}.toml"), "--out",
+                            str(d / name), "--quiet"], check=True)  # fmt: skip
+            m = json.loads((d / name / "manifest.json").read_text())
+            return int(m["rows"]), int(m["scenarios"])
+
+        agent_steps, scenarios = dataset("ds", grid_text(args.scenarios))
         subprocess.run([*MFDIAG, "simulate", "--out", str(d / "log"), "--steps",
                         str(args.replay_steps), "--quiet"], check=True)  # fmt: skip
-        t_replay, spread = timed(d / "r", args.repeat, "replay", str(d / "log" / "log.mcap"),
-                                 "--quiet")  # fmt: skip
-        replay_rate = args.replay_steps * 3 / t_replay
-        print(f"mfdiag replay, 1 log of {args.replay_steps:,} steps × 3 agents: {t_replay:.1f} s "
-              f"({spread}), {replay_rate / 1e6:.3f} M agent-steps/s")  # fmt: skip
-        print(f"mfdiag datasets diagnose, {manifest['scenarios']:,} scenarios, "
-              f"{agent_steps:,} agent-steps:")  # fmt: skip
+        replay = ["replay", str(d / "log" / "log.mcap"), "--quiet"]
+        work = args.replay_steps * 3
+        print(f"mfdiag datasets diagnose of {scenarios:,} scenarios ({agent_steps:,} "
+              f"agent-steps) against mfdiag replay of 1 log of {args.replay_steps:,} steps × 3 "
+              "agents:")  # fmt: skip
         for workers in sorted({1, cores}):
-            t, spread = timed(d / f"diag{workers}", args.repeat, "datasets", "diagnose",
-                              str(d / "ds"), "--workers", str(workers), "--quiet")  # fmt: skip
-            rate = agent_steps / t
-            print(f"  {workers} worker(s): {t:.1f} s ({spread}), {rate / 1e6:.3f} M "
-                  f"agent-steps/s, {rate / replay_rate:.2f}× replay's")  # fmt: skip
+            diag = ["datasets", "diagnose", str(d / "ds"), "--workers", str(workers), "--quiet"]
+            pairs = paired(d, args.repeat, replay, diag, (work, agent_steps))
+            print(f"  {workers} worker(s): {pairs}")
+        own, _ = dataset("own", OWN_SEEDS.format(seeds=scenarios))
+        diag = ["datasets", "diagnose", str(d / "own"), "--workers", str(cores), "--quiet"]
+        print(
+            f"  a seed per scenario (no warm-up shared), {cores} worker(s): "
+            f"{paired(d, args.repeat, replay, diag, (work, own))}"
+        )
+        shutil.rmtree(d / "diag")
+        wall(d / "diag1", "datasets", "diagnose", str(d / "ds"), "--workers", "1", "--quiet")
         try:
             import distributed
         except ImportError:
