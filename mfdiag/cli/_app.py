@@ -33,17 +33,19 @@ if TYPE_CHECKING:
     Estimator = str
     Controller = str
     Target = str
+    Encoding = str
 else:  # the choices --help lists and a bad value is exit 2 for, from the methods registry
     # (loading it costs every command ~0.4 s of imports, which all but --help pay anyway)
     from mfdiag.knobs import ALIASES, TARGETS
+    from mfdiag.logs.records import LOG_ENCODINGS
     from mfdiag.pipeline.registry import names
 
     Detector = Literal[names("detector")]
     Estimator = Literal[names("estimator")]
     Controller = Literal[names("controller")]
     Target = Literal[(*ALIASES, *TARGETS)]
+    Encoding = Literal[tuple(LOG_ENCODINGS)]
 Tuner = Literal["cmaes", "ddpg"]
-Encoding = Literal["json", "cdr"]  # mfdiag.logs.records.LOG_ENCODINGS
 FigureFormat = Literal["png", "svg", "pdf"]
 
 HELP = """mfdiag: model-free distributed control and fault diagnosis of multi-agent systems.

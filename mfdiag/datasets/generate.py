@@ -390,7 +390,7 @@ def generate(
         _write_json(spec_file, {"spec_hash": spec.digest, "spec": spec.as_dict()})
     for tmp in out.rglob("*.tmp"):  # leftovers of an interrupted run
         tmp.unlink()
-    every = tasks(spec)  # made once: 0.04 s for a grid of 1,080
+    every = tasks(spec)  # once, for the run and the manifest
     todo = [t for t in every if not task_done(out, out / "tasks" / f"{t.id}.json")]
     sd = spec.as_dict()
     for n_done in _execute(todo, sd, out, mcap, encoding, workers, client):

@@ -242,23 +242,20 @@ def encoder(fields: Sequence[tuple[str, str]]) -> Callable[[dict[str, Any]], byt
     def encode(msg: dict[str, Any]) -> bytes:
         parts = [b"\x00\x01\x00\x00"]
         off = 4
+
+        def put(data: bytes, size: int) -> None:  # ``data`` aligned to ``size``, as read
+            nonlocal off
+            start = _align(off, size)
+            parts.append(b"\x00" * (start - off) + data)
+            off = start + len(data)
+
         for name, seq, dtype, size in plan:
             if seq:
                 arr = np.asarray(msg[name]).astype(dtype, copy=False)
-                pad = -(off - 4) % 4
-                parts.append(b"\x00" * pad + struct.pack("<I", len(arr)))
-                off += pad + 4
-                if len(arr) and size > 1:
-                    pad = -(off - 4) % size
-                    parts.append(b"\x00" * pad)
-                    off += pad
-                parts.append(arr.tobytes())
-                off += len(arr) * size
+                put(struct.pack("<I", len(arr)), 4)
+                put(arr.tobytes(), size if len(arr) else 1)  # an empty one is not aligned
             else:
-                pad = -(off - 4) % size
-                v = msg[name]
-                parts.append(b"\x00" * pad + struct.pack("<" + _STRUCT[dtype.str[1:]], v))
-                off += pad + size
+                put(struct.pack("<" + _STRUCT[dtype.str[1:]], msg[name]), size)
         return b"".join(parts)
 
     return encode

@@ -238,7 +238,7 @@ class LFDParams:
         """This calibration repeated for ``systems`` copies of its system side by side."""
         if systems == 1 or not self.calibrated:
             return self
-        return replace(self, **{k: getattr(self, k) * systems for k in _PER_AGENT})
+        return self.picked(list(range(len(self.structure))) * systems)
 
     def picked(self, agents: Sequence[int]) -> LFDParams:
         """This calibration's ``agents``, in that order (an agent's entries repeated where
