@@ -17,13 +17,19 @@ its own. A field of no one agent (the reference, an array of all agents) lost th
 is an outage of every agent: those steps are dropped until a step is complete again, as are
 a message older than the step being assembled and one repeated within a step, and their
 messages are counted (``unaligned``).
+
+Without a tolerance, the whole steps of an MCAP chunk (each mapped channel's message once,
+at one time) are assembled at once, an array per field over the steps
+(:meth:`Assembler.chunk`, for speed); they are the steps the messages give one at a time,
+bit for bit, and a run with anything the checks might refuse goes message by message, so an
+error is the same and at the same step (tests/test_chunks.py).
 """
 
 from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable, Container
+from collections.abc import Callable, Container, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -134,6 +140,117 @@ class Assembler:
         if self.stamp is not None:  # --time-field: the message's own time, not log time
             t = self._stamped(msg, bs[0][1], t)
         return self.take(bs, t, msg)
+
+    def chunk(self, messages: list[tuple[int, int, bytes]]) -> Iterator[LogStep]:
+        """:meth:`message` of each of a chunk's messages (``(channel, time, data)``, in time
+        order), the steps of a regular run of them assembled at once (:meth:`_at_once`)."""
+        if any(not self.channels.get(c) for c, _, _ in messages):
+            if not self.native or all(c in self.channels for c, _, _ in messages):
+                # a message of a channel not mapped is let go, as message() does
+                messages = [msg for msg in messages if self.channels.get(msg[0])]
+        i, m = 0, len(messages)
+        while i < m and not self._clean():  # a step the last chunk began, or no fast path
+            yield from self.message(*messages[i])
+            i += 1
+        j = self._regular(messages, i) if i < m else i
+        if j > i:
+            steps = self._at_once(messages[i:j])
+            if steps is None:  # a value the checks may refuse: one message at a time
+                j = i
+            else:
+                yield from steps
+        for cid, t, data in messages[j:]:
+            yield from self.message(cid, t, data)
+
+    def _clean(self) -> bool:
+        """Whether the next message begins a step and nothing waits or is held: without
+        ``--tolerance`` or ``--time-field``, with no agent silent and no gap to mark."""
+        return (self.t is None and not self.tol and self.stamp is None and not self.waiting
+                and not self.silent and not self.gap and bool(self.seen))  # fmt: skip
+
+    def _regular(self, messages: list[tuple[int, int, bytes]], i: int) -> int:
+        """The end of the run of whole steps from message ``i``: each step one message of
+        every mapped channel (in any order) at one time, the times rising from the last
+        step's; ``i`` if there is none. A step of such a run is complete at its last message
+        with no error of order or completeness: :meth:`take` would emit it there."""
+        ids = sorted(c for c, bs in self.channels.items() if bs)
+        g = len(ids)
+        fields = [f for c in ids for f, _ in self.channels[c]]
+        if len(fields) != len(set(fields)) or set(fields) != self.seen:
+            return i
+        rows = (len(messages) - i) // g
+        if rows == 0:
+            return i
+        run = messages[i : i + rows * g]
+        cid = np.fromiter((c for c, _, _ in run), np.int64, len(run)).reshape(rows, g)
+        t = np.fromiter((t for _, t, _ in run), np.int64, len(run)).reshape(rows, g)
+        ok = (np.sort(cid, axis=1) == np.array(ids)).all(axis=1) & (t == t[:, :1]).all(axis=1)
+        ok[1:] &= t[1:, 0] > t[:-1, 0]
+        if self.t_done is not None:
+            ok[0] &= t[0, 0] > self.t_done
+        whole = int(ok.argmin()) if not ok.all() else rows
+        return i + whole * g
+
+    def _at_once(self, run: list[tuple[int, int, bytes]]) -> list[LogStep] | None:
+        """The steps of a run that :meth:`_regular` found whole, as :meth:`take` and
+        :meth:`_emit` would give them, from one array per field; None if any message or value
+        is one their checks might refuse or read otherwise (then each goes through
+        :meth:`message`, which says what is wrong at its step)."""
+        g = sum(1 for bs in self.channels.values() if bs)
+        rows = len(run) // g
+        msgs: dict[int, list[Any]] = {}  # channel: its message in each step
+        try:
+            for cid, _, data in run:
+                decode = self.decode.get(cid)
+                msgs.setdefault(cid, []).append(
+                    orjson.loads(data) if decode is None else decode(data)
+                )
+            values: list[list[Any]] = [[]] * len(self.order)
+            for cid, got in msgs.items():
+                for i, b in self.channels[cid]:
+                    values[i] = [b.get(msg) for msg in got]
+        except Exception:
+            return None
+        arrays = {}
+        for kind in ("u", "y", "fault", "faulty", "output"):
+            idx = self.of_kind.get(kind)
+            if idx:
+                arr = _stack(values, idx, self.order[idx[0]].agents, rows, self.n)
+                if arr is None:
+                    return None
+                arrays[kind] = arr
+        u, y = arrays["u"].astype(np.float64), arrays["y"].astype(np.float64)
+        if not (np.isfinite(u).all() and np.isfinite(y).all()):
+            return None
+        truth = self.native or "faulty" in self.of_kind  # (a native log maps it)
+        scalars = {}
+        for kind in ("reference", "k"):
+            idx = self.of_kind.get(kind)
+            if idx:
+                vs = values[idx[0]]
+                if not all(type(v) in (int, float) for v in vs):
+                    return None
+                scalars[kind] = vs
+        if "k" in scalars and scalars["k"] != list(range(self.k, self.k + rows)):
+            return None
+        times = [t for _, t, _ in run[::g]]
+        ref = scalars.get("reference")
+        fault, output = (arrays[c].astype(np.float64) if c in arrays else None
+                         for c in ("fault", "output"))  # fmt: skip
+        faulty = arrays["faulty"].astype(bool) if truth else None
+        steps = []
+        for r in range(rows):
+            step = LogStep(self.k + r, times[r], u[r], y[r])
+            if ref is not None:
+                step.reference = float(ref[r])
+            if faulty is not None:
+                step.faulty = faulty[r]
+                step.fault = None if fault is None else fault[r]
+                step.output = None if output is None else output[r]
+            steps.append(step)
+        # (what else take() keeps of a step is read under a tolerance only)
+        self.k, self.t_done = self.k + rows, times[-1]
+        return steps
 
     def take(self, bs: list[tuple[int, Binding]], t: int, msg: Any) -> tuple[LogStep, ...]:
         """:meth:`message` of a message already decoded, ``bs`` its channel's bindings (a
@@ -444,13 +561,20 @@ class Assembler:
             fault, faulty, output = (self._values(kind, t, slots)
                                      for kind in ("fault", "faulty", "output"))  # fmt: skip
             try:
-                step.faulty = np.array(faulty, dtype=bool)
+                flags = np.array(faulty)
+                if flags.dtype.kind not in "biuf":  # a text "no" or a null is not a flag
+                    raise TypeError
+                step.faulty = flags.astype(bool)
                 if fault is not None:
                     step.fault = np.array(fault, dtype=np.float64)
                 if output is not None:
                     step.output = np.array(output, dtype=np.float64)
             except (TypeError, ValueError):
-                raise LogError(f"{self.where(t)}: ground truth unreadable") from None
+                raise LogError(
+                    f"{self.where(t)}: the ground truth is unreadable (faulty "
+                    f"{str(faulty)[:40]}): faulty must be flags (true/false or 0/1), the fault "
+                    "numbers; fix the mapping's --faulty/--fault or the log"
+                ) from None
         self.k += 1
         self.t_done, self.prev = t, slots
         return step
@@ -471,6 +595,26 @@ class Assembler:
                 f"{self.where(self.t)}: log ends inside a step; missing {self._missing()}"
             )
         return out
+
+
+def _stack(values: list[list[Any]], idx: list[int], agents: slice | int | None, rows: int,
+           n: int) -> Any:  # fmt: skip
+    """One kind's values over ``rows`` steps as an array ``(rows, n)`` (of any numeric
+    dtype), from its one field of every agent (each a list or a CDR array of n numbers) or
+    its fields ``idx`` of each agent (each a number); None if a value is anything else,
+    which :meth:`Assembler._emit` alone checks and reports."""
+    if isinstance(agents, slice):
+        try:
+            arr = np.array(values[idx[0]])
+        except ValueError:  # lists of unequal lengths
+            return None
+    else:
+        if not all(type(v) in (int, float, bool) for i in idx for v in values[i]):
+            return None
+        arr = np.ascontiguousarray(np.array([values[i] for i in idx]).T)
+    if arr.shape != (rows, n) or arr.dtype.kind not in "biuf":
+        return None
+    return arr
 
 
 def _between(a: Any, b: Any, w: float, whole: bool) -> Any:

@@ -402,8 +402,7 @@ def _mcap_steps(
                 # MCAP orders messages by log time, not by position inside a chunk
                 if any(a[1] > b[1] for a, b in itertools.pairwise(messages)):
                     messages.sort(key=lambda m: m[1])
-                for cid, t, data in messages:
-                    yield from asm.message(cid, t, data)
+                yield from asm.chunk(messages)
             elif opcode in (_OP_DATA_END, _OP_FOOTER):
                 break
             elif native and not _OP_HEADER <= opcode <= _OP_DATA_END:

@@ -1,0 +1,285 @@
+"""The MCAP reader assembles a chunk's whole steps at once (``Assembler.chunk``): the steps,
+and the error that stops a damaged log where it stops, must be those of assembling the same
+messages one at a time (``Assembler.message``), bit for bit, on logs that are fine and on
+logs with a bad value, a lost, repeated or late message, in mfdiag's layout and in a
+foreign one of a topic per agent."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from mfdiag.datasets.scenario import Scenario, closed_loop
+from mfdiag.logs import LogError, LogWriter, Mapping, open_log
+from mfdiag.logs.assemble import Assembler
+
+STEPS = 40
+Msg = tuple[str, int, bytes]
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A native log of the paper's scenario with a fault, as JSON and as CDR."""
+    out = tmp_path_factory.mktemp("chunks")
+    sc = dataclasses.replace(Scenario.paper(), n_steps=STEPS, noise_std=0.01)
+    paths = {}
+    for enc in ("json", "cdr"):
+        w = LogWriter(out / enc, sc.log_meta("mf-dsmc"), parquet=False, encoding=enc)
+        for s in closed_loop(sc):
+            w.write(s)
+        w.close()
+        paths[enc] = out / enc / "log.mcap"
+    return paths
+
+
+def test_a_cdr_log_with_a_nan_stops_where_it_did(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A non-finite u or y reaches the reader only in CDR (JSON's parser refuses NaN)."""
+    from mfdiag.logs.writer import Row
+
+    sc = dataclasses.replace(Scenario.paper(), n_steps=STEPS)
+    w = LogWriter(tmp_path, sc.log_meta("mf-dsmc"), parquet=False, encoding="cdr")
+    for s in closed_loop(sc):
+        u = np.where(np.arange(3) == 1, np.nan, s.u) if s.k == 10 else s.u
+        w.write(Row(s.k, u, s.y, s.o, s.reference, s.fault, s.faulty))
+    w.close()
+    assert _both_ways(tmp_path / "log.mcap", None, monkeypatch) == 10
+
+
+def _one_at_a_time(self: Assembler, messages: list[tuple[int, int, bytes]]) -> Any:
+    for m in messages:
+        yield from self.message(*m)
+
+
+def _read(path: Path, mapping: Mapping | None) -> tuple[list[Any], tuple[str, int] | None]:
+    """The steps of the log, and the error that stopped them (message, exit code)."""
+    steps: list[Any] = []
+    try:
+        for s in open_log(path, mapping).steps:
+            steps.append(s)
+    except LogError as exc:
+        return steps, (str(exc), exc.exit_code)
+    return steps, None
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, np.ndarray):
+        return (isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape
+                and a.tobytes() == b.tobytes())  # fmt: skip
+    if isinstance(a, float) and a != a:
+        return isinstance(b, float) and b != b
+    return type(a) is type(b) and a == b
+
+
+def _both_ways(path: Path, mapping: Mapping | None, monkeypatch: pytest.MonkeyPatch) -> int:
+    """Reads the log at once and one message at a time; asserts the same; the step count."""
+    fast = _read(path, mapping)
+    with monkeypatch.context() as m:
+        m.setattr(Assembler, "chunk", _one_at_a_time)
+        slow = _read(path, mapping)
+    assert fast[1] == slow[1]
+    assert len(fast[0]) == len(slow[0])
+    for a, b in zip(fast[0], slow[0], strict=True):
+        for f in a.__slots__:
+            assert _same(getattr(a, f), getattr(b, f)), (a.k, f, getattr(a, f), getattr(b, f))
+    return len(fast[0])
+
+
+def _messages(path: Path) -> tuple[list[Msg], list[Any], list[Any], list[Any]]:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        r = make_reader(f)
+        summary = r.get_summary()
+        assert summary is not None
+        metas = list(r.iter_metadata())
+        msgs = [(ch.topic, m.log_time, m.data) for _, ch, m in r.iter_messages()]
+    return msgs, metas, list(summary.schemas.values()), list(summary.channels.values())
+
+
+def _write(path: Path, msgs: list[Msg], metas: list[Any], schemas: list[Any],
+           topics: list[str], chunk_size: int) -> None:  # fmt: skip
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=chunk_size)
+        w.start()
+        for md in metas:
+            w.add_metadata(md.name, md.metadata)
+        sid = {s.id: w.register_schema(s.name, s.encoding, s.data) for s in schemas}
+        first = next(iter(sid.values()))
+        cid = {t: w.register_channel(t, "json", first) for t in topics}
+        for topic, t, data in msgs:
+            w.add_message(cid[topic], t, data, t)
+        w.finish()
+
+
+def _per_agent(msgs: list[Msg]) -> list[Msg]:
+    """The io messages as a topic per agent (u and y numbers), an unmapped topic beside."""
+    out = []
+    for topic, t, data in msgs:
+        if topic != "/mfdiag/io":
+            continue
+        m = json.loads(data)
+        for i in range(3):
+            out.append((f"/robot{i}/io", t, json.dumps({"u": m["u"][i], "y": m["y"][i]}).encode()))
+        out.append(("/other", t, b'{"note": 1}'))
+    return out
+
+
+def _set(field: str, index: int | None, value: Any) -> Callable[[dict[str, Any]], None]:
+    def edit(m: dict[str, Any]) -> None:
+        if field not in m:
+            return
+        if index is None or not isinstance(m[field], list):
+            m[field] = value
+        else:
+            m[field][index] = value
+
+    return edit
+
+
+def _delete(field: str) -> Callable[[dict[str, Any]], None]:
+    return lambda m: m.pop(field, None)
+
+
+#: a change to one message's JSON, by what it does to the log
+VALUES: dict[str, Callable[[dict[str, Any]], None]] = {
+    "nan": _set("u", 0, float("nan")),
+    "text": _set("y", 1, "1.5"),
+    "null": _set("u", 2, None),
+    "flag": _set("u", 0, True),
+    "whole": _set("y", 0, 2),
+    "huge": _set("y", 0, 10**30),
+    "big": _set("u", 1, 1e308),
+    "nested": _set("u", 0, [1.0]),
+    "short": lambda m: m.update(u=m["u"][:2]) if isinstance(m.get("u"), list) else None,
+    "no-y": _delete("y"),
+    "k": lambda m: m.update(k=m["k"] + 1) if "k" in m else None,
+    "k-float": lambda m: m.update(k=float(m["k"])) if "k" in m else None,
+    "reference-text": _set("reference", None, "0.8"),
+    "reference-null": _set("reference", None, None),
+    "faulty-int": _set("faulty", 1, 1),
+    "faulty-text": _set("faulty", 1, "yes"),
+    "fault-nan": _set("fault", 0, float("nan")),
+}
+#: a change to the messages around one
+ORDER = ("lost", "repeated", "late", "same-time", "step-again", "step-back", "swapped", "not-json",
+         "none")  # fmt: skip
+
+
+def _damage(msgs: list[Msg], kind: str, at: int) -> list[Msg]:
+    msgs = list(msgs)
+    at = min(at, len(msgs) - 1)
+    topic, t, data = msgs[at]
+    if kind in VALUES:
+        m = json.loads(data)
+        VALUES[kind](m)
+        msgs[at] = (topic, t, json.dumps(m).encode())
+    elif kind == "lost":
+        del msgs[at]
+    elif kind == "repeated":
+        msgs.insert(at, msgs[at])
+    elif kind == "late" and at > 0:
+        msgs[at] = (topic, max(msgs[at - 1][1] - 1, 0), data)
+    elif kind == "same-time" and at + 1 < len(msgs):
+        nxt = msgs[at + 1]
+        msgs[at + 1] = (nxt[0], t, nxt[2])
+    elif kind in ("step-again", "step-back") and 2 < at + 3 < len(msgs):
+        k = at - at % 2  # the step's io message, then its truth message
+        t_new = max(msgs[k - 1][1] - (kind == "step-back"), 0)
+        msgs[k : k + 2] = [(m[0], t_new, m[2]) for m in msgs[k : k + 2]]
+    elif kind == "swapped" and at + 1 < len(msgs):
+        msgs[at], msgs[at + 1] = msgs[at + 1], msgs[at]
+    elif kind == "not-json":
+        msgs[at] = (topic, t, data[:-1])
+    return msgs
+
+
+def test_a_native_log_reads_the_same_at_once(
+    logs: dict[str, Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    at_once = []
+    whole = Assembler._at_once
+
+    def spy(self: Assembler, run: list[tuple[int, int, bytes]]) -> Any:
+        steps = whole(self, run)
+        at_once.append(0 if steps is None else len(steps))
+        return steps
+
+    for enc in ("json", "cdr"):
+        at_once.clear()
+        monkeypatch.setattr(Assembler, "_at_once", spy)
+        assert _both_ways(logs[enc], None, monkeypatch) == STEPS
+        assert sum(at_once) == STEPS  # every step by the fast path (one chunk)
+
+
+@settings(max_examples=60, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])  # fmt: skip
+@given(
+    kind=st.sampled_from([*VALUES, *ORDER]),
+    at=st.integers(0, 2 * STEPS - 1),
+    chunk=st.sampled_from([300, 1500, 1 << 20]),
+    foreign=st.booleans(),
+)
+def test_a_damaged_log_stops_where_it_did_one_message_at_a_time(
+    logs: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+    kind: str, at: int, chunk: int, foreign: bool,
+) -> None:  # fmt: skip
+    msgs, metas, schemas, channels = _messages(logs["json"])
+    topics = [c.topic for c in channels]
+    mapping = None
+    if foreign:
+        msgs, metas = _per_agent(msgs), []
+        topics = [*(f"/robot{i}/io" for i in range(3)), "/other"]
+        mapping = Mapping(u=tuple(f"/robot{i}/io:u" for i in range(3)),
+                          y=tuple(f"/robot{i}/io:y" for i in range(3)))  # fmt: skip
+    path = tmp_path / f"{kind}-{at}-{chunk}-{foreign}.mcap"
+    _write(path, _damage(msgs, kind, at), metas, schemas, topics, chunk)
+    _both_ways(path, mapping, monkeypatch)
+
+
+@pytest.mark.parametrize("kind", ORDER)
+def test_damaged_order_at_every_chunk_boundary(
+    logs: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, kind: str
+) -> None:
+    """Chunks of one to three steps: the damage falls on either side of a boundary."""
+    msgs, metas, schemas, channels = _messages(logs["json"])
+    for at, chunk in itertools.product(range(16, 32), (300, 450, 600, 750)):
+        path = tmp_path / f"{kind}-{at}-{chunk}.mcap"
+        _write(path, _damage(msgs, kind, at), metas, schemas, [c.topic for c in channels], chunk)
+        _both_ways(path, None, monkeypatch)
+
+
+def test_the_checks_see_every_kind_of_damage(logs: dict[str, Path], tmp_path: Path) -> None:
+    """The damage the test above draws is damage to the reader (or, for the values it
+    takes, none): each kind, in step 10's io message, stops the native log or reads on."""
+    msgs, metas, schemas, channels = _messages(logs["json"])
+    topics = [c.topic for c in channels]
+    stops, errors = {}, {}
+    for kind in [*VALUES, *ORDER]:
+        # step 10's truth message (the step's last), or its io message (its first)
+        at = 21 if kind.startswith("fault") or kind == "same-time" else 20
+        path = tmp_path / f"{kind}.mcap"
+        _write(path, _damage(msgs, kind, at), metas, schemas, topics, 1500)
+        steps, error = _read(path, None)
+        stops[kind] = len(steps) if error is not None else None
+        errors[kind] = error
+    # a flag or a whole number for a number, a number for a flag, as numpy reads them
+    reads_on = {"flag", "whole", "huge", "big", "k-float", "reference-null", "faulty-int",
+                "fault-nan", "none", "swapped"}  # fmt: skip
+    assert {k for k, v in stops.items() if v is None} == reads_on
+    assert {k: v for k, v in stops.items() if v not in (None, 9, 10, 11)} == {}  # near step 10
+    # a text flag is refused (it had read as faulty, whatever it said)
+    assert errors["faulty-text"] is not None
+    assert "faulty must be flags (true/false or 0/1)" in errors["faulty-text"][0]
