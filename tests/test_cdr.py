@@ -95,13 +95,14 @@ def _plain(v: Any) -> Any:
     return v
 
 
-def _encode(msg: dict[str, Any], little: bool) -> bytes:
-    """The message written by mcap-ros2-support's own CDR writer, in either byte order."""
+def _encode(msg: dict[str, Any], little: bool, text: str = RICH) -> bytes:
+    """The message (of the schema ``text``) written by mcap-ros2-support's own CDR writer,
+    in either byte order."""
     from mcap_ros2._cdr import CdrWriter, EncapsulationKind
     from mcap_ros2._dynamic import _for_each_msgdef, _write_complex_type
 
     defs: dict[str, Any] = {}
-    _for_each_msgdef(NAME, RICH, lambda full, short, d: defs.update({full: d, short: d}))
+    _for_each_msgdef(NAME, text, lambda full, short, d: defs.update({full: d, short: d}))
     out = BytesIO()
     kind = EncapsulationKind.CDR_LE if little else EncapsulationKind.CDR_BE
     top = defs[NAME]
@@ -148,6 +149,68 @@ def test_other_encapsulations_are_refused() -> None:
                        (b"\x01\x00", "not a known CDR")):  # fmt: skip
         with pytest.raises(ValueError, match=name):
             ours(kind + data[2:])
+
+
+#: RICH without its arrays of strings and of messages, which have no columns
+FLAT = RICH.replace("string[] names\n", "").replace("geometry/Point[] points\n", "")
+
+
+def _flat(rng: np.random.Generator, n: int) -> dict[str, Any]:
+    msg = _message(rng, n)
+    del msg["names"], msg["points"]
+    return msg
+
+
+def _same_columns(columns: Any, decoded: list[Any]) -> None:
+    """Every number and array of the message of columns holds the messages' own values,
+    in the types a message decodes to; a string is None."""
+    first = decoded[0]
+    if isinstance(first, dict):
+        assert set(columns) == set(first)
+        for key in first:
+            _same_columns(columns[key], [d[key] for d in decoded])
+    elif isinstance(first, str):
+        assert columns is None
+    else:
+        want = np.array(decoded)
+        assert isinstance(columns, np.ndarray) and columns.shape == want.shape
+        assert columns.tolist() == want.tolist()
+        if isinstance(first, np.ndarray):
+            assert columns.dtype == first.dtype  # the types of a message's arrays
+        else:  # a number in each message: the Python type a message gives it
+            assert type(columns[0].item()) is type(first)
+
+
+@pytest.mark.parametrize("little", [True, False])
+def test_columns_hold_each_messages_values(little: bool) -> None:
+    """A run of messages of one layout decodes at once to each field's values in every
+    message, as decoding each gives them; a run of several layouts (a sequence or string
+    of another length, another byte order) or a schema with arrays of strings or messages
+    has no columns, and each message is then decoded alone."""
+    ours = compile_decoder(NAME, FLAT)
+    assert ours is not None
+    rng = np.random.default_rng(4)
+    for n in (0, 1, 2, 3, 5):
+        datas = []
+        for _ in range(4):  # the same lengths, other values
+            msg = _flat(rng, n)
+            msg["header"]["frame_id"] = "b" * n
+            datas.append(_encode(msg, little, FLAT))
+        assert len({len(d) for d in datas}) == 1
+        columns = ours.columns(datas)
+        assert columns is not None
+        _same_columns(columns, [ours(d) for d in datas])
+        other = _encode(_flat(rng, n + 1), little, FLAT)  # its sequences one longer
+        assert ours.columns([*datas, other]) is None
+        longer = _flat(rng, n)
+        longer["header"]["frame_id"] = "b" * n
+        longer["bounded_s"] = "x"  # a string one byte longer, the sequences as before
+        assert ours.columns([*datas, _encode(longer, little, FLAT)]) is None
+        flipped = _encode(_flat(rng, n), not little, FLAT)
+        assert ours.columns([*datas, flipped]) is None
+    rich = compile_decoder(NAME, RICH)
+    assert rich is not None
+    assert rich.columns([_encode(_message(rng, 2), little)] * 2) is None
 
 
 def test_unsupported_type_falls_back() -> None:

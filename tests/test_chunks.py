@@ -108,7 +108,7 @@ def _messages(path: Path) -> tuple[list[Msg], list[Any], list[Any], list[Any]]:
 
 
 def _write(path: Path, msgs: list[Msg], metas: list[Any], schemas: list[Any],
-           topics: list[str], chunk_size: int) -> None:  # fmt: skip
+           topics: list[str], chunk_size: int, encoding: str = "json") -> None:  # fmt: skip
     from mcap.writer import Writer
 
     with open(path, "wb") as f:
@@ -116,9 +116,10 @@ def _write(path: Path, msgs: list[Msg], metas: list[Any], schemas: list[Any],
         w.start()
         for md in metas:
             w.add_metadata(md.name, md.metadata)
-        sid = {s.id: w.register_schema(s.name, s.encoding, s.data) for s in schemas}
-        first = next(iter(sid.values()))
-        cid = {t: w.register_channel(t, "json", first) for t in topics}
+        sid = [w.register_schema(s.name, s.encoding, s.data) for s in schemas]
+        # each topic its own schema, in order (an mfdiag log's io and truth), else the first
+        cid = {t: w.register_channel(t, encoding, sid[min(i, len(sid) - 1)])
+               for i, t in enumerate(topics)}  # fmt: skip
         for topic, t, data in msgs:
             w.add_message(cid[topic], t, data, t)
         w.finish()
@@ -217,11 +218,23 @@ def test_a_native_log_reads_the_same_at_once(
         at_once.append(0 if steps is None else len(steps))
         return steps
 
+    from mfdiag.logs.cdr import Decoder
+
+    columns = []
+    as_columns = Decoder.columns
+
+    def column_spy(self: Decoder, messages: Any) -> Any:
+        table = as_columns(self, messages)
+        columns.append(table is not None)
+        return table
+
+    monkeypatch.setattr(Decoder, "columns", column_spy)
     for enc in ("json", "cdr"):
         at_once.clear()
         monkeypatch.setattr(Assembler, "_at_once", spy)
         assert _both_ways(logs[enc], None, monkeypatch) == STEPS
         assert sum(at_once) == STEPS  # every step by the fast path (one chunk)
+    assert columns == [True, True]  # the CDR log's two topics, each as columns
 
 
 @settings(max_examples=60, deadline=None,
@@ -259,6 +272,52 @@ def test_damaged_order_at_every_chunk_boundary(
         path = tmp_path / f"{kind}-{at}-{chunk}.mcap"
         _write(path, _damage(msgs, kind, at), metas, schemas, [c.topic for c in channels], chunk)
         _both_ways(path, None, monkeypatch)
+
+
+def _cdr(kind: str) -> Callable[[bytes], bytes]:
+    """A change to one CDR io message (k, u[], y[], reference) of an mfdiag log."""
+    from mfdiag.logs.cdr import compile_decoder, encoder
+    from mfdiag.logs.records import IO_FIELDS, ros2msg
+
+    decode = compile_decoder("mfdiag/msg/Io", ros2msg(IO_FIELDS).decode())
+    encode = encoder(IO_FIELDS)
+    assert decode is not None
+
+    def edit(data: bytes) -> bytes:
+        if kind == "cut":
+            return data[:-3]
+        if kind == "xcdr2":
+            return b"\x00\x07" + data[2:]
+        m = decode(data)
+        if kind == "short":
+            m["u"] = m["u"][:2]
+        elif kind == "long":
+            m["y"] = np.append(m["y"], 1.0)
+        elif kind == "nan":
+            m["y"] = np.where(np.arange(3) == 2, np.nan, m["y"])
+        elif kind == "k":
+            m["k"] += 1
+        return encode(m)
+
+    return edit
+
+
+@pytest.mark.parametrize("kind", ["short", "long", "nan", "k", "cut", "xcdr2", "none"])
+def test_damaged_cdr_stops_where_it_did_one_message_at_a_time(
+    logs: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, kind: str
+) -> None:
+    """A CDR run of one layout is read as columns; a message of another layout (a sequence
+    of another length, another encapsulation) or cut short sends the run back."""
+    msgs, metas, schemas, channels = _messages(logs["cdr"])
+    assert [c.topic for c in channels] == ["/mfdiag/io", "/mfdiag/truth"]
+    edit = _cdr(kind)
+    stops = set()
+    for at, chunk in itertools.product((0, 12, 20, 38), (600, 1 << 20)):
+        damaged = [(t, k, edit(d) if i == at else d) for i, (t, k, d) in enumerate(msgs)]
+        path = tmp_path / f"{kind}-{at}-{chunk}.mcap"
+        _write(path, damaged, metas, schemas, ["/mfdiag/io", "/mfdiag/truth"], chunk, "cdr")
+        stops.add(_both_ways(path, None, monkeypatch))
+    assert (stops == {STEPS}) == (kind == "none")  # the damage is seen
 
 
 def test_the_checks_see_every_kind_of_damage(logs: dict[str, Path], tmp_path: Path) -> None:

@@ -38,7 +38,7 @@ import numpy as np
 import orjson
 
 from mfdiag.exits import EXIT_BAD_INPUT
-from mfdiag.logs.cdr import Encapsulation
+from mfdiag.logs.cdr import Decoder, Encapsulation
 from mfdiag.logs.decode import Decoders
 from mfdiag.logs.records import LogError, LogStep
 
@@ -54,6 +54,8 @@ class Binding:
     get: Callable[[Any], Any]
     agents: slice | int | None  # slice: an array field; int: one agent; None: a scalar
     label: str
+    columns: Callable[[Any], Any] | None = None
+    """``get`` of a CDR message of columns (:func:`mfdiag.logs.decode.column_getter`)."""
 
 
 class Assembler:
@@ -198,17 +200,22 @@ class Assembler:
         :meth:`message`, which says what is wrong at its step)."""
         g = sum(1 for bs in self.channels.values() if bs)
         rows = len(run) // g
-        msgs: dict[int, list[Any]] = {}  # channel: its message in each step
+        datas: dict[int, list[bytes]] = {}  # channel: its message in each step
+        for cid, _, data in run:
+            datas.setdefault(cid, []).append(data)
+        values: list[Any] = [[]] * len(self.order)  # a field's values: a list, or a column
         try:
-            for cid, _, data in run:
+            for cid, got in datas.items():
                 decode = self.decode.get(cid)
-                msgs.setdefault(cid, []).append(
-                    orjson.loads(data) if decode is None else decode(data)
-                )
-            values: list[list[Any]] = [[]] * len(self.order)
-            for cid, got in msgs.items():
+                table = decode.columns(got) if isinstance(decode, Decoder) else None
+                if table is not None:  # CDR of one layout: each field's values at once
+                    for i, b in self.channels[cid]:
+                        assert b.columns is not None  # (an MCAP channel's binding)
+                        values[i] = b.columns(table)
+                    continue
+                msgs = [orjson.loads(d) if decode is None else decode(d) for d in got]
                 for i, b in self.channels[cid]:
-                    values[i] = [b.get(msg) for msg in got]
+                    values[i] = [b.get(msg) for msg in msgs]
         except Exception:
             return None
         arrays = {}
@@ -228,6 +235,10 @@ class Assembler:
             idx = self.of_kind.get(kind)
             if idx:
                 vs = values[idx[0]]
+                if type(vs) is np.ndarray:  # a CDR column: not a flag, a number each
+                    if vs.ndim != 1 or vs.dtype.kind not in "iuf":
+                        return None
+                    vs = vs.tolist()
                 if not all(type(v) in (int, float) for v in vs):
                     return None
                 scalars[kind] = vs
@@ -597,21 +608,30 @@ class Assembler:
         return out
 
 
-def _stack(values: list[list[Any]], idx: list[int], agents: slice | int | None, rows: int,
+def _stack(values: list[Any], idx: list[int], agents: slice | int | None, rows: int,
            n: int) -> Any:  # fmt: skip
     """One kind's values over ``rows`` steps as an array ``(rows, n)`` (of any numeric
-    dtype), from its one field of every agent (each a list or a CDR array of n numbers) or
-    its fields ``idx`` of each agent (each a number); None if a value is anything else,
-    which :meth:`Assembler._emit` alone checks and reports."""
+    dtype), from its one field of every agent (each a list or a CDR array of n numbers, or
+    a CDR column of them) or its fields ``idx`` of each agent (each a number, or a CDR
+    column of them); None if a value is anything else, which :meth:`Assembler._emit` alone
+    checks and reports."""
     if isinstance(agents, slice):
         try:
             arr = np.array(values[idx[0]])
         except ValueError:  # lists of unequal lengths
             return None
     else:
-        if not all(type(v) in (int, float, bool) for i in idx for v in values[i]):
-            return None
-        arr = np.ascontiguousarray(np.array([values[i] for i in idx]).T)
+        cols = []
+        for i in idx:
+            v = values[i]
+            if type(v) is not np.ndarray:
+                if not all(type(x) in (int, float, bool) for x in v):
+                    return None
+                v = np.array(v)
+            if v.ndim != 1 or v.dtype.kind not in "biuf":
+                return None
+            cols.append(v)
+        arr = np.stack(cols, axis=1)
     if arr.shape != (rows, n) or arr.dtype.kind not in "biuf":
         return None
     return arr

@@ -9,7 +9,10 @@ counts its NUL), a fixed array (``T[N]``) is its elements alone. ``mcap-ros2-sup
 decodes an array element by element; here an array of numbers is one ``np.frombuffer``,
 which is what makes a fleet topic of 1,000 agents' floats cheap to read. The values are
 those ``mcap-ros2-support`` decodes (a test compares them on every primitive type): nested
-messages are dicts, arrays of numbers and flags numpy arrays, strings ``str``.
+messages are dicts, arrays of numbers and flags numpy arrays, strings ``str``. Messages of
+one layout (one length, and each sequence and string of one length: a topic's run in a
+chunk, most often) decode at once into columns, each field's values in every message
+(:meth:`Decoder.columns`, the reader's steps of a chunk at once).
 
 A schema with a type this decoder does not read (``wstring``, ROS 1's ``time``) makes
 :func:`compile_decoder` return None: the caller falls back to ``mcap-ros2-support``. A
@@ -28,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Encapsulation", "compile_decoder", "encoder"]
+__all__ = ["Decoder", "Encapsulation", "compile_decoder", "encoder"]
 
 #: primitive type -> (numpy dtype code without byte order, size in bytes)
 PRIMITIVES = {
@@ -62,6 +65,12 @@ _KINDS = {2: "PL_CDR_BE", 3: "PL_CDR_LE", 6: "CDR2_BE (XCDR2)", 7: "CDR2_LE (XCD
 
 #: reads a value at an offset of the message: (value, next offset)
 Read = Callable[[bytes, int], tuple[Any, int]]
+#: where a value lies at an offset of the message: (its layout, next offset); the byte
+#: ranges (start, size) that fix the layout, a sequence's or a string's length, are added
+#: to the list. A number's layout is (offset, dtype, None, flag), an array's (offset,
+#: dtype, count, flag), a string's None, a message's a dict of its fields'.
+Lay = Callable[[bytes, int, list[tuple[int, int]]], tuple[Any, int]]
+Field = tuple[Read, Lay]
 
 
 class Unsupported(Exception):
@@ -96,42 +105,61 @@ def _align(off: int, size: int) -> int:
     return off + (-(off - 4) % size)
 
 
-def _prim(kind: str, le: bool, array: int | None) -> Read:
+def _prim(kind: str, le: bool, array: int | None) -> Field:
     """A primitive, or an array of them: ``array`` None (one), -1 (a sequence), N (fixed)."""
     code, size = PRIMITIVES[kind]
     order = "<" if le else ">"
+    dtype = np.dtype(order + code)
+    flag = kind == "bool"
     if array is None:
         unpack = struct.Struct(order + _STRUCT[code]).unpack_from
-        flag = kind == "bool"
 
         def one(b: bytes, off: int) -> tuple[Any, int]:
             off = _align(off, size) if size > 1 else off
             v = unpack(b, off)[0]
             return (v != 0 if flag else v), off + size
 
-        return one
-    dtype = np.dtype(order + code)
-    native = dtype.newbyteorder("=")
-    flag, swap = kind == "bool", not dtype.isnative
-    count = _prim("uint32", le, None)  # a sequence's length
+        def lay_one(b: bytes, off: int, fixed: list[tuple[int, int]]) -> tuple[Any, int]:
+            off = _align(off, size) if size > 1 else off
+            if off + size > len(b):
+                raise ValueError("a number runs past the message's end")
+            return (off, dtype, None, flag), off + size
 
-    def many(b: bytes, off: int) -> tuple[Any, int]:
+        return one, lay_one
+    native = dtype.newbyteorder("=")
+    swap = not dtype.isnative
+    count = _prim("uint32", le, None)[0]  # a sequence's length
+
+    def at(b: bytes, off: int, fixed: list[tuple[int, int]] | None) -> tuple[int, int]:
+        """The array's length and the offset of its first element."""
         n = array
         if n < 0:
+            if fixed is not None:
+                fixed.append((_align(off, 4), 4))
             n, off = count(b, off)
         if n and size > 1:
             off = _align(off, size)
+        return n, off
+
+    def many(b: bytes, off: int) -> tuple[Any, int]:
+        n, off = at(b, off, None)
         v = np.frombuffer(b, dtype, n, off)
         off += n * size
         if flag:
             return v != 0, off
         return (v.astype(native) if swap else v), off
 
-    return many
+    def lay_many(b: bytes, off: int, fixed: list[tuple[int, int]]) -> tuple[Any, int]:
+        n, off = at(b, off, fixed)
+        if off + n * size > len(b):
+            raise ValueError("an array runs past the message's end")
+        return (off, dtype, n, flag), off + n * size
+
+    return many, lay_many
 
 
-def _string(le: bool) -> Read:
-    count = _prim("uint32", le, None)  # its length, the NUL counted
+def _string(le: bool) -> Field:
+    count = _prim("uint32", le, None)[0]  # its length, the NUL counted
 
     def read(b: bytes, off: int) -> tuple[str, int]:
         n, off = count(b, off)
@@ -140,11 +168,16 @@ def _string(le: bool) -> Read:
         # NUL-terminated; writers differ on whether an empty one is length 0 or 1
         return (b[off : off + n - 1].decode() if n > 1 else ""), off + n
 
-    return read
+    def lay(b: bytes, off: int, fixed: list[tuple[int, int]]) -> tuple[Any, int]:
+        fixed.append((_align(off, 4), 4))
+        _, off = read(b, off)
+        return None, off
+
+    return read, lay
 
 
-def _repeat(item: Read, array: int, le: bool) -> Read:
-    count = _prim("uint32", le, None)  # a sequence's length
+def _repeat(item: Read, array: int, le: bool) -> Field:
+    count = _prim("uint32", le, None)[0]  # a sequence's length
 
     def read(b: bytes, off: int) -> tuple[list[Any], int]:
         n = array
@@ -156,11 +189,14 @@ def _repeat(item: Read, array: int, le: bool) -> Read:
             out.append(v)
         return out, off
 
-    return read
+    def lay(b: bytes, off: int, fixed: list[tuple[int, int]]) -> tuple[Any, int]:
+        raise Unsupported("an array of strings or messages has no columns")
+
+    return read, lay
 
 
-def _struct(msgdef: Any, defs: dict[str, Any], le: bool) -> Read:
-    fields: list[tuple[str, Read]] = []
+def _struct(msgdef: Any, defs: dict[str, Any], le: bool) -> Field:
+    fields: list[tuple[str, Field]] = []
     if not msgdef.fields:  # ROS 2 writes an empty message as one uint8 (legacy IDL)
         fields.append(("", _prim("uint8", le, None)))
     for f in msgdef.fields:
@@ -171,7 +207,7 @@ def _struct(msgdef: Any, defs: dict[str, Any], le: bool) -> Read:
         if t.is_primitive_type():
             if t.type == "string":
                 read = _string(le)
-                fields.append((f.name, read if array is None else _repeat(read, array, le)))
+                fields.append((f.name, read if array is None else _repeat(read[0], array, le)))
             elif t.type in PRIMITIVES:
                 fields.append((f.name, _prim(t.type, le, array)))
             else:
@@ -184,36 +220,38 @@ def _struct(msgdef: Any, defs: dict[str, Any], le: bool) -> Read:
             read = _fields([(name, _prim(kind, le, None)) for kind, name in _BUILTIN[full]])
         else:  # mcap-ros2-support says which
             raise Unsupported(f"no definition of {full} (field {f.name}) in the schema")
-        fields.append((f.name, read if array is None else _repeat(read, array, le)))
+        fields.append((f.name, read if array is None else _repeat(read[0], array, le)))
     return _fields(fields)
 
 
-def _fields(fields: list[tuple[str, Read]]) -> Read:
+def _fields(fields: list[tuple[str, Field]]) -> Field:
     """A message of ``fields`` read in order, as a dict (a field named "" is left out)."""
 
     def read(b: bytes, off: int) -> tuple[dict[str, Any], int]:
         out = {}
-        for name, r in fields:
+        for name, (r, _) in fields:
             out[name], off = r(b, off)
         out.pop("", None)
         return out, off
 
-    return read
+    def lay(b: bytes, off: int, fixed: list[tuple[int, int]]) -> tuple[dict[str, Any], int]:
+        out = {}
+        for name, (_, r) in fields:
+            out[name], off = r(b, off, fixed)
+        out.pop("", None)
+        return out, off
+
+    return read, lay
 
 
-def compile_decoder(name: str, text: str) -> Callable[[bytes], dict[str, Any]] | None:
-    """A function ``bytes -> dict`` decoding CDR messages of the ros2msg schema ``name``
-    (its text ``text``), or None if the schema has a type it does not read. A damaged
-    message raises ValueError or struct.error."""
-    defs = _msgdefs(name, text)
-    try:
-        top = defs[name]
-        readers = {le: _struct(top, defs, le) for le in (True, False)}
-    except Unsupported:
-        return None
-    le_read, be_read = readers[True], readers[False]
+class Decoder:
+    """Decodes CDR messages of one ros2msg schema: a call decodes one message into a dict,
+    :meth:`columns` a run of messages of one layout at once."""
 
-    def decode(b: bytes) -> dict[str, Any]:
+    def __init__(self, readers: dict[bool, Field]) -> None:
+        self.readers = readers
+
+    def __call__(self, b: bytes) -> dict[str, Any]:
         if len(b) < 4:
             raise ValueError(f"{len(b)} bytes, less than the 4 of a CDR header")
         if b[0] or b[1] > 1:  # not plain CDR: its layout differs, its numbers would be wrong
@@ -223,9 +261,60 @@ def compile_decoder(name: str, text: str) -> Callable[[bytes], dict[str, Any]] |
                 f"encapsulation 0x{kind:04x} ({what}), which is not read; record the log in "
                 "plain CDR (XCDR1, ROS 2's default)"
             )
-        return (le_read if b[1] else be_read)(b, 4)[0]
+        out: dict[str, Any] = self.readers[bool(b[1])][0](b, 4)[0]
+        return out
 
-    return decode
+    def columns(self, messages: Sequence[bytes]) -> dict[str, Any] | None:
+        """The messages as one message of columns, each number's values an array (G,) and
+        each array's (G, n), in the types a call gives them (a string None), when all G
+        have the first one's layout: its length and encapsulation, and the same length of
+        every sequence and string; else None (then each message is decoded alone, which
+        says what is wrong with one)."""
+        first = messages[0]
+        if len(first) < 4 or first[0] or first[1] > 1:
+            return None
+        fixed = [(0, 4)]  # the encapsulation header
+        try:
+            tree, _ = self.readers[bool(first[1])][1](first, 4, fixed)
+        except (Unsupported, ValueError, struct.error):
+            return None
+        size = len(first)
+        if any(len(m) != size for m in messages):
+            return None
+        raw = np.frombuffer(b"".join(messages), np.uint8).reshape(len(messages), size)
+        for start, width in fixed:
+            part = raw[:, start : start + width]
+            if (part != part[0]).any():
+                return None
+        return _columns(tree, raw)
+
+
+def _columns(tree: Any, raw: np.ndarray) -> Any:
+    """The layout ``tree`` filled with its values from the messages' bytes ``raw`` (G, L)."""
+    if isinstance(tree, dict):
+        return {name: _columns(t, raw) for name, t in tree.items()}
+    if tree is None:  # a string
+        return None
+    off, dtype, n, flag = tree
+    width = (1 if n is None else n) * dtype.itemsize
+    values = np.ascontiguousarray(raw[:, off : off + width]).view(dtype)
+    if n is None:
+        values = values[:, 0]
+    if flag:
+        return values != 0
+    return values if dtype.isnative else values.astype(dtype.newbyteorder("="))
+
+
+def compile_decoder(name: str, text: str) -> Decoder | None:
+    """A :class:`Decoder` of CDR messages of the ros2msg schema ``name`` (its text
+    ``text``), or None if the schema has a type it does not read. A damaged message raises
+    ValueError or struct.error."""
+    defs = _msgdefs(name, text)
+    try:
+        top = defs[name]
+        return Decoder({le: _struct(top, defs, le) for le in (True, False)})
+    except Unsupported:
+        return None
 
 
 def encoder(fields: Sequence[tuple[str, str]]) -> Callable[[dict[str, Any]], bytes]:

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ENCODINGS", "Decoders", "getter"]
+__all__ = ["ENCODINGS", "Decoders", "column_getter", "getter"]
 
 #: the message encodings a replay reads, and their schema encodings
 ENCODINGS = {"json": "any (or none)", "cdr": "ros2msg (ROS 2)"}
@@ -78,10 +78,7 @@ class Decoders:
         )
 
 
-def getter(path: str) -> Callable[[Any], Any]:
-    """A function reading ``a.b[2].c`` from a decoded message: JSON objects (and the dicts
-    of :mod:`mfdiag.logs.cdr`) by key, arrays by index, decoded ROS 2 messages by attribute.
-    A missing field raises KeyError, IndexError, TypeError or AttributeError."""
+def _keys(path: str) -> list[str | int]:
     keys: list[str | int] = []
     for part in path.split("."):
         name, _, rest = part.partition("[")
@@ -91,6 +88,14 @@ def getter(path: str) -> Callable[[Any], Any]:
             idx, _, rest = rest.partition("]")
             keys.append(int(idx))
             rest = rest.lstrip("[")
+    return keys
+
+
+def getter(path: str) -> Callable[[Any], Any]:
+    """A function reading ``a.b[2].c`` from a decoded message: JSON objects (and the dicts
+    of :mod:`mfdiag.logs.cdr`) by key, arrays by index, decoded ROS 2 messages by attribute.
+    A missing field raises KeyError, IndexError, TypeError or AttributeError."""
+    keys = _keys(path)
 
     def step(m: Any, key: str | int) -> Any:
         if isinstance(key, int) or isinstance(m, dict):
@@ -106,5 +111,24 @@ def getter(path: str) -> Callable[[Any], Any]:
             m = step(m, key)
         # an element of a CDR array (numpy): the Python number JSON would give
         return m.item() if isinstance(m, np.generic) else m
+
+    return get
+
+
+def column_getter(path: str) -> Callable[[Any], Any]:
+    """:func:`getter` of a message of columns (:meth:`mfdiag.logs.cdr.Decoder.columns`):
+    the field's values in every message, an index reading an array's element in each.
+    A missing field raises KeyError, IndexError or TypeError."""
+    keys = _keys(path)
+
+    def get(m: Any) -> Any:
+        for key in keys:
+            if isinstance(key, int):
+                if not isinstance(m, np.ndarray) or m.ndim != 2:
+                    raise TypeError(f"no element {key} of a value that is not an array")
+                m = m[:, key]
+            else:
+                m = m[key]
+        return m
 
     return get

@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 from mfdiag.exits import EXIT_BAD_INPUT
 from mfdiag.logs.assemble import Assembler, Binding
 from mfdiag.logs.cdr import Encapsulation
-from mfdiag.logs.decode import Decoders, getter
+from mfdiag.logs.decode import Decoders, column_getter, getter
 from mfdiag.logs.mapping import UNIT_NS, Mapping, default_topology, mapped_topology
 from mfdiag.logs.records import (
     METADATA_NAME,
@@ -209,7 +209,8 @@ def _mcap_source(path: Path, records: _Records, mapping: Mapping) -> Source:
                 f"{path}: {spec!r}: an index in [ ] must be a whole number, as in y[2]",
                 EXIT_BAD_INPUT,
             ) from None
-        bindings.setdefault(topic, []).append(Binding(kind, get, agents, spec))
+        binding = Binding(kind, get, agents, spec, column_getter(fld))
+        bindings.setdefault(topic, []).append(binding)
 
     for kind, specs in (("u", u_specs), ("y", y_specs)):
         for i, spec in enumerate(specs):
