@@ -320,6 +320,24 @@ def test_damaged_cdr_stops_where_it_did_one_message_at_a_time(
     assert (stops == {STEPS}) == (kind == "none")  # the damage is seen
 
 
+@pytest.mark.parametrize("field", ["header.frame_id", "header", "header.stamp.sec", "u[0]"])
+def test_a_ros2_field_that_is_not_a_number_is_the_same_error(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, field: str
+) -> None:
+    """A mapping onto a text, a message, a whole number or an element of a number: CDR
+    columns give what each message gives, an error (at the same step) or the same steps."""
+    from test_ros2 import _write as write_ros2
+
+    from mfdiag.datasets.scenario import simulate
+
+    r = simulate(dataclasses.replace(Scenario.paper(), n_steps=STEPS))
+    write_ros2(tmp_path / "ros.mcap", {"u": r.u, "y": r.y}, fleet=False)
+    mapping = Mapping(u=(f"/robot0/io:{field}", "/robot1/io:u", "/robot2/io:u"),
+                      y=tuple(f"/robot{i}/io:y" for i in range(3)))  # fmt: skip
+    steps = _both_ways(tmp_path / "ros.mcap", mapping, monkeypatch)
+    assert steps == (STEPS if field == "header.stamp.sec" else 0)
+
+
 def test_the_checks_see_every_kind_of_damage(logs: dict[str, Path], tmp_path: Path) -> None:
     """The damage the test above draws is damage to the reader (or, for the values it
     takes, none): each kind, in step 10's io message, stops the native log or reads on."""

@@ -212,6 +212,8 @@ class Assembler:
                     for i, b in self.channels[cid]:
                         assert b.columns is not None  # (an MCAP channel's binding)
                         values[i] = b.columns(table)
+                        if type(values[i]) is not np.ndarray:  # a text or a message
+                            return None
                     continue
                 msgs = [orjson.loads(d) if decode is None else decode(d) for d in got]
                 for i, b in self.channels[cid]:
