@@ -2,7 +2,8 @@
 and the error that stops a damaged log where it stops, must be those of assembling the same
 messages one at a time (``Assembler.message``), bit for bit, on logs that are fine and on
 logs with a bad value, a lost, repeated or late message, in mfdiag's layout and in a
-foreign one of a topic per agent."""
+foreign one of a topic per agent, as JSON and as CDR (whose runs of one layout are read as
+columns, ``mfdiag.logs.cdr.Decoder.columns``)."""
 
 from __future__ import annotations
 
