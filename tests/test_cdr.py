@@ -208,6 +208,13 @@ def test_columns_hold_each_messages_values(little: bool) -> None:
         assert ours.columns([*datas, _encode(longer, little, FLAT)]) is None
         flipped = _encode(_flat(rng, n), not little, FLAT)
         assert ours.columns([*datas, flipped]) is None
+    # the same length, another layout: a sequence 8 bytes longer, another 8 shorter
+    same = [_flat(rng, 9) for _ in range(2)]
+    same[1]["seq"].append(0.5)
+    same[1]["flags"] = same[1]["flags"][:1]
+    pair = [_encode(m, little, FLAT) for m in same]
+    assert len(pair[0]) == len(pair[1])
+    assert ours.columns(pair) is None
     rich = compile_decoder(NAME, RICH)
     assert rich is not None
     assert rich.columns([_encode(_message(rng, 2), little)] * 2) is None

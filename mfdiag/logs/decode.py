@@ -79,6 +79,7 @@ class Decoders:
 
 
 def _keys(path: str) -> list[str | int]:
+    """The steps of a field path ``a.b[2].c``: names and indexes, in order."""
     keys: list[str | int] = []
     for part in path.split("."):
         name, _, rest = part.partition("[")
