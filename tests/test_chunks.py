@@ -339,6 +339,23 @@ def test_a_ros2_field_that_is_not_a_number_is_the_same_error(
     assert steps == (STEPS if field == "header.stamp.sec" else 0)
 
 
+@pytest.mark.parametrize("kind", ["nan", "text", "k", "lost", "late", "step-again", "none"])
+def test_a_chunk_read_in_slices_reads_the_same(
+    logs: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, kind: str
+) -> None:
+    """A chunk's whole steps go AT_ONCE at a time (memory bounded whatever the chunk's
+    size): damage in any slice, or at a slice's edge, stops the log where it did."""
+    from mfdiag.logs import assemble
+
+    monkeypatch.setattr(assemble, "AT_ONCE", 3)
+    msgs, metas, schemas, channels = _messages(logs["json"])
+    for at in range(12, 26):
+        path = tmp_path / f"{kind}-{at}.mcap"
+        _write(path, _damage(msgs, kind, at), metas, schemas, [c.topic for c in channels],
+               1 << 20)  # fmt: skip
+        _both_ways(path, None, monkeypatch)
+
+
 def test_the_checks_see_every_kind_of_damage(logs: dict[str, Path], tmp_path: Path) -> None:
     """The damage the test above draws is damage to the reader (or, for the values it
     takes, none): each kind, in step 10's io message, stops the native log or reads on."""

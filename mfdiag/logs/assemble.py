@@ -46,6 +46,8 @@ __all__ = ["MAX_WAIT", "Assembler", "Binding"]
 
 #: the most steps that wait for their lost fields at once; beyond, they are dropped
 MAX_WAIT = 4
+#: the most steps of a chunk assembled at once (:meth:`Assembler.chunk`)
+AT_ONCE = 1024
 
 
 @dataclass
@@ -154,14 +156,15 @@ class Assembler:
         while i < m and not self._clean():  # a step the last chunk began, or no fast path
             yield from self.message(*messages[i])
             i += 1
-        j = self._regular(messages, i) if i < m else i
-        if j > i:
-            steps = self._at_once(messages[i:j])
+        end = self._regular(messages, i) if i < m else i
+        size = AT_ONCE * sum(1 for bs in self.channels.values() if bs)  # messages
+        while i < end:  # AT_ONCE steps at a time, whatever the chunk's size (memory)
+            steps = self._at_once(messages[i : min(end, i + size)])
             if steps is None:  # a value the checks may refuse: one message at a time
-                j = i
-            else:
-                yield from steps
-        for cid, t, data in messages[j:]:
+                break
+            yield from steps
+            i = min(end, i + size)
+        for cid, t, data in messages[i:]:
             yield from self.message(cid, t, data)
 
     def _clean(self) -> bool:
