@@ -19,8 +19,8 @@ a message older than the step being assembled and one repeated within a step, an
 messages are counted (``unaligned``).
 
 Without a tolerance, the whole steps of an MCAP chunk (each mapped channel's message once,
-at one time) are assembled at once, an array per field over the steps
-(:meth:`Assembler.chunk`, for speed); they are the steps the messages give one at a time,
+at one time) are assembled at once, an array per field over the steps, ``AT_ONCE`` steps
+at a time (:meth:`Assembler.chunk`, for speed); they are the steps the messages give one at a time,
 bit for bit, and a run with anything the checks might refuse goes message by message, so an
 error is the same and at the same step (tests/test_chunks.py).
 """
