@@ -236,6 +236,15 @@ def test_a_native_log_reads_the_same_at_once(
         assert _both_ways(logs[enc], None, monkeypatch) == STEPS
         assert sum(at_once) == STEPS  # every step by the fast path (one chunk)
     assert columns == [True, True]  # the CDR log's two topics, each as columns
+    # with a tolerance, messages within it of their step's first: the fast path too
+    msgs, metas, schemas, channels = _messages(logs["json"])
+    rng = np.random.default_rng(0)
+    msgs = [(m[0], m[1] + int(rng.integers(0, 800_000)), m[2]) for m in msgs]
+    _write(path := logs["json"].with_name("jitter.mcap"), msgs, metas, schemas,
+           [c.topic for c in channels], 1 << 20)  # fmt: skip
+    at_once.clear()
+    assert _both_ways(path, Mapping(tolerance=1e-3), monkeypatch) == STEPS
+    assert sum(at_once) == STEPS
 
 
 @settings(max_examples=60, deadline=None,
@@ -245,22 +254,29 @@ def test_a_native_log_reads_the_same_at_once(
     at=st.integers(0, 2 * STEPS - 1),
     chunk=st.sampled_from([300, 1500, 1 << 20]),
     foreign=st.booleans(),
+    jitter=st.booleans(),
 )
 def test_a_damaged_log_stops_where_it_did_one_message_at_a_time(
     logs: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-    kind: str, at: int, chunk: int, foreign: bool,
+    kind: str, at: int, chunk: int, foreign: bool, jitter: bool,
 ) -> None:  # fmt: skip
+    """``jitter``: each message's clock off by up to 0.8 ms, read with a 1 ms tolerance
+    (the steps are 10 ms apart): a lost, null or NaN sample is then filled."""
     msgs, metas, schemas, channels = _messages(logs["json"])
     topics = [c.topic for c in channels]
-    mapping = None
+    fields: dict[str, Any] = {}
     if foreign:
         msgs, metas = _per_agent(msgs), []
         topics = [*(f"/robot{i}/io" for i in range(3)), "/other"]
-        mapping = Mapping(u=tuple(f"/robot{i}/io:u" for i in range(3)),
-                          y=tuple(f"/robot{i}/io:y" for i in range(3)))  # fmt: skip
-    path = tmp_path / f"{kind}-{at}-{chunk}-{foreign}.mcap"
+        fields = {"u": tuple(f"/robot{i}/io:u" for i in range(3)),
+                  "y": tuple(f"/robot{i}/io:y" for i in range(3))}  # fmt: skip
+    if jitter:
+        rng = np.random.default_rng(at)
+        msgs = [(m[0], m[1] + int(rng.integers(0, 800_000)), m[2]) for m in msgs]
+        fields["tolerance"] = 1e-3
+    path = tmp_path / f"{kind}-{at}-{chunk}-{foreign}-{jitter}.mcap"
     _write(path, _damage(msgs, kind, at), metas, schemas, topics, chunk)
-    _both_ways(path, mapping, monkeypatch)
+    _both_ways(path, Mapping(**fields) if fields else None, monkeypatch)
 
 
 @pytest.mark.parametrize("kind", ORDER)
@@ -354,6 +370,89 @@ def test_a_chunk_read_in_slices_reads_the_same(
         _write(path, _damage(msgs, kind, at), metas, schemas, [c.topic for c in channels],
                1 << 20)  # fmt: skip
         _both_ways(path, None, monkeypatch)
+
+
+@pytest.mark.parametrize("kind", ["lost", "null", "nan", "late", "repeated", "none"])
+@pytest.mark.parametrize("foreign", [False, True])
+def test_with_a_tolerance_a_lost_sample_after_a_run_is_filled_alike(
+    logs: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, kind: str,
+    foreign: bool,
+) -> None:  # fmt: skip
+    """Under a tolerance a step missing a sample waits for it and is filled, from the last
+    step of the run assembled at once (what it kept of that step) and the next one; a step
+    with half its fields lost is filled only if a step just before had them all."""
+    msgs, metas, schemas, channels = _messages(logs["json"])
+    topics, fields = [c.topic for c in channels], {}
+    if foreign:
+        msgs, metas = _per_agent(msgs), []
+        topics = [*(f"/robot{i}/io" for i in range(3)), "/other"]
+        fields = {"u": tuple(f"/robot{i}/io:u" for i in range(3)),
+                  "y": tuple(f"/robot{i}/io:y" for i in range(3))}  # fmt: skip
+    rng = np.random.default_rng(1)
+    msgs = [(m[0], m[1] + int(rng.integers(0, 800_000)), m[2]) for m in msgs]
+    for at in (40, 41, 42):  # the messages of step 20 (and 21) or robots'
+        path = tmp_path / f"{kind}-{at}.mcap"
+        _write(path, _damage(msgs, kind, at), metas, schemas, topics, 1 << 20)
+        assert _both_ways(path, Mapping(**fields, tolerance=1e-3), monkeypatch) > 0
+
+
+def test_a_tolerance_of_half_the_period_is_the_same_error(
+    logs: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Steps 10 ms apart, a tolerance of 6 ms: steps would merge (refused at step 1), in
+    a chunk or at a chunk's first step (chunk sizes that end one after step 0)."""
+    msgs, metas, schemas, channels = _messages(logs["json"])
+    for chunk in [*range(120, 420, 20), 1 << 20]:
+        path = tmp_path / f"log-{chunk}.mcap"
+        _write(path, msgs, metas, schemas, [c.topic for c in channels], chunk)
+        assert _both_ways(path, Mapping(tolerance=6e-3), monkeypatch) == 1
+
+
+def test_a_nan_reference_under_a_tolerance_is_filled_alike(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A CDR number that is NaN (the reference) is a lost sample under a tolerance, filled
+    from the step before: the last of a run assembled at once (AT_ONCE = 5: steps 5-9),
+    as its message gave it (a Python number, not numpy's)."""
+    from mfdiag.logs import assemble
+    from mfdiag.logs.writer import Row
+
+    monkeypatch.setattr(assemble, "AT_ONCE", 5)
+    sc = dataclasses.replace(Scenario.paper(), n_steps=STEPS)
+    w = LogWriter(tmp_path, sc.log_meta("mf-dsmc"), parquet=False, encoding="cdr")
+    for s in closed_loop(sc):
+        ref = float("nan") if s.k == 10 else s.reference
+        w.write(Row(s.k, s.u, s.y, s.o, ref, s.fault, s.faulty))
+    w.close()
+    assert _both_ways(tmp_path / "log.mcap", Mapping(tolerance=1e-3), monkeypatch) == STEPS
+
+
+def test_a_nan_truth_of_a_robot_under_a_tolerance_is_filled_alike(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A robot's own CDR numbers (a topic per robot, its true fault mapped per robot): a
+    NaN among them is a lost sample under a tolerance, as a NaN reference is."""
+    from mcap_ros2.writer import Writer
+
+    from mfdiag.datasets.scenario import simulate
+    from mfdiag.logs import assemble
+
+    monkeypatch.setattr(assemble, "AT_ONCE", 5)
+    r = simulate(dataclasses.replace(Scenario.paper(), n_steps=STEPS))
+    path = tmp_path / "ros.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=1 << 20)
+        schema = w.register_msgdef("fleet_msgs/State", "float64 u\nfloat64 y\nfloat64 f\nbool on\n")
+        for k in range(STEPS):
+            for i in range(3):
+                fault = float("nan") if (k, i) == (10, 1) else float(r.fault[k, i])
+                msg = {"u": float(r.u[k, i]), "y": float(r.y[k, i]), "f": fault,
+                       "on": bool(r.faulty[k, i])}  # fmt: skip
+                w.write_message(f"/robot{i}/s", schema, msg, log_time=k * 10**7 + 1000 * i)
+        w.finish()
+    spec = {c: tuple(f"/robot{i}/s:{c if c in 'uy' else f}" for i in range(3))
+            for c, f in (("u", "u"), ("y", "y"), ("fault", "f"), ("faulty", "on"))}  # fmt: skip
+    assert _both_ways(path, Mapping(**spec, tolerance=1e-3), monkeypatch) == STEPS
 
 
 def test_the_checks_see_every_kind_of_damage(logs: dict[str, Path], tmp_path: Path) -> None:

@@ -18,11 +18,13 @@ is an outage of every agent: those steps are dropped until a step is complete ag
 a message older than the step being assembled and one repeated within a step, and their
 messages are counted (``unaligned``).
 
-Without a tolerance, the whole steps of an MCAP chunk (each mapped channel's message once,
-at one time) are assembled at once, an array per field over the steps, ``AT_ONCE`` steps
-at a time (:meth:`Assembler.chunk`, for speed); they are the steps the messages give one at a time,
-bit for bit, and a run with anything the checks might refuse goes message by message, so an
-error is the same and at the same step (tests/test_chunks.py).
+Without ``--time-field``, the whole steps of an MCAP chunk (each mapped channel's message
+once, within the tolerance of the step's first, none lost) are assembled at once, an array
+per field over the steps, ``AT_ONCE`` steps at a time (:meth:`Assembler.chunk`, for
+speed). They are the steps the messages give one at a time, bit for bit, and a run with
+anything the checks might refuse goes message by message, so an error is the same and at
+the same step, and a lost sample after the run is filled from the same values
+(tests/test_chunks.py).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import json
 import math
 from collections.abc import Callable, Container, Iterator
 from dataclasses import dataclass
+from operator import itemgetter
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +61,11 @@ class Binding:
     label: str
     columns: Callable[[Any], Any] | None = None
     """``get`` of a CDR message of columns (:func:`mfdiag.logs.decode.column_getter`)."""
+
+    @property
+    def slices(self) -> bool:
+        """Whether the field holds every agent's values (an array), not one number."""
+        return isinstance(self.agents, slice)
 
 
 class Assembler:
@@ -148,8 +156,9 @@ class Assembler:
     def chunk(self, messages: list[tuple[int, int, bytes]]) -> Iterator[LogStep]:
         """:meth:`message` of each of a chunk's messages (``(channel, time, data)``, in time
         order), the steps of a regular run of them assembled at once (:meth:`_at_once`)."""
-        if any(not self.channels.get(c) for c, _, _ in messages):
-            if not self.native or all(c in self.channels for c, _, _ in messages):
+        ids = set(map(itemgetter(0), messages))
+        if not all(self.channels.get(c) for c in ids):
+            if not self.native or all(c in self.channels for c in ids):
                 # a message of a channel not mapped is let go, as message() does
                 messages = [msg for msg in messages if self.channels.get(msg[0])]
         i, m = 0, len(messages)
@@ -169,15 +178,16 @@ class Assembler:
 
     def _clean(self) -> bool:
         """Whether the next message begins a step and nothing waits or is held: without
-        ``--tolerance`` or ``--time-field``, with no agent silent and no gap to mark."""
-        return (self.t is None and not self.tol and self.stamp is None and not self.waiting
+        ``--time-field``, with no agent silent and no gap to mark."""
+        return (self.t is None and self.stamp is None and not self.waiting
                 and not self.silent and not self.gap and bool(self.seen))  # fmt: skip
 
     def _regular(self, messages: list[tuple[int, int, bytes]], i: int) -> int:
         """The end of the run of whole steps from message ``i``: each step one message of
-        every mapped channel (in any order) at one time, the times rising from the last
-        step's; ``i`` if there is none. A step of such a run is complete at its last message
-        with no error of order or completeness: :meth:`take` would emit it there."""
+        every mapped channel (in any order) within the tolerance of its first, each step's
+        first more than twice the tolerance after the last step's; ``i`` if there is none.
+        A step of such a run is complete at its last message with no error of order or
+        completeness, and no message of it is late: :meth:`take` would emit it there."""
         ids = sorted(c for c, bs in self.channels.items() if bs)
         g = len(ids)
         fields = [f for c in ids for f, _ in self.channels[c]]
@@ -187,12 +197,14 @@ class Assembler:
         if rows == 0:
             return i
         run = messages[i : i + rows * g]
-        cid = np.fromiter((c for c, _, _ in run), np.int64, len(run)).reshape(rows, g)
-        t = np.fromiter((t for _, t, _ in run), np.int64, len(run)).reshape(rows, g)
-        ok = (np.sort(cid, axis=1) == np.array(ids)).all(axis=1) & (t == t[:, :1]).all(axis=1)
-        ok[1:] &= t[1:, 0] > t[:-1, 0]
+        cid = np.fromiter(map(itemgetter(0), run), np.int64, len(run)).reshape(rows, g)
+        t = np.fromiter(map(itemgetter(1), run), np.int64, len(run)).reshape(rows, g)
+        # (sorted by time: a step's first message is its earliest)
+        ok = (np.sort(cid, axis=1) == np.array(ids)).all(axis=1)
+        ok &= (t - t[:, :1] <= self.tol).all(axis=1)
+        ok[1:] &= t[1:, 0] - t[:-1, 0] > 2 * self.tol
         if self.t_done is not None:
-            ok[0] &= t[0, 0] > self.t_done
+            ok[0] &= t[0, 0] - self.t_done > 2 * self.tol
         whole = int(ok.argmin()) if not ok.all() else rows
         return i + whole * g
 
@@ -201,11 +213,11 @@ class Assembler:
         :meth:`_emit` would give them, from one array per field; None if any message or value
         is one their checks might refuse or read otherwise (then each goes through
         :meth:`message`, which says what is wrong at its step)."""
-        g = sum(1 for bs in self.channels.values() if bs)
+        datas: dict[int, list[bytes]] = {c: [] for c, bs in self.channels.items() if bs}
+        g = len(datas)
         rows = len(run) // g
-        datas: dict[int, list[bytes]] = {}  # channel: its message in each step
-        for cid, _, data in run:
-            datas.setdefault(cid, []).append(data)
+        for cid, _, data in run:  # channel: its message in each step
+            datas[cid].append(data)
         values: list[Any] = [[]] * len(self.order)  # a field's values: a list, or a column
         try:
             for cid, got in datas.items():
@@ -234,6 +246,9 @@ class Assembler:
         u, y = arrays["u"].astype(np.float64), arrays["y"].astype(np.float64)
         if not (np.isfinite(u).all() and np.isfinite(y).all()):
             return None
+        if self.tol and any(not self.order[self.of_kind[c][0]].slices and _nan(v)
+                            for c, v in arrays.items()):  # fmt: skip
+            return None  # a number that is NaN is a lost sample under a tolerance, filled
         truth = self.native or "faulty" in self.of_kind  # (a native log maps it)
         scalars = {}
         for kind in ("reference", "k"):
@@ -244,7 +259,7 @@ class Assembler:
                     if vs.ndim != 1 or vs.dtype.kind not in "iuf":
                         return None
                     vs = vs.tolist()
-                if not all(type(v) in (int, float) for v in vs):
+                if not all(type(v) in (int, float) for v in vs) or (self.tol and _nan(vs)):
                     return None
                 scalars[kind] = vs
         if "k" in scalars and scalars["k"] != list(range(self.k, self.k + rows)):
@@ -264,8 +279,10 @@ class Assembler:
                 step.fault = None if fault is None else fault[r]
                 step.output = None if output is None else output[r]
             steps.append(step)
-        # (what else take() keeps of a step is read under a tolerance only)
         self.k, self.t_done = self.k + rows, times[-1]
+        # what take() keeps of the last step, for a lost field's interpolation after it
+        self.whole, self.closed = self.closed + rows - 1, self.closed + rows
+        self.prev, self.stale = [_last(v) for v in values], {}
         return steps
 
     def take(self, bs: list[tuple[int, Binding]], t: int, msg: Any) -> tuple[LogStep, ...]:
@@ -613,6 +630,21 @@ class Assembler:
         return out
 
 
+def _nan(values: Any) -> bool:
+    """Whether a field's numbers (a list, or a CDR column) hold a NaN."""
+    if type(values) is np.ndarray:
+        return values.dtype.kind == "f" and bool(np.isnan(values).any())
+    return any(type(v) is float and v != v for v in values)
+
+
+def _last(values: Any) -> Any:
+    """A field's value in the last step, as :meth:`Assembler.take` holds it (a CDR column's
+    number as the Python number a message gives; None where the field had none)."""
+    if type(values) is np.ndarray:
+        return values[-1].item() if values.ndim == 1 else values[-1]
+    return values[-1] if values else None
+
+
 def _stack(values: list[Any], idx: list[int], agents: slice | int | None, rows: int,
            n: int) -> Any:  # fmt: skip
     """One kind's values over ``rows`` steps as an array ``(rows, n)`` (of any numeric
@@ -628,11 +660,10 @@ def _stack(values: list[Any], idx: list[int], agents: slice | int | None, rows: 
     else:
         cols = []
         for i in idx:
-            v = values[i]
-            if type(v) is not np.ndarray:
-                if not all(type(x) in (int, float, bool) for x in v):
-                    return None
-                v = np.array(v)
+            try:  # numbers (or a CDR column): a text, null or list is no number's dtype
+                v = np.array(values[i])
+            except ValueError:
+                return None
             if v.ndim != 1 or v.dtype.kind not in "biuf":
                 return None
             cols.append(v)
