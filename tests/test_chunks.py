@@ -126,8 +126,9 @@ def _write(path: Path, msgs: list[Msg], metas: list[Any], schemas: list[Any],
         w.finish()
 
 
-def _per_agent(msgs: list[Msg]) -> list[Msg]:
-    """The io messages as a topic per agent (u and y numbers), an unmapped topic beside."""
+def _per_agent(msgs: list[Msg]) -> tuple[list[Msg], list[str], dict[str, Any]]:
+    """The io messages as a topic per agent (u and y numbers), an unmapped topic beside;
+    the topics and the mapping's fields."""
     out = []
     for topic, t, data in msgs:
         if topic != "/mfdiag/io":
@@ -136,7 +137,15 @@ def _per_agent(msgs: list[Msg]) -> list[Msg]:
         for i in range(3):
             out.append((f"/robot{i}/io", t, json.dumps({"u": m["u"][i], "y": m["y"][i]}).encode()))
         out.append(("/other", t, b'{"note": 1}'))
-    return out
+    topics = [*(f"/robot{i}/io" for i in range(3)), "/other"]
+    fields = {c: tuple(f"/robot{i}/io:{c}" for i in range(3)) for c in ("u", "y")}
+    return out, topics, fields
+
+
+def _jittered(msgs: list[Msg], seed: int) -> list[Msg]:
+    """Each message's clock off by up to 0.8 ms (steps are 10 ms apart)."""
+    rng = np.random.default_rng(seed)
+    return [(m[0], m[1] + int(rng.integers(0, 800_000)), m[2]) for m in msgs]
 
 
 def _set(field: str, index: int | None, value: Any) -> Callable[[dict[str, Any]], None]:
@@ -214,8 +223,8 @@ def test_a_native_log_reads_the_same_at_once(
     at_once = []
     whole = Assembler._at_once
 
-    def spy(self: Assembler, run: list[tuple[int, int, bytes]]) -> Any:
-        steps = whole(self, run)
+    def spy(self: Assembler, run: list[tuple[int, int, bytes]], ids: list[int]) -> Any:
+        steps = whole(self, run, ids)
         at_once.append(0 if steps is None else len(steps))
         return steps
 
@@ -238,8 +247,7 @@ def test_a_native_log_reads_the_same_at_once(
     assert columns == [True, True]  # the CDR log's two topics, each as columns
     # with a tolerance, messages within it of their step's first: the fast path too
     msgs, metas, schemas, channels = _messages(logs["json"])
-    rng = np.random.default_rng(0)
-    msgs = [(m[0], m[1] + int(rng.integers(0, 800_000)), m[2]) for m in msgs]
+    msgs = _jittered(msgs, 0)
     _write(path := logs["json"].with_name("jitter.mcap"), msgs, metas, schemas,
            [c.topic for c in channels], 1 << 20)  # fmt: skip
     at_once.clear()
@@ -266,13 +274,9 @@ def test_a_damaged_log_stops_where_it_did_one_message_at_a_time(
     topics = [c.topic for c in channels]
     fields: dict[str, Any] = {}
     if foreign:
-        msgs, metas = _per_agent(msgs), []
-        topics = [*(f"/robot{i}/io" for i in range(3)), "/other"]
-        fields = {"u": tuple(f"/robot{i}/io:u" for i in range(3)),
-                  "y": tuple(f"/robot{i}/io:y" for i in range(3))}  # fmt: skip
+        (msgs, topics, fields), metas = _per_agent(msgs), []
     if jitter:
-        rng = np.random.default_rng(at)
-        msgs = [(m[0], m[1] + int(rng.integers(0, 800_000)), m[2]) for m in msgs]
+        msgs = _jittered(msgs, at)
         fields["tolerance"] = 1e-3
     path = tmp_path / f"{kind}-{at}-{chunk}-{foreign}-{jitter}.mcap"
     _write(path, _damage(msgs, kind, at), metas, schemas, topics, chunk)
@@ -384,12 +388,8 @@ def test_with_a_tolerance_a_lost_sample_after_a_run_is_filled_alike(
     msgs, metas, schemas, channels = _messages(logs["json"])
     topics, fields = [c.topic for c in channels], {}
     if foreign:
-        msgs, metas = _per_agent(msgs), []
-        topics = [*(f"/robot{i}/io" for i in range(3)), "/other"]
-        fields = {"u": tuple(f"/robot{i}/io:u" for i in range(3)),
-                  "y": tuple(f"/robot{i}/io:y" for i in range(3))}  # fmt: skip
-    rng = np.random.default_rng(1)
-    msgs = [(m[0], m[1] + int(rng.integers(0, 800_000)), m[2]) for m in msgs]
+        (msgs, topics, fields), metas = _per_agent(msgs), []
+    msgs = _jittered(msgs, 1)
     for at in (40, 41, 42):  # the messages of step 20 (and 21) or robots'
         path = tmp_path / f"{kind}-{at}.mcap"
         _write(path, _damage(msgs, kind, at), metas, schemas, topics, 1 << 20)

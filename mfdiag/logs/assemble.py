@@ -62,11 +62,6 @@ class Binding:
     columns: Callable[[Any], Any] | None = None
     """``get`` of a CDR message of columns (:func:`mfdiag.logs.decode.column_getter`)."""
 
-    @property
-    def slices(self) -> bool:
-        """Whether the field holds every agent's values (an array), not one number."""
-        return isinstance(self.agents, slice)
-
 
 class Assembler:
     """Collects the messages of one log time into a step; checks order and completeness.
@@ -165,10 +160,11 @@ class Assembler:
         while i < m and not self._clean():  # a step the last chunk began, or no fast path
             yield from self.message(*messages[i])
             i += 1
-        end = self._regular(messages, i) if i < m else i
-        size = AT_ONCE * sum(1 for bs in self.channels.values() if bs)  # messages
+        bound = sorted(c for c, bs in self.channels.items() if bs)  # a step's channels
+        end = self._regular(messages, i, bound) if i < m else i
+        size = AT_ONCE * len(bound)  # messages
         while i < end:  # AT_ONCE steps at a time, whatever the chunk's size (memory)
-            steps = self._at_once(messages[i : min(end, i + size)])
+            steps = self._at_once(messages[i : min(end, i + size)], bound)
             if steps is None:  # a value the checks may refuse: one message at a time
                 break
             yield from steps
@@ -182,13 +178,12 @@ class Assembler:
         return (self.t is None and self.stamp is None and not self.waiting
                 and not self.silent and not self.gap and bool(self.seen))  # fmt: skip
 
-    def _regular(self, messages: list[tuple[int, int, bytes]], i: int) -> int:
+    def _regular(self, messages: list[tuple[int, int, bytes]], i: int, ids: list[int]) -> int:
         """The end of the run of whole steps from message ``i``: each step one message of
-        every mapped channel (in any order) within the tolerance of its first, each step's
-        first more than twice the tolerance after the last step's; ``i`` if there is none.
+        every mapped channel ``ids`` (in any order) within the tolerance of its first, each
+        step's first more than twice the tolerance after the last step's; ``i`` if none.
         A step of such a run is complete at its last message with no error of order or
         completeness, and no message of it is late: :meth:`take` would emit it there."""
-        ids = sorted(c for c, bs in self.channels.items() if bs)
         g = len(ids)
         fields = [f for c in ids for f, _ in self.channels[c]]
         if len(fields) != len(set(fields)) or set(fields) != self.seen:
@@ -208,13 +203,13 @@ class Assembler:
         whole = int(ok.argmin()) if not ok.all() else rows
         return i + whole * g
 
-    def _at_once(self, run: list[tuple[int, int, bytes]]) -> list[LogStep] | None:
+    def _at_once(self, run: list[tuple[int, int, bytes]], ids: list[int]) -> list[LogStep] | None:
         """The steps of a run that :meth:`_regular` found whole, as :meth:`take` and
         :meth:`_emit` would give them, from one array per field; None if any message or value
         is one their checks might refuse or read otherwise (then each goes through
         :meth:`message`, which says what is wrong at its step)."""
-        datas: dict[int, list[bytes]] = {c: [] for c, bs in self.channels.items() if bs}
-        g = len(datas)
+        datas: dict[int, list[bytes]] = {c: [] for c in ids}
+        g = len(ids)
         rows = len(run) // g
         for cid, _, data in run:  # channel: its message in each step
             datas[cid].append(data)
@@ -239,16 +234,15 @@ class Assembler:
         for kind in ("u", "y", "fault", "faulty", "output"):
             idx = self.of_kind.get(kind)
             if idx:
-                arr = _stack(values, idx, self.order[idx[0]].agents, rows, self.n)
-                if arr is None:
+                agents = self.order[idx[0]].agents
+                arr = _stack(values, idx, agents, rows, self.n)
+                # a number that is NaN is a lost sample under a tolerance, filled
+                if arr is None or (self.tol and not isinstance(agents, slice) and _nan(arr)):
                     return None
                 arrays[kind] = arr
         u, y = arrays["u"].astype(np.float64), arrays["y"].astype(np.float64)
         if not (np.isfinite(u).all() and np.isfinite(y).all()):
             return None
-        if self.tol and any(not self.order[self.of_kind[c][0]].slices and _nan(v)
-                            for c, v in arrays.items()):  # fmt: skip
-            return None  # a number that is NaN is a lost sample under a tolerance, filled
         truth = self.native or "faulty" in self.of_kind  # (a native log maps it)
         scalars = {}
         for kind in ("reference", "k"):
