@@ -183,6 +183,7 @@ VALUES: dict[str, Callable[[dict[str, Any]], None]] = {
     "faulty-int": _set("faulty", 1, 1),
     "faulty-text": _set("faulty", 1, "yes"),
     "fault-nan": _set("fault", 0, float("nan")),
+    "fault-text": _set("fault", 0, "1.5"),
 }
 #: a change to the messages around one
 ORDER = ("lost", "repeated", "late", "same-time", "step-again", "step-back", "swapped", "not-json",
@@ -477,3 +478,5 @@ def test_the_checks_see_every_kind_of_damage(logs: dict[str, Path], tmp_path: Pa
     # a text flag is refused (it had read as faulty, whatever it said)
     assert errors["faulty-text"] is not None
     assert "faulty must be flags (true/false or 0/1)" in errors["faulty-text"][0]
+    # and a text fault (numpy would read "1.5" as 1.5)
+    assert "unreadable (fault ['1.5'" in errors["fault-text"][0]

@@ -831,6 +831,26 @@ def test_users_own_truth_columns_are_scored(logdir: Path, full: dict, tmp_path: 
     assert flags.metrics["methods"]["mf-dfosme"]["estimation_rmse"] is None
     with pytest.raises(LogError, match="needs a faulty column"):
         open_log(csv, Mapping(fault_column="f_true"))
+    # a text flag ("no" would read as faulty) or a null is an error at its step or row,
+    # read as one step at a time or row by row (with a tolerance)
+    text = df[["t_ns", "agent", "u", "y", "faulty"]].rename(columns={"faulty": "is_bad"})
+    text["is_bad"] = np.where(text["is_bad"], "true", "1.0").astype(object)  # flags as text
+    text.to_csv(csv, index=False)
+    flags_text = replay(open_log(csv, Mapping(faulty_column="is_bad")), tmp_path / "t", PAPER)
+    assert flags_text.error is None  # (every step faulty, so no false alarms to count)
+    text["is_bad"] = np.where(df["faulty"], "true", "false").astype(object)
+    text.to_csv(csv, index=False)
+    flags_text = replay(open_log(csv, Mapping(faulty_column="is_bad")), tmp_path / "t", PAPER)
+    assert flags_text.metrics["methods"]["mf-dsmo"] == own.metrics["methods"]["mf-dsmo"]
+    for bad, shown in (("no", "'no'"), ("", "None")):  # an empty field: a null
+        text.loc[300, "is_bad"] = bad
+        text.to_csv(csv, index=False)
+        for tol in (0.0, 1e-3):
+            got = replay(open_log(csv, Mapping(faulty_column="is_bad", tolerance=tol)),
+                         tmp_path / "text", PAPER)  # fmt: skip
+            assert got.error is not None and "faulty must be flags" in str(got.error)
+            assert str(csv) in str(got.error) and shown in str(got.error)
+            assert ("step 100 at row 300" if not tol else "row 300") in str(got.error)
 
 
 def test_csv_topology_files(logdir: Path, full: dict, tmp_path: Path) -> None:

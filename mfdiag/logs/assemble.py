@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 import orjson
+from numpy.typing import NDArray
 
 from mfdiag.exits import EXIT_BAD_INPUT
 from mfdiag.logs.cdr import Decoder, Encapsulation
@@ -587,20 +588,22 @@ class Assembler:
         if self.native or "faulty" in self.of_kind:  # mfdiag's truth, or the user's mapped
             fault, faulty, output = (self._values(kind, t, slots)
                                      for kind in ("fault", "faulty", "output"))  # fmt: skip
+            name, value = "faulty", faulty
             try:
                 flags = np.array(faulty)
                 if flags.dtype.kind not in "biuf":  # a text "no" or a null is not a flag
                     raise TypeError
                 step.faulty = flags.astype(bool)
-                if fault is not None:
-                    step.fault = np.array(fault, dtype=np.float64)
-                if output is not None:
-                    step.output = np.array(output, dtype=np.float64)
+                name, value = "fault", fault
+                step.fault = None if fault is None else _truth_numbers(fault)
+                name, value = "output", output
+                step.output = None if output is None else _truth_numbers(output)
             except (TypeError, ValueError):
                 raise LogError(
-                    f"{self.where(t)}: the ground truth is unreadable (faulty "
-                    f"{str(faulty)[:40]}): faulty must be flags (true/false or 0/1), the fault "
-                    "numbers; fix the mapping's --faulty/--fault or the log"
+                    f"{self.where(t)}: the ground truth is unreadable ({name} "
+                    f"{str(value)[:40]}): faulty must be flags (true/false or 0/1), the fault "
+                    "and the true output numbers (a null: not known); fix the mapping's "
+                    "--faulty/--fault or the log"
                 ) from None
         self.k += 1
         self.t_done, self.prev = t, slots
@@ -637,6 +640,18 @@ def _last(values: Any) -> Any:
     if type(values) is np.ndarray:
         return values[-1].item() if values.ndim == 1 else values[-1]
     return values[-1] if values else None
+
+
+def _truth_numbers(v: list[Any] | np.ndarray) -> NDArray[np.float64]:
+    """A true fault or output of every agent as doubles, a null NaN (not known); TypeError
+    for a text (numpy would read "1.5" as 1.5) or anything else that is not a number."""
+    arr = np.array(v)
+    if arr.dtype.kind == "O":  # nulls among numbers
+        if not all(x is None or type(x) in (bool, int, float) for x in arr.tolist()):
+            raise TypeError
+    elif arr.dtype.kind not in "biuf":
+        raise TypeError
+    return arr.astype(np.float64)
 
 
 def _stack(values: list[Any], idx: list[int], agents: slice | int | None, rows: int,

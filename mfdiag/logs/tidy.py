@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import re
 from collections.abc import Callable, Iterator
@@ -196,8 +197,15 @@ def _assembled(
     rows = [0]  # rows taken so far
     wanted = {c: cols[c] for c in ("time", "agent", *fields)}
     for part in _parts(path, kind, batches, wanted, scale, done, lambda: rows[0]):
-        values = {c: (part[c].astype(bool) if c == "faulty" else _numbers(part[c])).tolist()
-                  for c in fields}  # fmt: skip
+        values: dict[str, Any] = {c: _numbers(part[c]).tolist() for c in fields if c != "faulty"}
+        if "faulty" in part:
+            flags, bad = _flags(part["faulty"])
+            if bad.any():
+                j = int(np.flatnonzero(bad)[0])
+                raise LogError(
+                    f"{path}: row {rows[0] + j}: faulty is {part['faulty'][j]!r}; {_FLAGS}"
+                )
+            values["faulty"] = flags.tolist()
         agents = part["agent"].tolist()
         for j, (ts, agent) in enumerate(zip(part["time"].tolist(), agents, strict=True)):
             bs = channel.get(agent)
@@ -345,6 +353,37 @@ class _Prefix(io.RawIOBase):
         super().close()
 
 
+def _flags(values: NDArray[Any]) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """A faulty column as flags, and where it holds none. A flag is a bool, a finite number
+    (nonzero: faulty) or, in a text column, the text of one (a CSV's "1", "0.0", "true");
+    any other text ("no" would read as faulty), a null or a NaN is none."""
+    if values.dtype.kind in "biu":
+        return values.astype(bool), np.zeros(values.shape, dtype=bool)
+    if values.dtype.kind == "f":
+        return values != 0, ~np.isfinite(values)
+    read = [_flag(v) for v in values.ravel().tolist()]
+    flags = np.array([bool(f) for f in read], dtype=bool).reshape(values.shape)
+    return flags, np.array([f is None for f in read], dtype=bool).reshape(values.shape)
+
+
+def _flag(v: Any) -> bool | None:
+    """One value of a faulty column as a flag, None if it is none (:func:`_flags`)."""
+    if isinstance(v, str):
+        text = v.strip().lower()
+        if text in ("true", "false"):
+            return text == "true"
+        try:
+            v = float(text)
+        except ValueError:
+            return None
+    if isinstance(v, bool | int | float) and math.isfinite(v):
+        return bool(v)
+    return None
+
+
+_FLAGS = "faulty must be flags (true/false or 0/1); fix the --faulty-col column or the log"
+
+
 def _numbers(values: NDArray[Any]) -> NDArray[np.float64]:
     """``values`` as floats; a value that is not a number becomes NaN, so the check for
     finite samples stops at its step with one line (a text column would raise)."""
@@ -442,6 +481,13 @@ def _tidy_check(
             f"u={u[g].tolist()}, y={y[g].tolist()})"[:220]
         ),
     )
+    flags = None
+    if "faulty" in shaped:
+        flags, bad = _flags(shaped["faulty"])
+        first(
+            bad.any(axis=1),
+            lambda g: f"faulty is {shaped['faulty'][g].tolist()}; {_FLAGS}"[:220],
+        )
     if native:
         first(
             shaped["k"][:, 0] != np.arange(k, k + n_ok),
@@ -466,7 +512,7 @@ def _tidy_check(
             y[g],
             float(ref[g, 0]) if ref is not None else float("nan"),
             fault[g] if fault is not None else None,
-            shaped["faulty"][g].astype(bool) if "faulty" in shaped else None,
+            flags[g] if flags is not None else None,
             shaped["output"][g].astype(np.float64) if native else None,
         )
         for g in range(n_ok)
