@@ -35,13 +35,14 @@ def die_with_parent() -> None:
 
 def run_jobs(
     fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], workers: int = 1, client: Any = None,
-    preload: Sequence[str] = (),
+    preload: Sequence[str | Callable[[], object]] = (),
 ) -> Iterator[tuple[int, Any]]:  # fmt: skip
     """``(i, fn(*jobs[i]))`` as each job finishes: here, one after the other (``workers``
     <= 1), on a process pool whose workers die with us, or on a Dask ``client``. An error
     in a job is raised here and cancels the jobs not started. ``preload``: modules this
-    process imports before a pool forks (ones it needs anyway), which the workers then
-    inherit instead of each importing them."""
+    process imports, or functions it calls, before a pool forks (what every job loads),
+    which the workers then inherit instead of each loading them (one load alone is also
+    faster than two side by side: LFD's compiled recursions, docs/datasets.md)."""
     if client is not None:
         from distributed import as_completed as dask_completed
 
@@ -54,8 +55,11 @@ def run_jobs(
         for i, job in enumerate(jobs):
             yield i, fn(*job)
         return
-    for name in preload:
-        importlib.import_module(name)
+    for load in preload:
+        if isinstance(load, str):
+            importlib.import_module(load)
+        else:
+            load()
     with ProcessPoolExecutor(min(workers, len(jobs)), initializer=die_with_parent) as pool:
         pending = {pool.submit(fn, *job): i for i, job in enumerate(jobs)}
         try:

@@ -36,6 +36,7 @@ from mfdiag.datasets.generate import (
     task_of,
 )
 from mfdiag.logs import Source
+from mfdiag.pipeline import lfd
 from mfdiag.replay.engine import ReplayOptions, Run, replay_runs
 from mfdiag.replay.outputs import ESTIMATE_DICTIONARY, Block, estimate_columns
 
@@ -203,10 +204,16 @@ def diagnose_dataset(
         write_text(run_file_path, json.dumps({**run, "digest": digest}, indent=2) + "\n")
     for tmp in out.rglob("*.tmp"):  # leftovers of an interrupted run
         tmp.unlink()
-    jobs = [(dataset, f, spec_dict, ps, opts, out) for f, ps in zip(files, params, strict=True)
-            if not task_done(out, out / "tasks" / f"{_task(f)}.json", ("metrics",))]  # fmt: skip
+    # the largest files first, so that no worker is left with one at the end
+    todo = sorted((i for i, f in enumerate(files)
+                   if not task_done(out, out / "tasks" / f"{_task(f)}.json", ("metrics",))),
+                  key=lambda i: -int(files[i]["rows"]))  # fmt: skip
+    jobs = [(dataset, files[i], spec_dict, params[i], opts, out) for i in todo]
     done = len(files) - len(jobs)
-    for _ in run_jobs(run_file, jobs, workers, client, preload=PRELOAD):
+    preload: tuple[Any, ...] = PRELOAD
+    if "lfd" in (opts.detector, opts.estimator):  # its kernels loaded once, before the fork
+        preload = (*preload, lfd.preload)
+    for _ in run_jobs(run_file, jobs, workers, client, preload=preload):
         done += 1
         if on_task is not None:
             on_task(done, len(files))

@@ -213,9 +213,10 @@ def _ordered(
     """``fn(*job)`` of every job in order (:func:`mfdiag._proc.run_jobs`); ``progress``
     as each finishes: (jobs done - 1, jobs, its label)."""
     from mfdiag._proc import run_jobs
+    from mfdiag.pipeline import lfd
 
     out: list[Any] = [None] * len(jobs)
-    for done, (i, result) in enumerate(run_jobs(fn, jobs, workers)):
+    for done, (i, result) in enumerate(run_jobs(fn, jobs, workers, preload=(lfd.preload,))):
         out[i] = result
         if progress is not None:
             progress(done, len(jobs), labels[i] if labels else "")

@@ -62,8 +62,9 @@ def test_systems_with_the_same_data_calibrate_once(
 ) -> None:
     """Systems side by side whose data are the same bytes (a dataset's scenarios that
     differ only after their warm-up) are calibrated once, each copy getting that
-    calibration; a failing system fails with all its copies, the error naming the first.
-    Every part still equals the system calibrated alone."""
+    calibration, and a system calibrated before in the process is not fitted again; a
+    failing system fails with all its copies, the error naming the first. Every part
+    still equals the system calibrated alone."""
     from mfdiag.pipeline import lfd
 
     p = LFDParams(skip=10)
@@ -71,28 +72,56 @@ def test_systems_with_the_same_data_calibrate_once(
     u = np.hstack([runs[i][0][:150] for i in order])
     y = np.hstack([runs[i][1][:150] for i in order])
     sizes: list[int] = []
-    real = lfd._calibrate
+    real = lfd._fit
 
     def spy(runs_: list, params: object, systems: int, *args: object) -> object:
         sizes.append(systems)
         return real(runs_, params, systems, *args)  # type: ignore[arg-type]
 
-    monkeypatch.setattr(lfd, "_calibrate", spy)
+    monkeypatch.setattr(lfd, "_SEEN", {})  # none calibrated before
+    monkeypatch.setattr(lfd, "_fit", spy)
     together = calibrate([(u, y)], p, systems=len(order))
-    monkeypatch.undo()
-    assert sizes == [6, 3]  # the distinct three, once each
-    alone = {i: calibrate([(runs[i][0][:150], runs[i][1][:150])], p) for i in set(order)}
+    assert sizes == [3]  # the distinct three, once each
+    assert calibrate([(u, y)], p, systems=len(order)) == together and sizes == [3]
+    with_new = [
+        (np.hstack([u[:, 3:6], runs[3][0][:150]]), np.hstack([y[:, 3:6], runs[3][1][:150]]))
+    ]
+    both = calibrate(with_new, p, systems=2)
+    assert sizes == [3, 1]  # run 3's system only
+    assert calibrate(with_new, dataclasses.replace(p, far=0.002), systems=2) != both
+    assert sizes == [3, 1, 2]  # other settings: calibrated afresh
+    monkeypatch.setattr(lfd, "_fit", real)
+    monkeypatch.setattr(lfd, "_SEEN", {})
+    alone = {i: calibrate([(runs[i][0][:150], runs[i][1][:150])], p) for i in (*order, 3)}
     assert [_part(together, g, 3) for g in range(len(order))] == [alone[i] for i in order]
+    assert [_part(both, g, 3) for g in range(2)] == [alone[1], alone[3]]
     bad = y.copy()
     for g in (1, 4):  # system 1 and its copy 4 (both run 1): data no model fits, alike
         bad[40:60, 3 * g + 1] = 1e300
-    with pytest.raises(Uncalibrable, match="system 1, agent 1") as exc:
-        calibrate([(u, bad)], p, systems=len(order))
-    assert exc.value.systems == (1, 4)
+    for _ in range(2):  # a failure is not remembered: the second call fails as the first
+        with pytest.raises(Uncalibrable, match="system 1, agent 1") as exc:
+            calibrate([(u, bad)], p, systems=len(order))
+        assert exc.value.systems == (1, 4)
     copies = [(np.hstack([runs[0][0][:150]] * 3), np.hstack([bad[:, 3:6]] * 3))]
     with pytest.raises(Uncalibrable, match="system 0, agent 1") as exc:  # one distinct
         calibrate(copies, p, systems=3)
     assert exc.value.systems == (0, 1, 2)
+
+
+def test_calibrations_remembered_are_bounded(runs: list, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The process keeps at most ``SEEN_AGENTS`` agents' calibrations, the oldest let go."""
+    from mfdiag.pipeline import lfd
+
+    monkeypatch.setattr(lfd, "_SEEN", {})
+    monkeypatch.setattr(lfd, "SEEN_AGENTS", 6)
+    p = LFDParams(skip=10)
+    for i in range(4):
+        calibrate([(runs[i][0][:150], runs[i][1][:150])], p)
+    assert len(lfd._SEEN) == 2  # two systems of three agents
+    zero = np.zeros(3, np.int64)
+    last = [lfd._system_key(p, [(runs[i][0][:150], runs[i][1][:150])], zero, slice(0, 3))[1]
+            for i in (2, 3)]  # fmt: skip
+    assert {key[1] for key in lfd._SEEN} == set(last)
 
 
 def test_monitor_runs_equal_monitors_alone(runs: list) -> None:

@@ -536,7 +536,7 @@ def test_an_input_delay_beyond_the_lags_is_found_and_streamed(tmp_path: Path) ->
     got = np.array([det.step(u[k], y[k]).alarm for k in range(len(u))])
     ready = cal.skip + narx.LMAX + int(d.max())
     mo = lfd_init(dataclasses.replace(cal, delay=()), 2).model
-    want = _jit().alarms(mo, lfd.delayed(u, d), y, _constants(cal), ready)
+    want = lfd._alarms(mo, lfd.delayed(u, d), y, _constants(cal), ready)
     assert np.array_equal(got, want)
     assert got[420:, 0].mean() > 0.95 and got[ready:400].mean() < 0.01
     state = lfd_init(cal, 2)  # after a gap the delay line is emptied too
@@ -642,3 +642,85 @@ def test_runs_side_by_side_hold_the_calibration_period() -> None:
     assert {**res[0].metrics, "log": ""} == {**res[1].metrics, "log": ""}
     assert res[2].error is not None and "20 ms apart" in str(res[2].error)
     assert res[2].steps == 16 and not sum(b["ready"].any() for b in sinks[2].blocks)
+
+
+def _stepwise(mon: Monitor, u: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, ...]:
+    mon.reset()
+    res = [mon.step(k, u[k], y[k]) for k in range(len(u))]
+    fields = ("residual", "threshold", "alarm", "fault_estimate", "ready")
+    return tuple(np.array([getattr(r, f) for r in res]) for f in fields)
+
+
+def test_a_whole_run_at_once_is_the_run_step_by_step(ring_calibration: LFDParams) -> None:
+    """``run_monitor`` feeds LFD a whole run in one compiled call (``Monitor.run``,
+    ``lfd_run``): the trace and the state at its end are those of stepping it sample by
+    sample, bit for bit, calibrated online (one system, or five side by side), from a
+    file, or from a file with an input delay; a run that ends within the online warm-up
+    is stepped (``run`` says None)."""
+    fault = Fault(kind="bias", onset=250, agents=(4,), magnitude=0.5)
+    ring = [simulate(_ring(0.01, fault, s)) for s in (7, 8)]
+    delayed_cal = calibrate([_dead_time_runs(s) for s in (1, 2, 3)], search_delay=True)
+    assert delayed_cal.delay and any(delayed_cal.delay)
+    wide = np.hstack([r.u for r in ring] * 3)[:, :50], np.hstack([r.y for r in ring] * 3)[:, :50]
+    cases = [
+        (LFDParams(), ring[0].u, ring[0].y, 1, True),
+        (LFDParams(), wide[0], wide[1], 5, True),
+        (ring_calibration, ring[1].u, ring[1].y, 1, True),
+        (delayed_cal, *_dead_time_runs(7, bias=0.5), 1, True),
+        (LFDParams(), ring[0].u[:120], ring[0].y[:120], 1, False),  # warm-up unfinished
+    ]
+    topo = {10: _ring(0.0, None, 0).topology, 2: Topology.line(2)}
+    for p, u, y, runs, at_once in cases:
+        n = u.shape[1] // runs
+        mp = MonitorParams(detector="lfd", estimator="lfd", lfd=p)
+        one, other = Monitor(mp, topo[n], runs=runs), Monitor(mp, topo[n], runs=runs)
+        want = _stepwise(one, u, y)
+        other.reset()
+        assert (other.run(u, y) is not None) == at_once
+        got = run_monitor(other, u, y)
+        for w, g in zip(want, dataclasses.astuple(got), strict=True):
+            assert w.shape == g.shape and w.dtype == g.dtype
+            np.testing.assert_array_equal(w, g)
+        assert not at_once or (want[2].any() and want[4].any())  # alarms, ready: not zeros
+        a, b = one.state("detector"), other.state("detector")
+        np.testing.assert_array_equal(a.lanes, b.lanes)
+        assert (a.k, a.ready_from, a.calibration) == (b.k, b.ready_from, b.calibration)
+        assert (a.history is None) == (b.history is None)
+        if a.history is not None:
+            np.testing.assert_array_equal(a.history, b.history)
+        nxt = [m.step(len(u), u[-1] + 1.0, y[-1]) for m in (one, other)]  # they step on alike
+        for f in ("residual", "alarm", "fault_estimate", "ready"):
+            np.testing.assert_array_equal(getattr(nxt[0], f), getattr(nxt[1], f))
+
+
+def test_commands_load_numba_without_scipy_linalg(tmp_path: Path) -> None:
+    """numba imports scipy.linalg as it loads, only to see whether BLAS is there for np.dot
+    in compiled code (0.15-0.2 s); mfdiag's commands (``mfdiag.cli.main``) let that import
+    fail, so a replay's process has none, and scipy.linalg (the Kalman filter's) imports
+    afterwards as usual; as a library, numba keeps its check and its np.dot."""
+    log = tmp_path / "log"
+    assert _cli("simulate", "--steps", "200", "--out", str(log), "--quiet")[0] == 0
+    command = f"""
+import atexit, sys
+sys.argv = ["mfdiag", "replay", {str(log / "log.mcap")!r}, "--out", {str(tmp_path / "r")!r}]
+def after():
+    from mfdiag.pipeline import lfd
+    had = "scipy.linalg" in sys.modules
+    import scipy.linalg
+    print(lfd._jit.cache_info().currsize, had, scipy.linalg.solve([[2.0]], [4.0])[0])
+atexit.register(after)
+from mfdiag.cli import main
+main()
+"""
+    out = subprocess.run([sys.executable, "-c", command], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-3:] == ["1", "False", "2.0"]
+    library = """
+import numpy as np
+from numba import njit
+from mfdiag.pipeline import lfd
+lfd.preload()
+print(njit(lambda a: np.dot(a, a))(np.ones(3)))
+"""
+    out = subprocess.run([sys.executable, "-c", library], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.split() == ["3.0"], out.stderr

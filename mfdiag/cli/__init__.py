@@ -42,6 +42,9 @@ def _unraisable(hook: Any) -> None:
 def main() -> None:
     import signal
 
+    from mfdiag.pipeline import lfd
+
+    lfd.NUMBA_BLAS = False  # this process compiles LFD's kernels only
     for name in ("SIGTERM", "SIGHUP"):  # SIGHUP is not on every platform
         if hasattr(signal, name):
             signal.signal(getattr(signal, name), _stop)

@@ -208,19 +208,26 @@ def simulate(mo: np.ndarray, u: np.ndarray, y: np.ndarray) -> np.ndarray:  # pra
 
 
 @_compiled
-def alarms(
-    mo: np.ndarray, u: np.ndarray, y: np.ndarray, c: tuple[float, ...], ready_from: int
-) -> np.ndarray:  # pragma: no cover - compiled
-    """The alarms (K, N) of :func:`step` over a whole run u, y (K, N) from fresh state, with
-    model rows ``mo``, ready from step ``ready_from`` (as a calibrated stream is)."""
+def run(
+    st: np.ndarray,
+    mo: np.ndarray,
+    u: np.ndarray,
+    y: np.ndarray,
+    ready_from: int,
+    c: tuple[float, ...],
+    out: np.ndarray,
+    alarm: np.ndarray,
+) -> None:  # pragma: no cover - compiled
+    """:func:`step` over a whole run u, y (K, N), state rows ``st`` updated, every agent
+    ready from step ``ready_from``: step k's S / h, d and F̂ into ``out[:, k]`` (3, K, N),
+    its alarms into ``alarm[k]`` (K, N)."""
     k_n, n = u.shape
-    st = np.zeros((n, STATE))
-    out, alarm = np.empty((3, n)), np.empty((k_n, n), dtype=np.bool_)
     ready = np.zeros(n, dtype=np.bool_)
+    one = np.empty((3, n))
     for k in range(k_n):
         ready[:] = k >= ready_from
-        step(st, mo, u[k], y[k], ready, c, out, alarm[k])
-    return alarm
+        step(st, mo, u[k], y[k], ready, c, one, alarm[k])
+        out[:, k] = one
 
 
 def load() -> None:
@@ -235,4 +242,13 @@ def load() -> None:
     step(st, IDLE, u[:, 0], u[:, 0], off, c, np.empty((3, 1)), np.empty(1, dtype=np.bool_))
     channels(np.zeros((2, 1)), np.ones(1), c)
     simulate(mo, u, u)
-    alarms(mo, np.zeros((2, 1)), np.zeros((2, 1)), c, LMAX)
+    run(
+        st,
+        mo,
+        np.zeros((2, 1)),
+        np.zeros((2, 1)),
+        LMAX,
+        c,
+        np.empty((3, 2, 1)),
+        np.empty((2, 1), dtype=np.bool_),
+    )

@@ -49,7 +49,10 @@ and is not ready until then.
 
 from __future__ import annotations
 
+import hashlib
 import math
+import sys
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from functools import cache
@@ -89,8 +92,10 @@ __all__ = [
     "input_delays",
     "lfd_init",
     "lfd_restart",
+    "lfd_run",
     "lfd_step",
     "min_run",
+    "preload",
     "same_period",
 ]
 
@@ -353,11 +358,12 @@ def _calibrate(
     """:func:`calibrate` with the agents' inputs delayed by ``delay``: the calibration and
     each agent's held-out simulation error of its structure.
 
-    Systems side by side whose data (and delays) are the same bytes are calibrated once:
-    each system's calibration is its own, so a copy's would be the same bits. A dataset's
-    scenarios that differ only in their fault share the healthy warm-up of their seed (the
-    1,080 of docs/datasets.md's benchmark have 11 distinct ones). ``ids``: the systems'
-    numbers in the caller's order, for the error (default 0, 1, …)."""
+    Systems side by side whose data (and delays) are the same bytes are calibrated once,
+    and not again in this process with the same settings (:data:`_SEEN`): each system's
+    calibration is its own, so a copy's would be the same bits. A dataset's scenarios that
+    differ only in their fault share the healthy warm-up of their seed (the 1,080 of
+    docs/datasets.md's benchmark have 11 distinct ones, spread over 18 data files). ``ids``:
+    the systems' numbers in the caller's order, for the error (default 0, 1, …)."""
     p = (params or LFDParams()).uncalibrated()
     if not runs:
         raise ValueError("calibration needs at least one run")
@@ -373,25 +379,85 @@ def _calibrate(
             f"calibration needs at least {MIN_SAMPLES} samples per run after the first {p.skip}, "
             f"got {min(lengths)}"
         )
-    named, ids = bool(ids), ids or range(systems)
-    first: dict[bytes, int] = {}  # a system's data -> the first system with them
-    of = [first.setdefault(b"".join([delay[g * n : (g + 1) * n].tobytes(),
-                                      *(v[:, g * n : (g + 1) * n].tobytes()
-                                        for u, y in runs for v in (u, y))]), g)
-          for g in range(systems)] if systems > 1 else [0]  # fmt: skip
-    if systems > 1 and len(first) < systems:
-        keep = sorted(first.values())
-        cols = [g * n + i for g in keep for i in range(n)]
+    named, ids = bool(ids) or systems > 1, ids or range(systems)
+    if systems > 1 and delay.any():  # the data would start at the largest delay of all
+        raise ValueError("systems side by side are calibrated without input delays")
+    keys = [_system_key(p, runs, delay, slice(g * n, (g + 1) * n)) for g in range(systems)]
+    with _SEEN_LOCK:
+        done = {k: c for k in keys if (c := _SEEN.get(k)) is not None}
+    first: dict[tuple[LFDParams, bytes], int] = {}  # each new system's data -> its first system
+    for g, k in enumerate(keys):
+        if k not in done:
+            first.setdefault(k, g)
+    if first:
+        todo = list(first.values())
+        cols = [g * n + i for g in todo for i in range(n)]
+        some = runs if len(todo) == systems else [(u[:, cols], y[:, cols]) for u, y in runs]
         try:
-            sub, sub_err = _calibrate([(u[:, cols], y[:, cols]) for u, y in runs], params,
-                                      len(keep), delay[cols], [ids[g] for g in keep])  # fmt: skip
+            cal, err = _fit(some, p, len(todo), delay[cols], [ids[g] for g in todo], named)
         except Uncalibrable as exc:  # every copy of a failing system fails
-            failed = {g for g in keep if ids[g] in exc.systems}
+            failed = {keys[g] for g in todo if ids[g] in exc.systems}
             raise Uncalibrable(str(exc), tuple(sorted(ids[g] for g in range(systems)
-                                                      if of[g] in failed))) from None  # fmt: skip
-        pos = {g: j for j, g in enumerate(keep)}
-        copies = [pos[of[g]] * n + i for g in range(systems) for i in range(n)]
-        return sub.picked(copies), sub_err[copies]
+                                                      if keys[g] in failed))) from None  # fmt: skip
+        for j, g in enumerate(todo):
+            part = range(j * n, (j + 1) * n)
+            done[keys[g]] = (cal, err) if len(todo) == 1 else (cal.picked(part), err[part])
+        _remember({keys[g]: done[keys[g]] for g in todo}, n)
+    if systems == 1:
+        return done[keys[0]]
+    parts = [done[k] for k in keys]
+    return _joined([c for c, _ in parts]), np.concatenate([e for _, e in parts])
+
+
+#: systems' calibrations by their settings and data (:func:`_system_key`), first in first
+#: out, at most ``SEEN_AGENTS`` agents in all: a dataset's scenarios that differ only in
+#: their fault share the healthy warm-up of their seed, in one data file and across files
+_SEEN: dict[tuple[LFDParams, bytes], tuple[LFDParams, Array]] = {}
+_SEEN_LOCK = threading.Lock()
+SEEN_AGENTS = 4096
+
+
+def _system_key(
+    p: LFDParams, runs: Sequence[tuple[Array, Array]], delay: NDArray[np.int64], cols: slice
+) -> tuple[LFDParams, bytes]:
+    """The settings and a digest (BLAKE2b) of one system's data: its columns ``cols`` of
+    every run's u and y, and its delays."""
+    h = hashlib.blake2b(delay[cols].tobytes(), digest_size=32)
+    for u, y in runs:
+        h.update(np.ascontiguousarray(u[:, cols]).data)
+        h.update(np.ascontiguousarray(y[:, cols]).data)
+    return p, h.digest()
+
+
+def _remember(new: dict[tuple[LFDParams, bytes], tuple[LFDParams, Array]], n: int) -> None:
+    """Keep these systems' calibrations (``n`` agents each), the oldest let go beyond
+    ``SEEN_AGENTS`` agents."""
+    with _SEEN_LOCK:
+        _SEEN.update(new)
+        while len(_SEEN) * n > SEEN_AGENTS and _SEEN:
+            del _SEEN[next(iter(_SEEN))]
+
+
+def _joined(parts: Sequence[LFDParams]) -> LFDParams:
+    """Calibrations of systems side by side as one: each per-agent field the systems' in
+    turn (each system calibrated alone, without input delays)."""
+    per_agent: dict[str, Any] = {k: tuple(v for c in parts for v in getattr(c, k))
+                                 for k in _PER_AGENT if getattr(parts[0], k)}  # fmt: skip
+    return replace(parts[0], **per_agent)
+
+
+def _fit(
+    runs: Sequence[tuple[Array, Array]],
+    p: LFDParams,
+    systems: int,
+    delay: NDArray[np.int64],
+    ids: Sequence[int],
+    named: bool,
+) -> tuple[LFDParams, Array]:
+    """:func:`_calibrate` of ``systems`` systems side by side, each fitted on its own data
+    (no two alike needed); ``named``: an error names the system (its number in ``ids``)."""
+    m = runs[0][0].shape[1]
+    n = m // systems
     dmax = int(delay.max())
     # agent-first (M, K) segments: every statistic over time runs along the last axis
     us, ys, fold = [], [], []
@@ -438,7 +504,7 @@ def _calibrate(
         bad = np.flatnonzero(best < 0)
         failing = tuple(sorted({ids[int(i) // n] for i in bad}))
         where = f"agent {bad[0] % n}"
-        where = where if systems == 1 and not named else f"system {ids[bad[0] // n]}, {where}"
+        where = f"system {ids[bad[0] // n]}, {where}" if named else where
         raise Uncalibrable(f"{where}: no data model fits the calibration data", failing)
     # (FOLDS, M, T): each agent's own structure
     fold_w = ws[best, :, np.arange(m)].transpose(1, 0, 2)
@@ -487,7 +553,7 @@ def _calibrate(
         mo = stream.copy()
         mo[:, : len(TERMS)] = fold_w[j]
         uk, yk = (np.ascontiguousarray(v.T) for v in (us[s], ys[s]))
-        a = _jit().alarms(mo, uk, yk, _constants(p), LMAX)[LMAX:]  # as LFD(probe) streams
+        a = _alarms(mo, uk, yk, _constants(p), LMAX)[LMAX:]  # as LFD(probe) streams
         a = a.reshape(len(a), systems, n)
         alarmed += a.sum(axis=(0, 2))
         entries += (a[1:] & ~a[:-1]).sum(axis=(0, 2)) + a[0].sum(axis=1)
@@ -504,6 +570,16 @@ def _calibrate(
 def _fields(cal: dict[str, list[Any]]) -> dict[str, Any]:
     """The calibration fields of LFDParams from per-agent lists."""
     return {k: tuple(v) for k, v in cal.items()}
+
+
+def _alarms(
+    mo: Array, u: Array, y: Array, c: tuple[float, ...], ready_from: int
+) -> NDArray[np.bool_]:
+    """The alarms (K, N) of the stream of u, y (K, N) from fresh state rows, with model rows
+    ``mo``, every agent ready from step ``ready_from`` (as a calibrated stream is)."""
+    out, alarm = np.empty((3, *u.shape)), np.empty(u.shape, dtype=bool)
+    _jit().run(np.zeros((u.shape[1], _jit().STATE)), mo, u, y, ready_from, c, out, alarm)
+    return alarm
 
 
 def delayed(u: Array, delay: NDArray[np.int64]) -> Array:
@@ -610,14 +686,36 @@ class LFDState:
     """The first step whose sample the warm-up may take (after a silent one)."""
 
 
+#: whether numba, as it loads, may import scipy.linalg: its check that BLAS is there for
+#: np.dot and np.linalg in compiled code (``numba.np.arraymath._check_blas``), 0.15-0.2 s
+#: of every process. LFD's kernels use neither. mfdiag's commands set it False
+#: (``mfdiag.cli.main``): their processes compile nothing else. In a library user's
+#: process numba keeps its check, and so its np.dot.
+NUMBA_BLAS = True
+
+
 @cache
 def _jit() -> Any:
     """The compiled recursions, imported (with numba) and loaded at first use, not with
     mfdiag."""
-    from mfdiag.pipeline import _lfdjit
+    blas = "scipy.linalg.cython_blas"
+    probe = NUMBA_BLAS or blas in sys.modules
+    if not probe:  # numba's import of it then fails at once (numba: BLAS not available)
+        sys.modules[blas] = None  # type: ignore[assignment]
+    try:
+        from mfdiag.pipeline import _lfdjit
 
-    _lfdjit.load()
+        _lfdjit.load()
+    finally:
+        if not probe and sys.modules.get(blas, 0) is None:
+            del sys.modules[blas]
     return _lfdjit
+
+
+def preload() -> None:
+    """Load the compiled recursions now, not at their first use: a process pool's parent
+    before it forks (``mfdiag._proc.run_jobs``), so that its workers inherit them."""
+    _jit()
 
 
 def _constants(p: LFDParams) -> tuple[float, ...]:
@@ -697,6 +795,37 @@ def lfd_step(p: LFDParams, s: LFDState, u: Array, y: Array) -> tuple[LFDState, L
     flags = s.flags[ready] if s.agent_from is None else (s.agent_from <= k) & ready
     _jit().step(s.lanes, model, u, y, flags, s.constants, out, alarm)
     return s, LFDResult(out[0], out[1], alarm, out[2], ready if s.agent_from is None else flags)
+
+
+def lfd_run(p: LFDParams, s: LFDState, u: Array, y: Array) -> tuple[LFDState, LFDResult] | None:
+    """Feed a whole run u, y (K, N) to a fresh state: bit for bit K calls of
+    :func:`lfd_step`, in one compiled call (the online warm-up's calibration first, on the
+    samples its step would have). The result's fields are (K, N), ``ready`` (K,). None,
+    ``s`` untouched, where the state has been fed or the run ends before the warm-up."""
+    if p is not s.source and p != s.source:
+        raise ValueError("LFD's parameters cannot change during a run; reset it")
+    if s.k or s.warm or s.warm_runs or s.agent_from is not None:
+        return None
+    u = np.ascontiguousarray(u, dtype=np.float64)
+    y = np.ascontiguousarray(y, dtype=np.float64)
+    n_steps = len(u)
+    if s.calibration is None:  # lfd_step calibrates at the step whose sample ends the warm-up
+        end = p.skip + max(p.warmup, MIN_SAMPLES) - 1
+        if end >= n_steps:
+            return None
+        warm = (u[p.skip : end + 1].copy(), y[p.skip : end + 1].copy())
+        _set(s, calibrate([warm], replace(p, skip=0), s.systems), end + 1)
+    assert s.model is not None
+    u_in = u
+    if s.delays is not None and s.history is not None:  # the delay line, filled as at its end
+        u_in = delayed(u, s.delays)
+        for k in range(max(n_steps - DMAX - 1, 0), n_steps):
+            s.history[:, k % (DMAX + 1)] = u[k]
+    out, alarm = np.empty((3, *u.shape)), np.empty(u.shape, dtype=bool)
+    _jit().run(s.lanes, s.model, u_in, y, s.ready_from, s.constants, out, alarm)
+    s.k = n_steps
+    ready = np.arange(n_steps) >= s.ready_from
+    return s, LFDResult(out[0], out[1], alarm, out[2], ready)
 
 
 class LFD:
@@ -801,6 +930,9 @@ def _common() -> dict[str, Any]:
     def step(params: tuple[LFDParams], state: LFDState, x: Sample) -> tuple[LFDState, LFDResult]:
         return lfd_step(params[0], state, x.u, x.y)
 
+    def run(params: tuple[LFDParams], state: LFDState, u: Array, y: Array) -> Any:
+        return lfd_run(params[0], state, u, y)
+
     def restart(params: tuple[LFDParams], state: LFDState) -> LFDState:
         return lfd_restart(params[0], state)
 
@@ -809,7 +941,7 @@ def _common() -> dict[str, Any]:
 
     return dict(tables=("lfd",), params=(LFDParams,), init=init, step=step, uses_graph=False,
                 uses_theta=False, init_lanes=init_lanes, calibrated=lambda p: p[0].calibrated,
-                restart=restart, silence=silence,
+                run=run, restart=restart, silence=silence,
                 per_step=False, equations="(L1)-(L7), docs/methods.md")  # fmt: skip
 
 

@@ -208,6 +208,30 @@ class Monitor:
         self._k = k + 1
         return MonitorResult(k, det.residual, det.threshold, det.alarm, f_hat, det.ready)
 
+    def run(self, u: ArrayLike, y: ArrayLike) -> MonitorTrace | None:
+        """Feed a whole run u, y (n_steps, n_agents) at once to the initial state, where the
+        detector and estimator are one engine that can (``Method.run``) and read no θ̂: the
+        trace of as many calls of :meth:`step`, bit for bit. None, nothing fed, where not."""
+        m, p = self._det, self.params
+        if (p.detector, p.estimator) != (m.name, self._est.name):
+            raise ValueError("the detector or estimator changed: reset the monitor first")
+        if self._k or not self._shared or m.run is None or self._theta is None:
+            return None
+        u_k = np.asarray(u, dtype=np.float64)
+        y_k = np.asarray(y, dtype=np.float64)
+        if not len(u_k):
+            return None
+        fed = m.run(p.tables(m), self._det_state, u_k, y_k)
+        if fed is None:
+            return None
+        self._det_state, out = fed
+        det: Detection = m.read(out)
+        prev = u_k[-2] if len(u_k) > 1 else np.zeros(u_k.shape[1])
+        self._u_prev, self._du_prev, self._k = u_k[-1], u_k[-1] - prev, len(u_k)
+        threshold = np.full(len(u_k), det.threshold, dtype=np.float64)
+        ready = np.broadcast_to(det.ready, (len(u_k),)).copy()
+        return MonitorTrace(det.residual, threshold, det.alarm, self._est.read(out), ready)
+
 
 @dataclass(frozen=True, slots=True)
 class MonitorTrace:
@@ -223,8 +247,12 @@ class MonitorTrace:
 
 
 def run_monitor(monitor: Monitor, u: Array, y: Array) -> MonitorTrace:
-    """Reset ``monitor`` and feed it ``u``, ``y`` (n_steps, n_agents) sample by sample."""
+    """Reset ``monitor`` and feed it ``u``, ``y`` (n_steps, n_agents): at once where its
+    methods can (:meth:`Monitor.run`), else sample by sample; the same trace either way."""
     monitor.reset()
+    whole = monitor.run(u, y)
+    if whole is not None:
+        return whole
     n_steps = u.shape[0]
     res = np.empty((n_steps, monitor.n_agents))
     est = np.empty_like(res)

@@ -158,6 +158,10 @@ class Method:
     one system of runs × n agents (run r's agent i is agent r·n + i), each run still
     learning from its own data alone; with ``runs`` = 1 the state of ``init``. Many runs
     then step as one, bit for bit as one by one (:class:`mfdiag.pipeline.monitor.Monitor`)."""
+    run: Callable[[Any, Any, Any, Any], tuple[Any, Any] | None] | None = None
+    """``run(params, state, u, y)``: a whole run u, y (K, N) fed at once to the initial
+    state, bit for bit K calls of ``step`` (their results' arrays stacked, a leading axis of
+    K); None, the state untouched, where it cannot be (:func:`run_monitor` then steps)."""
     restart: Callable[[Any, Any], Any] | None = None
     """``restart(params, state)``: the state after a gap in the data (steps lost), with the
     lags of the samples before it emptied, so the method waits to refill them rather than
