@@ -109,7 +109,8 @@ def test_systems_with_the_same_data_calibrate_once(
 
 
 def test_calibrations_remembered_are_bounded(runs: list, monkeypatch: pytest.MonkeyPatch) -> None:
-    """The process keeps at most ``SEEN_AGENTS`` agents' calibrations, the oldest let go."""
+    """The process keeps at most ``SEEN_AGENTS`` agents' calibrations, the oldest let go,
+    whatever the systems' sizes."""
     from mfdiag.pipeline import lfd
 
     monkeypatch.setattr(lfd, "_SEEN", {})
@@ -122,6 +123,12 @@ def test_calibrations_remembered_are_bounded(runs: list, monkeypatch: pytest.Mon
     last = [lfd._system_key(p, [(runs[i][0][:150], runs[i][1][:150])], zero, slice(0, 3))[1]
             for i in (2, 3)]  # fmt: skip
     assert {key[1] for key in lfd._SEEN} == set(last)
+    one = [(runs[4][0][:150, :1], runs[4][1][:150, :1])]  # a system of one agent
+    calibrate(one, p)
+    assert len(lfd._SEEN) == 2 and sum(len(c.structure) for c, _ in lfd._SEEN.values()) == 4
+    monkeypatch.setattr(lfd, "SEEN_AGENTS", 2)
+    calibrate([(runs[4][0][:150, 1:2], runs[4][1][:150, 1:2])], p)
+    assert [len(c.structure) for c, _ in lfd._SEEN.values()] == [1, 1]
 
 
 def test_monitor_runs_equal_monitors_alone(runs: list) -> None:

@@ -851,6 +851,21 @@ def test_users_own_truth_columns_are_scored(logdir: Path, full: dict, tmp_path: 
             assert got.error is not None and "faulty must be flags" in str(got.error)
             assert str(csv) in str(got.error) and shown in str(got.error)
             assert ("step 100 at row 300" if not tol else "row 300") in str(got.error)
+    # a word where a number belongs: an error at its row, not a traceback (the reference),
+    # a fault "not known" (NaN) or, with a tolerance, a lost sample filled (u)
+    for col, mapping in (("reference", {}), ("f_true", {"fault_column": "f_true"}),
+                         ("u", {"tolerance": 1e-3})):  # fmt: skip
+        words = df[["t_ns", "agent", "u", "y", "reference", "true_fault", "faulty"]].rename(
+            columns={"true_fault": "f_true", "faulty": "is_bad"}
+        )
+        words[col] = words[col].astype(object)
+        words.loc[300, col] = "oops"
+        words.to_csv(csv, index=False)
+        got = replay(open_log(csv, Mapping(faulty_column="is_bad", **mapping)),
+                     tmp_path / "words", PAPER)  # fmt: skip
+        assert got.error is not None and got.steps == 100, col
+        kind = {"f_true": "fault"}.get(col, col)
+        assert f"row 300: {kind} is 'oops', not a number" in str(got.error)
 
 
 def test_csv_topology_files(logdir: Path, full: dict, tmp_path: Path) -> None:

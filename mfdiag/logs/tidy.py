@@ -197,17 +197,21 @@ def _assembled(
     rows = [0]  # rows taken so far
     wanted = {c: cols[c] for c in ("time", "agent", *fields)}
     for part in _parts(path, kind, batches, wanted, scale, done, lambda: rows[0]):
-        values: dict[str, Any] = {c: _numbers(part[c]).tolist() for c in fields if c != "faulty"}
-        if "faulty" in part:
-            flags, bad = _flags(part["faulty"])
+        values: dict[str, Any] = {}
+        wrong: list[tuple[int, str]] = []  # each field's first row that is no value of it
+        for c in fields:
+            vals, bad = _flags(part[c]) if c == "faulty" else _numbers(part[c])
             if bad.any():
                 j = int(np.flatnonzero(bad)[0])
-                raise LogError(
-                    f"{path}: row {rows[0] + j}: faulty is {part['faulty'][j]!r}; {_FLAGS}"
-                )
-            values["faulty"] = flags.tolist()
+                v = part[c][j]
+                wrong.append((j, f"faulty is {v!r}; {_FLAGS}" if c == "faulty"
+                              else _not_a_number(c, v)))  # fmt: skip
+            values[c] = vals.tolist()
+        stop, why = min(wrong, default=(-1, ""))
         agents = part["agent"].tolist()
         for j, (ts, agent) in enumerate(zip(part["time"].tolist(), agents, strict=True)):
+            if j == stop:  # the rows before it are taken
+                raise LogError(f"{path}: row {rows[0] + j}: {why}")
             bs = channel.get(agent)
             if bs is None:
                 raise LogError(
@@ -384,19 +388,25 @@ def _flag(v: Any) -> bool | None:
 _FLAGS = "faulty must be flags (true/false or 0/1); fix the --faulty-col column or the log"
 
 
-def _numbers(values: NDArray[Any]) -> NDArray[np.float64]:
-    """``values`` as floats; a value that is not a number becomes NaN, so the check for
-    finite samples stops at its step with one line (a text column would raise)."""
+def _numbers(values: NDArray[Any]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """``values`` as floats, and where a value is no number: a text that reads as none (a
+    null or an empty text is NaN, a missing value; a text column's "1.5" is 1.5)."""
     try:
-        return values.astype(np.float64)
+        return values.astype(np.float64), np.zeros(values.shape, dtype=bool)
     except (TypeError, ValueError):
-        out = np.full(values.shape, np.nan)
+        out, bad = np.full(values.shape, np.nan), np.zeros(values.shape, dtype=bool)
         for idx, v in np.ndenumerate(values):
+            if v is None or (isinstance(v, str) and not v.strip()):
+                continue
             try:
                 out[idx] = float(v)
             except (TypeError, ValueError):
-                pass
-        return out
+                bad[idx] = True
+        return out, bad
+
+
+def _not_a_number(kind: str, v: Any) -> str:
+    return f"{kind} is {str(v)[:40]!r}, not a number; fix the log or the mapping's columns"
 
 
 def _natural_order(labels: NDArray[Any]) -> NDArray[Any]:
@@ -472,7 +482,11 @@ def _tidy_check(
             f"agents {shaped['agent'][g].tolist()} are not the log's {labels.tolist()} each once"
         ),
     )
-    u, y = _numbers(shaped["u"]), _numbers(shaped["y"])  # NaN where a field is no number
+    numbers = {c: _numbers(shaped[c]) for c in ("u", "y", "reference", "fault") if c in shaped}
+    for c, (_, bad) in numbers.items():  # a text that is no number, at its first step
+        col = shaped[c]
+        first(bad.any(axis=1), lambda g: _not_a_number(c, col[g][bad[g]][0]))  # noqa: B023
+    u, y = numbers["u"][0], numbers["y"][0]  # NaN where a field is missing
     first(
         ~(np.isfinite(u).all(axis=1) & np.isfinite(y).all(axis=1)),
         lambda g: (
@@ -498,10 +512,10 @@ def _tidy_check(
         g, msg = min(problems)
         n_ok = min(n_ok, g)
         err = LogError(f"{path}: step {k + g} at row {row0 + int(starts[g])}: {msg}")
-    ref = shaped.get("reference")
+    ref = numbers["reference"][0] if "reference" in numbers else None
     # the true fault: the user's own column may be absent (faulty alone), then NaN, so the
     # estimation metrics are left out rather than scored against zeros
-    fault = _numbers(shaped["fault"]) if "fault" in shaped else None
+    fault = numbers["fault"][0] if "fault" in numbers else None
     if fault is None and "faulty" in shaped:
         fault = np.full(shaped["faulty"].shape, np.nan)
     steps = [

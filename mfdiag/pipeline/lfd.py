@@ -402,7 +402,7 @@ def _calibrate(
         for j, g in enumerate(todo):
             part = range(j * n, (j + 1) * n)
             done[keys[g]] = (cal, err) if len(todo) == 1 else (cal.picked(part), err[part])
-        _remember({keys[g]: done[keys[g]] for g in todo}, n)
+        _remember({keys[g]: done[keys[g]] for g in todo})
     if systems == 1:
         return done[keys[0]]
     parts = [done[k] for k in keys]
@@ -429,13 +429,14 @@ def _system_key(
     return p, h.digest()
 
 
-def _remember(new: dict[tuple[LFDParams, bytes], tuple[LFDParams, Array]], n: int) -> None:
-    """Keep these systems' calibrations (``n`` agents each), the oldest let go beyond
-    ``SEEN_AGENTS`` agents."""
+def _remember(new: dict[tuple[LFDParams, bytes], tuple[LFDParams, Array]]) -> None:
+    """Keep these systems' calibrations, the oldest let go beyond ``SEEN_AGENTS`` agents
+    in all."""
     with _SEEN_LOCK:
         _SEEN.update(new)
-        while len(_SEEN) * n > SEEN_AGENTS and _SEEN:
-            del _SEEN[next(iter(_SEEN))]
+        agents = sum(len(err) for _, err in _SEEN.values())
+        while agents > SEEN_AGENTS:
+            agents -= len(_SEEN.pop(next(iter(_SEEN)))[1])
 
 
 def _joined(parts: Sequence[LFDParams]) -> LFDParams:
