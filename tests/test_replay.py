@@ -868,6 +868,26 @@ def test_users_own_truth_columns_are_scored(logdir: Path, full: dict, tmp_path: 
         assert f"row 300: {kind} is 'oops', not a number" in str(got.error)
 
 
+def test_a_csv_separated_by_semicolons_or_tabs(logdir: Path, tmp_path: Path) -> None:
+    """A CSV whose header has no comma but a semicolon or a tab is read with that separator
+    (as Excel writes it in many locales): the same diagnoses as the comma-separated file;
+    a decimal comma is then a number mfdiag cannot read, an error at its row."""
+    df = pd.read_parquet(logdir / "log.parquet", columns=["t_ns", "agent", "u", "y"])
+    got = {}
+    for name, sep in (("comma", ","), ("semicolon", ";"), ("tab", "\t")):
+        df.to_csv(tmp_path / f"{name}.csv", sep=sep, index=False)
+        res = replay(open_log(tmp_path / f"{name}.csv"), tmp_path / name)
+        assert res.error is None and res.steps == 400, name
+        got[name] = pd.read_parquet(tmp_path / name / "estimates.parquet")
+    for name in ("semicolon", "tab"):
+        pd.testing.assert_frame_equal(got[name], got["comma"])
+    euro = df.astype({"u": str})
+    euro["u"] = euro["u"].str.replace(".", ",", regex=False)
+    euro.to_csv(tmp_path / "euro.csv", sep=";", index=False)
+    res = replay(open_log(tmp_path / "euro.csv"), tmp_path / "euro")
+    assert res.error is not None and "row 0: u is '0,0', not a number" in str(res.error)
+
+
 def test_csv_topology_files(logdir: Path, full: dict, tmp_path: Path) -> None:
     """--topology as CSV: an edge list under a header, or an adjacency matrix; the paper's
     graph either way replays exactly as the log's own topology."""

@@ -62,7 +62,9 @@ def open_tidy(path: Path, kind: Literal["parquet", "csv"], mapping: Mapping) -> 
             # and say at the end that the log was cut inside a row (never a short number)
             whole_to = _last_newline(path, total)
             reader = pcsv.open_csv(
-                _Prefix(path, whole_to), read_options=pcsv.ReadOptions(block_size=CSV_BLOCK)
+                _Prefix(path, whole_to),
+                read_options=pcsv.ReadOptions(block_size=CSV_BLOCK),
+                parse_options=pcsv.ParseOptions(delimiter=_delimiter(path)),
             )
             schema = reader.schema
             raw_meta = None
@@ -320,6 +322,18 @@ def _tidy_steps(
             if cut_at is not None:
                 raise _cut(path, cut_at, k)
             return
+
+
+def _delimiter(path: Path) -> str:
+    """The CSV's field separator: a comma, unless its header line holds none and a
+    semicolon or a tab (the header names the columns, so it has one between each)."""
+    with open(path, "rb") as fh:
+        header = fh.readline(65536)
+    if b"," not in header:
+        for sep in (b";", b"\t"):
+            if sep in header:
+                return sep.decode()
+    return ","
 
 
 def _last_newline(path: Path, size: int) -> int:
