@@ -129,6 +129,10 @@ def test_calibrations_remembered_are_bounded(runs: list, monkeypatch: pytest.Mon
     monkeypatch.setattr(lfd, "SEEN_AGENTS", 2)
     calibrate([(runs[4][0][:150, 1:2], runs[4][1][:150, 1:2])], p)
     assert [len(c.structure) for c, _ in lfd._SEEN.values()] == [1, 1]
+    u, y = runs[0][0][:250], runs[0][1][:250]  # the same bytes end to end, other runs
+    keys = [lfd._system_key(p, [(u[:cut], y[:cut]), (u[cut:], y[cut:])], zero, slice(0, 3))
+            for cut in (100, 150)]  # fmt: skip
+    assert keys[0] != keys[1]
 
 
 def test_monitor_runs_equal_monitors_alone(runs: list) -> None:

@@ -421,11 +421,13 @@ def _system_key(
     p: LFDParams, runs: Sequence[tuple[Array, Array]], delay: NDArray[np.int64], cols: slice
 ) -> tuple[LFDParams, bytes]:
     """The settings and a digest (BLAKE2b) of one system's data: its columns ``cols`` of
-    every run's u and y, and its delays."""
+    every run's u and y (with the runs' lengths and types), and its delays."""
     h = hashlib.blake2b(delay[cols].tobytes(), digest_size=32)
     for u, y in runs:
-        h.update(np.ascontiguousarray(u[:, cols]).data)
-        h.update(np.ascontiguousarray(y[:, cols]).data)
+        us, ys = np.ascontiguousarray(u[:, cols]), np.ascontiguousarray(y[:, cols])
+        h.update(repr((us.shape, us.dtype.str, ys.dtype.str)).encode())
+        h.update(us.data)
+        h.update(ys.data)
     return p, h.digest()
 
 
