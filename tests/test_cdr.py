@@ -248,6 +248,37 @@ def test_encoder_writes_mcap_ros2s_bytes() -> None:
             assert encoder(fields)(msg) == theirs(plain)
 
 
+def test_many_messages_encode_as_each_alone() -> None:
+    """``Encoder.many``: a block of messages, each field's values as a column, gives each
+    message's bytes as mcap-ros2-support writes it alone, for every alignment (mixed
+    sizes, sequences of 0, 1 and 5, before and after scalars)."""
+    from mcap_ros2._dynamic import serialize_dynamic
+
+    fields = (("uint8", "a"), ("float64[]", "b"), ("int16", "c"), ("float32[]", "d"),
+              ("bool", "e"), ("int32[]", "f"), ("uint64", "g"), ("bool[]", "h"),
+              ("float64", "i"))  # fmt: skip
+    name = "mfdiag/msg/Mixed"
+    theirs = serialize_dynamic(name, ros2msg(fields).decode())[name]
+    rng = np.random.default_rng(2)
+    m = 7
+    for n in (0, 1, 5):
+        cols: dict[str, Any] = {}
+        for kind, field in fields:
+            code = kind.removesuffix("[]")
+            shape = (m, n) if kind.endswith("[]") else (m,)
+            if code == "bool":
+                cols[field] = rng.random(shape) < 0.5
+            elif code.startswith(("uint", "int")):
+                cols[field] = rng.integers(0, 100, shape)
+            else:
+                v = rng.normal(size=shape)
+                cols[field] = v.astype(np.float32).astype(float) if code == "float32" else v
+        got = encoder(fields).many(cols)
+        for j in range(m):
+            plain = {f: cols[f][j].tolist() for _, f in fields}
+            assert got[j] == theirs(plain) == encoder(fields)({f: cols[f][j] for _, f in fields})
+
+
 def test_cdr_log_replays_to_the_json_logs_diagnoses(tmp_path: Path) -> None:
     """A log written as CDR holds the very doubles of the JSON log: replay gives the same
     estimates, alarms and metrics, bit for bit; and it is smaller."""

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Decoder", "Encapsulation", "compile_decoder", "encoder"]
+__all__ = ["Decoder", "Encapsulation", "Encoder", "compile_decoder", "encoder"]
 
 #: primitive type -> (numpy dtype code without byte order, size in bytes)
 PRIMITIVES = {
@@ -317,34 +317,73 @@ def compile_decoder(name: str, text: str) -> Decoder | None:
         return None
 
 
-def encoder(fields: Sequence[tuple[str, str]]) -> Callable[[dict[str, Any]], bytes]:
-    """A function ``dict -> bytes``: little-endian CDR of a flat message whose fields are
-    ``(type, name)``, a type a primitive number (a Python number) or a sequence of them
-    (``float64[]``: a numpy array or a list), as ``mcap-ros2-support`` would write it (a
-    test compares the bytes)."""
-    plan = []
-    for kind, name in fields:
-        base = kind.removesuffix("[]")
-        code, size = PRIMITIVES[base]
-        plan.append((name, kind.endswith("[]"), np.dtype("<" + code), size))
+class Encoder:
+    """Little-endian CDR of a flat message whose fields are ``(type, name)``, a type a
+    primitive number or a sequence of them (``float64[]``), as ``mcap-ros2-support`` would
+    write it (a test compares the bytes). Called on a message (a dict: numbers, and numpy
+    arrays or lists), its bytes; :meth:`many` gives many messages' at once. Both put the
+    values where :meth:`_layout` says."""
 
-    def encode(msg: dict[str, Any]) -> bytes:
+    def __init__(self, fields: Sequence[tuple[str, str]]) -> None:
+        self.plan = []
+        for kind, name in fields:
+            code, _ = PRIMITIVES[kind.removesuffix("[]")]
+            dtype = np.dtype("<" + code)
+            pack = struct.Struct("<" + ("I" if kind.endswith("[]") else _STRUCT[code])).pack
+            self.plan.append((name, kind.endswith("[]"), dtype, pack))
+        self._layouts: dict[tuple[int, ...], list[tuple[int, int, int, bytes, bytes]]] = {}
+
+    def _layout(self, lengths: tuple[int, ...]) -> list[tuple[int, int, int, bytes, bytes]]:
+        """Each field's place in a message whose sequences have these lengths: its
+        length's offset (-1 for a number), its values' offset and count, and the padding
+        before each. Each value is aligned to its size after the 4-byte encapsulation
+        header, as it is read (an empty sequence's values are not)."""
+        got = self._layouts.get(lengths)
+        if got is None:
+            off, got, counts = 4, [], iter(lengths)
+            for _, seq, dtype, _ in self.plan:
+                at_len, count, pad = -1, 1, b""
+                if seq:
+                    at_len = _align(off, 4)
+                    pad, off, count = bytes(at_len - off), at_len + 4, next(counts)
+                at = _align(off, dtype.itemsize) if count else off
+                got.append((at_len, at, count, pad, bytes(at - off)))
+                off = at + count * dtype.itemsize
+            self._layouts[lengths] = got
+        return got
+
+    def __call__(self, msg: dict[str, Any]) -> bytes:
+        places = self._layout(tuple(len(msg[name]) for name, seq, *_ in self.plan if seq))
         parts = [b"\x00\x01\x00\x00"]
-        off = 4
-
-        def put(data: bytes, size: int) -> None:  # ``data`` aligned to ``size``, as read
-            nonlocal off
-            start = _align(off, size)
-            parts.append(b"\x00" * (start - off) + data)
-            off = start + len(data)
-
-        for name, seq, dtype, size in plan:
+        for (name, seq, dtype, pack), place in zip(self.plan, places, strict=True):
+            v, (_, _, count, pad, pad_data) = msg[name], place
             if seq:
-                arr = np.asarray(msg[name]).astype(dtype, copy=False)
-                put(struct.pack("<I", len(arr)), 4)
-                put(arr.tobytes(), size if len(arr) else 1)  # an empty one is not aligned
-            else:
-                put(struct.pack("<" + _STRUCT[dtype.str[1:]], msg[name]), size)
+                data = np.asarray(v).astype(dtype, copy=False).tobytes()
+                parts += (pad, pack(count), pad_data, data)
+            else:  # a numpy number as the Python one (struct takes no numpy bool)
+                parts += (pad_data, pack(v.item() if isinstance(v, np.generic) else v))
         return b"".join(parts)
 
-    return encode
+    def many(self, columns: dict[str, Any]) -> list[bytes]:
+        """The bytes of m messages from each field's values in them: a number's ``(m,)``,
+        a sequence's ``(m, L)``, of one length L in every message."""
+        m = len(columns[self.plan[0][0]])
+        cols = [np.asarray(columns[name]).reshape(m, -1) for name, *_ in self.plan]
+        places = self._layout(
+            tuple(c.shape[1] for c, p in zip(cols, self.plan, strict=True) if p[1])
+        )
+        _, last, count, _, _ = places[-1]
+        buf = np.zeros((m, last + count * self.plan[-1][2].itemsize), dtype=np.uint8)
+        buf[:, 1] = 1  # plain CDR, little-endian
+        for c, (_, _, dtype, _), (at_len, at, count, _, _) in zip(
+            cols, self.plan, places, strict=True
+        ):
+            if at_len >= 0:
+                buf[:, at_len : at_len + 4].view("<u4")[:] = count
+            buf[:, at : at + count * dtype.itemsize].view(dtype)[:] = c
+        return [row.tobytes() for row in buf]
+
+
+def encoder(fields: Sequence[tuple[str, str]]) -> Encoder:
+    """The :class:`Encoder` of a flat message of these ``(type, name)`` fields."""
+    return Encoder(fields)

@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mfdiag import __version__
+from mfdiag.logs.cdr import Encoder
 from mfdiag.logs.records import METADATA_NAME, PROFILE, dump_message, json_array, topic_format
 
 Array = NDArray[np.float64]
@@ -220,10 +221,19 @@ class DiagnosisWriter:
         res, est = np.ascontiguousarray(b["residual"]), np.ascontiguousarray(b["fault_estimate"])
         al = np.ascontiguousarray(alarm)
         dumps, add, diag = self._dump_diag, self.mcap.add_message, self.diag_ch
+        # CDR: the block's messages encoded at once. JSON: each as it is added (orjson's
+        # bytes hold about 4 kB each, so a block's 21,845 at N = 3 would hold 90 MB)
+        data = None
+        if isinstance(dumps, Encoder):
+            cols = {"k": b["k"], "residual": res, "threshold": b["threshold"], "alarm": al,
+                    "fault_estimate": est, "ready": b["ready"]}  # fmt: skip
+            data = dumps.many(cols)
         for i in range(m):
-            msg = {"k": ks[i], "residual": res[i], "threshold": thr[i], "alarm": al[i],
-                   "fault_estimate": est[i], "ready": rdy[i]}  # fmt: skip
-            add(diag, ts[i], dumps(msg), ts[i], ks[i])  # sequence = k
+            msg = data[i] if data is not None else dumps(
+                {"k": ks[i], "residual": res[i], "threshold": thr[i], "alarm": al[i],
+                 "fault_estimate": est[i], "ready": rdy[i]}
+            )  # fmt: skip
+            add(diag, ts[i], msg, ts[i], ks[i])  # sequence = k
             for log in logs.get(i, ()):
                 self.mcap.add_message(self.alarm_ch, ts[i], dump_message(log), ts[i], ks[i])
 
