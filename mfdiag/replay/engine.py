@@ -518,7 +518,8 @@ def replay_many(
 
     Where the detector and estimator treat each agent alone (:func:`lanes`: they read no
     graph), runs with the same number of agents and steps are diagnosed side by side by one
-    monitor (its ``runs``), a step of all of them at a time: the cost of a step barely grows
+    monitor (its ``runs``), a step of all of them at a time (LFD: the whole run in one
+    compiled call, :meth:`Monitor.run`): the cost of a step barely grows
     with the number of agents, so many short runs (a dataset's scenarios) go many times
     faster than one by one. The steps of up to ``LANES`` runs are held in memory until they
     are done, so this is for short runs; a run whose log is damaged, whose calibration
