@@ -221,6 +221,31 @@ def test_version_and_python_m() -> None:
     assert res.returncode == 0 and res.stdout.strip() == f"mfdiag {__version__}"
 
 
+@pytest.mark.parametrize("where", ["typer", "before"])
+def test_an_interrupt_no_command_caught_is_one_line(where: str) -> None:
+    """A Ctrl-C or SIGTERM that lands before a command's own handler (typer ends it with a
+    silent exit 130) or before typer runs at all (it had printed a traceback) ends with one
+    line and exit 130."""
+    import subprocess
+    import sys
+
+    code = f"""
+import typer
+import mfdiag.cli as cli
+def stop():
+    raise KeyboardInterrupt
+if {where!r} == "typer":
+    cli.app = typer.Typer()
+    cli.app.command()(stop)
+else:
+    cli.app = stop
+cli.main()
+"""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 130
+    assert res.stderr.strip() == "mfdiag: interrupted; rerun the command"
+
+
 def test_the_cli_loads_no_heavy_library_until_a_command_needs_it() -> None:
     """`import mfdiag.cli` (every command's start, --help's whole work) loads neither scipy
     (with the first graph), pyarrow, pandas nor numba (with the first LFD monitor)."""

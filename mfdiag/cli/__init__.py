@@ -11,6 +11,7 @@ from typing import Any
 
 from mfdiag.cli import data, run, study  # noqa: F401 - each registers its commands
 from mfdiag.cli._app import app
+from mfdiag.exits import EXIT_INTERRUPTED
 
 __all__ = ["app", "main"]
 
@@ -52,8 +53,20 @@ def main() -> None:
     try:
         app()
     except SystemExit as exc:
+        # typer ends an interrupt no command caught (one before the command began, or in
+        # a command that does not catch it) with a silent 130; the commands that catch it
+        # say theirs (an Exit raised from None)
+        if isinstance(getattr(exc.__context__, "__cause__", None), KeyboardInterrupt):
+            _interrupted()
         _exit(exc.code)
+    except KeyboardInterrupt:  # before typer itself ran
+        _interrupted()
+        _exit(EXIT_INTERRUPTED)
     _exit(0)
+
+
+def _interrupted() -> None:
+    print("mfdiag: interrupted; rerun the command", file=sys.stderr)
 
 
 def _exit(code: object) -> None:
