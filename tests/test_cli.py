@@ -246,6 +246,34 @@ cli.main()
     assert res.stderr.strip() == "mfdiag: interrupted; rerun the command"
 
 
+@pytest.mark.parametrize(
+    ("args", "where"),
+    [
+        (["tune", "--budget", "2", "--quiet"], "mfdiag.tune.tune"),
+        (["tune", "--budget", "2", "--quiet"], "mfdiag.tune.write_outputs"),
+        (["reproduce"], "mfdiag.reproduce.reproduce"),
+        (["reproduce"], "mfdiag.reproduce.write_figures"),
+        (["reproduce", "--tuned"], "mfdiag.reproduce.reproduce_tuned"),
+        (["reproduce", "--fair"], "mfdiag.fair.reproduce_fair"),
+    ],
+)
+def test_tune_and_reproduce_say_what_an_interrupt_left(
+    args: list[str], where: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Ctrl-C while tuning or reproducing: one line, exit 130, saying that nothing was
+    written, or, while writing, that the directory needs a rerun."""
+
+    def stop(*_: object, **__: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(where, stop)
+    got, _, err = run(*args, "--out", str(tmp_path / "o"))
+    writing = where.rsplit(".", 1)[1].startswith("write")
+    said = f"while writing {tmp_path / 'o'}: rerun for every file" if writing else "nothing written"
+    assert got == 130 and err.strip().endswith(f"interrupted; {said}"), err
+    assert writing or not (tmp_path / "o").exists()
+
+
 def test_the_cli_loads_no_heavy_library_until_a_command_needs_it() -> None:
     """`import mfdiag.cli` (every command's start, --help's whole work) loads neither scipy
     (with the first graph), pyarrow, pandas nor numba (with the first LFD monitor)."""

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -77,7 +79,8 @@ def reproduce(
         from mfdiag.params import write_params
 
         try:
-            comparison, best, runs = reproduce_tuned(method, budget or 200, seed)
+            with _interruptible("reproduce", "nothing written"):
+                comparison, best, runs = reproduce_tuned(method, budget or 200, seed)
         except ValueError as exc:
             raise _fail("reproduce", str(exc)) from None
         out.mkdir(parents=True, exist_ok=True)
@@ -101,10 +104,12 @@ def reproduce(
             typer.echo(f"\nwrote {out / 'table1-tuned.json'} and {out / 'tuned-params.toml'}")
         return
     p = _params("reproduce", params)
-    rep = reproduce(p.apply(Scenario.paper()), p.monitor)
+    with _interruptible("reproduce", "nothing written"):
+        rep = reproduce(p.apply(Scenario.paper()), p.monitor)
     try:
-        path = write_table(rep.table, out)
-        figs = write_figures(rep, out, fmt)
+        with _interruptible("reproduce", f"while writing {out}: rerun for every file"):
+            path = write_table(rep.table, out)
+            figs = write_figures(rep, out, fmt)
     except OSError as exc:
         raise _fail(
             "reproduce", f"cannot write to {out}: {exc.strerror or exc}; choose another --out"
@@ -157,7 +162,10 @@ def tune(
     workers = _workers(workers)
     train_runs = _suite_runs("tune", train) if train is not None else None
     try:
-        with _runs_progress("tune", quiet or as_json) as tick:
+        with (
+            _interruptible("tune", "nothing written"),
+            _runs_progress("tune", quiet or as_json) as tick,
+        ):
             result = run_tune(target, sc, base=base, budget=budget, seed=seed, workers=workers,
                               method=method, train=train_runs, progress=tick)  # fmt: skip
         extra: dict[str, Any] = {}
@@ -166,11 +174,13 @@ def tune(
             extra["train"] = str(train) if train is not None else f"scenario {scenario}"
         if test is not None:
             test_runs = _suite_runs("tune", test, result.params)
-            extra["test_objective"] = total_objective(result.target, test_runs, result.params)
+            with _interruptible("tune", "nothing written"):
+                extra["test_objective"] = total_objective(result.target, test_runs, result.params)
             extra["test"] = str(test)
     except ValueError as exc:
         raise _fail("tune", str(exc)) from None
-    paths = write_outputs(result, out, extra)
+    with _interruptible("tune", f"while writing {out}: rerun for every file"):
+        paths = write_outputs(result, out, extra)
     s = {**result.summary(), **extra}
     if as_json:
         sys.stdout.write(json.dumps({**s, "history": result.history}, indent=2) + "\n")
@@ -185,6 +195,15 @@ def tune(
         if "test_objective" in s:
             typer.echo(f"  out of sample ({test}): Σ|error| {s['test_objective']:.6g}")
         typer.echo(f"wrote {', '.join(str(p) for p in paths)}")
+
+
+@contextmanager
+def _interruptible(command: str, what: str) -> Iterator[None]:
+    """A Ctrl-C or SIGTERM in the block: one line saying ``what`` of the outputs, exit 130."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        raise _fail(command, f"interrupted; {what}", EXIT_INTERRUPTED) from None
 
 
 def _suite_runs(command: str, path: Path, params: Any = None) -> list[Any]:
@@ -345,7 +364,8 @@ def _reproduce_fair(out: Path, as_json: bool, budget: int) -> None:
     from mfdiag.fair import format_fair, reproduce_fair
 
     try:
-        table = reproduce_fair(budget=budget, workers=_workers(0))
+        with _interruptible("reproduce", "nothing written"):
+            table = reproduce_fair(budget=budget, workers=_workers(0))
     except ValueError as exc:
         raise _fail("reproduce", str(exc)) from None
     out.mkdir(parents=True, exist_ok=True)
