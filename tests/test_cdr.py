@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from test_ros2 import TIME  # std_msgs/Header and builtin_interfaces/Time
 
-from mfdiag.logs.cdr import compile_decoder, encoder
+from mfdiag.logs.cdr import Encoder, compile_decoder
 from mfdiag.logs.records import IO_FIELDS, TRUTH_FIELDS, ros2msg
 
 RICH = (
@@ -245,7 +245,7 @@ def test_encoder_writes_mcap_ros2s_bytes() -> None:
                 else:
                     msg[field] = 7 if kind.startswith("int") else float(rng.normal())
             plain = {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in msg.items()}
-            assert encoder(fields)(msg) == theirs(plain)
+            assert Encoder(fields)(msg) == theirs(plain)
 
 
 def test_many_messages_encode_as_each_alone() -> None:
@@ -273,10 +273,10 @@ def test_many_messages_encode_as_each_alone() -> None:
             else:
                 v = rng.normal(size=shape)
                 cols[field] = v.astype(np.float32).astype(float) if code == "float32" else v
-        got = encoder(fields).many(cols)
+        got = Encoder(fields).many(cols)
         for j in range(m):
             plain = {f: cols[f][j].tolist() for _, f in fields}
-            assert got[j] == theirs(plain) == encoder(fields)({f: cols[f][j] for _, f in fields})
+            assert got[j] == theirs(plain) == Encoder(fields)({f: cols[f][j] for _, f in fields})
 
 
 def test_cdr_log_replays_to_the_json_logs_diagnoses(tmp_path: Path) -> None:
@@ -409,7 +409,7 @@ def test_an_xcdr2_log_is_exit_3_naming_it(tmp_path: Path) -> None:
     from mfdiag.cli import app
 
     fields = (("float64[]", "u"), ("float64[]", "y"))
-    plain = encoder(fields)
+    plain = Encoder(fields)
     with open(tmp_path / "x.mcap", "wb") as f:
         w = Writer(f)
         w.start()

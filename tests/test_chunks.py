@@ -298,11 +298,11 @@ def test_damaged_order_at_every_chunk_boundary(
 
 def _cdr(kind: str) -> Callable[[bytes], bytes]:
     """A change to one CDR io message (k, u[], y[], reference) of an mfdiag log."""
-    from mfdiag.logs.cdr import compile_decoder, encoder
+    from mfdiag.logs.cdr import Encoder, compile_decoder
     from mfdiag.logs.records import IO_FIELDS, ros2msg
 
     decode = compile_decoder("mfdiag/msg/Io", ros2msg(IO_FIELDS).decode())
-    encode = encoder(IO_FIELDS)
+    encode = Encoder(IO_FIELDS)
     assert decode is not None
 
     def edit(data: bytes) -> bytes:

@@ -695,7 +695,7 @@ def test_a_whole_run_at_once_is_the_run_step_by_step(ring_calibration: LFDParams
 
 def test_commands_load_numba_without_scipy_linalg(tmp_path: Path) -> None:
     """numba imports scipy.linalg as it loads, only to see whether BLAS is there for np.dot
-    in compiled code (0.15-0.2 s); mfdiag's commands (``mfdiag.cli.main``) let that import
+    in compiled code (about 0.12 s); mfdiag's commands (``mfdiag.cli.main``) let that import
     fail, so a replay's process has none, and scipy.linalg (the Kalman filter's) imports
     afterwards as usual; as a library, numba keeps its check and its np.dot."""
     log = tmp_path / "log"

@@ -651,7 +651,7 @@ def _truth_numbers(v: list[Any] | np.ndarray) -> NDArray[np.float64]:
             raise TypeError
     elif arr.dtype.kind not in "biuf":
         raise TypeError
-    return arr.astype(np.float64)
+    return arr.astype(np.float64, copy=False)
 
 
 def _stack(values: list[Any], idx: list[int], agents: slice | int | None, rows: int,

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Decoder", "Encapsulation", "Encoder", "compile_decoder", "encoder"]
+__all__ = ["Decoder", "Encapsulation", "Encoder", "compile_decoder"]
 
 #: primitive type -> (numpy dtype code without byte order, size in bytes)
 PRIMITIVES = {
@@ -382,8 +382,3 @@ class Encoder:
                 buf[:, at_len : at_len + 4].view("<u4")[:] = count
             buf[:, at : at + count * dtype.itemsize].view(dtype)[:] = c
         return [row.tobytes() for row in buf]
-
-
-def encoder(fields: Sequence[tuple[str, str]]) -> Encoder:
-    """The :class:`Encoder` of a flat message of these ``(type, name)`` fields."""
-    return Encoder(fields)

@@ -128,10 +128,10 @@ def topic_format(
     check_encoding(encoding)
     schema_enc, msg_enc = LOG_ENCODINGS[encoding]
     if encoding == "cdr":
-        from mfdiag.logs.cdr import encoder
+        from mfdiag.logs.cdr import Encoder
 
         pkg, _, msg = schema["title"].partition(".")
-        return (f"{pkg}/msg/{msg}", schema_enc, ros2msg(fields)), msg_enc, encoder(fields)
+        return (f"{pkg}/msg/{msg}", schema_enc, ros2msg(fields)), msg_enc, Encoder(fields)
     return (schema["title"], schema_enc, json.dumps(schema).encode()), msg_enc, dump_message
 
 

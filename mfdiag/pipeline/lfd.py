@@ -690,10 +690,10 @@ class LFDState:
 
 
 #: whether numba, as it loads, may import scipy.linalg: its check that BLAS is there for
-#: np.dot and np.linalg in compiled code (``numba.np.arraymath._check_blas``), 0.15-0.2 s
-#: of every process. LFD's kernels use neither. mfdiag's commands set it False
-#: (``mfdiag.cli.main``): their processes compile nothing else. In a library user's
-#: process numba keeps its check, and so its np.dot.
+#: np.dot and np.linalg in compiled code (``numba.np.arraymath._check_blas``), about
+#: 0.12 s of every process (docs/methods.md). LFD's kernels use neither. mfdiag's
+#: commands set it False (``mfdiag.cli.main``): their processes compile nothing else. In a
+#: library user's process numba keeps its check, and so its np.dot.
 NUMBA_BLAS = True
 
 

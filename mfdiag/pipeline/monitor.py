@@ -229,7 +229,7 @@ class Monitor:
         prev = u_k[-2] if len(u_k) > 1 else np.zeros(u_k.shape[1])
         self._u_prev, self._du_prev, self._k = u_k[-1], u_k[-1] - prev, len(u_k)
         threshold = np.full(len(u_k), det.threshold, dtype=np.float64)
-        ready = np.broadcast_to(det.ready, (len(u_k),)).copy()
+        ready = np.asarray(det.ready, dtype=bool)  # (n_steps,), as the method's run stacks it
         return MonitorTrace(det.residual, threshold, det.alarm, self._est.read(out), ready)
 
 
