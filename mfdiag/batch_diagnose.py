@@ -36,7 +36,7 @@ from mfdiag.datasets.generate import (
     task_of,
 )
 from mfdiag.logs import Source
-from mfdiag.pipeline import lfd
+from mfdiag.pipeline.registry import loads
 from mfdiag.replay.engine import ReplayOptions, Run, replay_runs
 from mfdiag.replay.outputs import ESTIMATE_DICTIONARY, Block, estimate_columns
 
@@ -210,9 +210,11 @@ def diagnose_dataset(
                   key=lambda i: -int(files[i]["rows"]))  # fmt: skip
     jobs = [(dataset, files[i], spec_dict, params[i], opts, out) for i in todo]
     done = len(files) - len(jobs)
-    preload: tuple[Any, ...] = PRELOAD
-    if "lfd" in (opts.detector, opts.estimator):  # its kernels loaded once, before the fork
-        preload = (*preload, lfd.preload)
+    # the methods' compiled code loaded once, before the fork (LFD's kernels)
+    preload: tuple[str | Callable[[], object], ...] = (
+        *PRELOAD,
+        *loads([("detector", opts.detector), ("estimator", opts.estimator)]),
+    )
     for _ in run_jobs(run_file, jobs, workers, client, preload=preload):
         done += 1
         if on_task is not None:

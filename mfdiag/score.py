@@ -29,7 +29,7 @@ from mfdiag._io import atomic, write_text
 from mfdiag.datasets.faults import Fault
 from mfdiag.datasets.scenario import Scenario, closed_loop, simulate
 from mfdiag.pipeline.monitor import DetectorName, EstimatorName, MonitorParams
-from mfdiag.pipeline.registry import names, rank
+from mfdiag.pipeline.registry import loads, names, rank
 
 __all__ = ["METHODS", "SuiteScenario", "format_markdown", "load_suite", "score", "write_chart"]
 
@@ -213,10 +213,10 @@ def _ordered(
     """``fn(*job)`` of every job in order (:func:`mfdiag._proc.run_jobs`); ``progress``
     as each finishes: (jobs done - 1, jobs, its label)."""
     from mfdiag._proc import run_jobs
-    from mfdiag.pipeline import lfd
 
+    preload = loads(x for d, e in RUNS for x in (("detector", d), ("estimator", e)))
     out: list[Any] = [None] * len(jobs)
-    for done, (i, result) in enumerate(run_jobs(fn, jobs, workers, preload=(lfd.preload,))):
+    for done, (i, result) in enumerate(run_jobs(fn, jobs, workers, preload=preload)):
         out[i] = result
         if progress is not None:
             progress(done, len(jobs), labels[i] if labels else "")

@@ -177,6 +177,17 @@ def test_every_registered_method_is_in_the_battery():
     assert {"detector:kf", "estimator:kf", "detector:lfd", "controller:mfac"} <= names
 
 
+def test_the_loads_a_pool_parent_calls_come_from_the_registry_once_each():
+    """LFD's detector and estimator share one load (its compiled kernels); the methods of
+    plain numpy declare none."""
+    from mfdiag.pipeline import lfd
+    from mfdiag.pipeline.registry import loads
+
+    assert loads([("detector", "lfd"), ("estimator", "lfd")]) == (lfd.preload,)
+    assert loads([("detector", "kf"), ("estimator", "mf-dfosme")]) == ()
+    assert loads([("detector", "mf-dsmo"), ("estimator", "lfd")]) == (lfd.preload,)
+
+
 def _per_agent(out: Any) -> np.ndarray:
     """Stack every per-agent field of a result (or the array itself) into (fields, N)."""
     if is_dataclass(out):

@@ -944,7 +944,7 @@ def _common() -> dict[str, Any]:
 
     return dict(tables=("lfd",), params=(LFDParams,), init=init, step=step, uses_graph=False,
                 uses_theta=False, init_lanes=init_lanes, calibrated=lambda p: p[0].calibrated,
-                run=run, restart=restart, silence=silence,
+                run=run, restart=restart, silence=silence, load=preload,
                 per_step=False, equations="(L1)-(L7), docs/methods.md")  # fmt: skip
 
 

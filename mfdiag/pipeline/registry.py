@@ -26,7 +26,7 @@ from __future__ import annotations
 import importlib
 import math
 import pkgutil
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, fields, is_dataclass
 from functools import cache
 from typing import Any, Literal
@@ -44,6 +44,7 @@ __all__ = [
     "Uncalibrable",
     "describe",
     "get",
+    "loads",
     "methods",
     "names",
     "rank",
@@ -172,6 +173,10 @@ class Method:
     their lags emptied, each ready again once refilled after it is back, its readiness then
     per agent in ``Detection.ready``; None: the method runs on the silent agents' last
     values (their outputs are not diagnosed)."""
+    load: Callable[[], None] | None = None
+    """What the method loads at its first use (compiled code), called ahead: by a process
+    pool's parent before it forks, so that its workers inherit it (:func:`loads`); None:
+    nothing slow to load."""
 
     def __post_init__(self) -> None:
         if self.role not in ROLES:
@@ -233,6 +238,12 @@ def methods(role: Role | None = None) -> tuple[Method, ...]:
 
 def names(role: Role) -> tuple[str, ...]:
     return tuple(m.name for m in methods(role))
+
+
+def loads(chosen: Iterable[tuple[Role, str]]) -> tuple[Callable[[], None], ...]:
+    """The distinct :attr:`Method.load` of the chosen (role, name) methods, in their order."""
+    found = (get(role, name).load for role, name in chosen)
+    return tuple(dict.fromkeys(f for f in found if f is not None))
 
 
 def describe() -> list[dict[str, Any]]:
