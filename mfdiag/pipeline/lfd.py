@@ -770,6 +770,12 @@ def _set(s: LFDState, c: LFDParams, ready_from: int) -> None:
     ))  # fmt: skip
 
 
+def _warm_needs(p: LFDParams, held: int) -> int:
+    """The samples of the current stretch that end the online warm-up, ``held`` samples
+    being kept from stretches before a gap: ``warmup`` in all, ``MIN_SAMPLES`` in this one."""
+    return max(p.warmup - held, MIN_SAMPLES)
+
+
 def lfd_step(p: LFDParams, s: LFDState, u: Array, y: Array) -> tuple[LFDState, LFDResult]:
     """Feed u(k), y(k); the result holds the decision and F̂(k)."""
     if p is not s.source and p != s.source:
@@ -781,8 +787,7 @@ def lfd_step(p: LFDParams, s: LFDState, u: Array, y: Array) -> tuple[LFDState, L
     warming = s.calibration is None  # calibrating online: no sample of it is diagnosed
     if warming and k >= p.skip and k >= s.warm_from:
         s.warm.append((u, y))
-        held = sum(len(us) for us, _ in s.warm_runs)
-        if len(s.warm) + held >= p.warmup and len(s.warm) >= MIN_SAMPLES:
+        if len(s.warm) >= _warm_needs(p, sum(len(us) for us, _ in s.warm_runs)):
             runs = [*s.warm_runs, _stretch(s.warm)]
             s.warm, s.warm_runs = [], []
             # ready from k + 1 (an online calibration has no input delay)
@@ -813,7 +818,7 @@ def lfd_run(p: LFDParams, s: LFDState, u: Array, y: Array) -> tuple[LFDState, LF
     y = np.ascontiguousarray(y, dtype=np.float64)
     n_steps = len(u)
     if s.calibration is None:  # lfd_step calibrates at the step whose sample ends the warm-up
-        end = p.skip + max(p.warmup, MIN_SAMPLES) - 1
+        end = p.skip + _warm_needs(p, 0) - 1
         if end >= n_steps:
             return None
         warm = (u[p.skip : end + 1].copy(), y[p.skip : end + 1].copy())
