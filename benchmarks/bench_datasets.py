@@ -38,6 +38,19 @@ noise_std = [0.0, 0.01]
 """
 
 
+def bytecode() -> None:
+    """Compile mfdiag's modules to bytecode, as ``pip install .`` and any first import do,
+    so that timed processes run as a user's do. An editable install on a machine that
+    sets PYTHONDONTWRITEBYTECODE (as this project's development machines do) keeps none,
+    and every process then compiles each module it imports from source (about 0.1 s a
+    command)."""
+    import compileall
+
+    import mfdiag
+
+    compileall.compile_dir(Path(mfdiag.__file__).parent, quiet=1)
+
+
 def same_tree(a: Path, b: Path) -> bool:
     fa = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
     fb = sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())

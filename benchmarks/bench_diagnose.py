@@ -15,6 +15,9 @@ one after the other, ``--repeat`` times (output directories removed before each 
 the ratio of throughputs is taken pair by pair and its median and range printed, with the
 median wall times.
 
+mfdiag's modules are compiled to bytecode first (``bench_datasets.bytecode``), as a user's
+``pip install`` does.
+
 Run: python benchmarks/bench_diagnose.py [--scenarios 1080] [--replay-steps 100000]
 [--repeat 5]. Prints figures; asserts nothing.
 """
@@ -32,7 +35,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_datasets import grid_text, same_tree
+from bench_datasets import bytecode, grid_text, same_tree
 
 MFDIAG = [sys.executable, "-m", "mfdiag"]
 #: the general case: as many scenarios, one fault, each with its own seed (so its own
@@ -79,6 +82,7 @@ def main() -> None:
     ap.add_argument("--replay-steps", type=int, default=100_000)
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
+    bytecode()
     cores = os.cpu_count() or 1
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)

@@ -126,6 +126,10 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, default=Path(".bench-cache"))
     ap.add_argument("--quick", action="store_true", help="small logs only")
     args = ap.parse_args()
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_datasets import bytecode
+
+    bytecode()  # as a user's pip install: no process compiles mfdiag's modules from source
     args.cache.mkdir(exist_ok=True)
     cases = QUICK if args.quick else CASES
     logs = {name: make_log(args.cache, n, k) for name, (n, k) in cases.items()}

@@ -1082,3 +1082,47 @@ def test_parquet_reader_memory_does_not_grow_with_the_log(tmp_path: Path) -> Non
 
     small, large = peak(4), peak(24)
     assert large < 1.5 * small, (small, large)
+
+
+def _blocks(n: int, rows: int, count: int) -> list[dict[str, np.ndarray]]:
+    """Blocks as a replay hands them to its writer; with four or more, the fourth with muted
+    and silent samples and the sixth with an array that is not C-contiguous."""
+    rng = np.random.default_rng(3)
+    out = []
+    for i in range(count):
+        k = np.arange(i * rows, (i + 1) * rows, dtype=np.int64)
+        out.append({
+            "k": k, "t_ns": k * 10_000_000, "threshold": rng.random(rows) + 0.5,
+            "ready": k > 2, "residual": rng.standard_normal((rows, n)),
+            "alarm": rng.random((rows, n)) > 0.6, "fault_estimate": rng.standard_normal((rows, n)),
+        })  # fmt: skip
+    if count > 5:
+        out[3]["muted"] = out[3]["silent"] = rng.random((rows, n)) > 0.7
+        out[5]["residual"] = np.asfortranarray(out[5]["residual"])
+    return out
+
+
+@pytest.mark.parametrize("encoding", ["json", "cdr"])
+def test_the_background_writer_writes_the_bytes_of_the_foreground_one(
+    tmp_path: Path, encoding: str
+) -> None:
+    """Seven blocks through the background writer's bounded queue (two in flight) give,
+    file for file, the bytes of the writer in this process; an error in the child comes
+    back from close() as an OSError naming it."""
+    from mfdiag.replay.outputs import DIAGNOSIS_FILES, BackgroundWriter
+
+    n, rows, meta = 4, 6, {"mfdiag_version": "test"}
+    blocks = _blocks(n, rows, 7)
+    fg = DiagnosisWriter(tmp_path / "fg", n, "lfd", meta, encoding)
+    bg = BackgroundWriter(tmp_path / "bg", n, "lfd", meta, encoding, depth=2)
+    for b in blocks:
+        fg.write(b)
+        bg.write(b)
+    fg.close()
+    bg.close()
+    for name in DIAGNOSIS_FILES:
+        assert (tmp_path / "bg" / name).read_bytes() == (tmp_path / "fg" / name).read_bytes()
+    w = BackgroundWriter(tmp_path / "bad", n, "lfd", meta, depth=2)
+    w.write({**blocks[0], "alarm": blocks[0]["alarm"][:, :2]})  # the child's writer fails on it
+    with pytest.raises(OSError, match="alarm expected length"):
+        w.close()
