@@ -11,6 +11,7 @@ __all__ = [
     "EXIT_OK",
     "EXIT_REGRESSION",
     "EXIT_USAGE",
+    "stop_as_interrupt",
 ]
 
 EXIT_OK = 0
@@ -28,3 +29,18 @@ EXIT_MISMATCH = EXIT_BAD_INPUT
 EXIT_DAMAGED_LOG = 4
 #: stopped by Ctrl-C or SIGTERM; the outputs are valid and hold every step replayed
 EXIT_INTERRUPTED = 130
+
+
+def _stop(signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def stop_as_interrupt() -> None:
+    """SIGTERM and SIGHUP stop a command as Ctrl-C does (KeyboardInterrupt: valid outputs,
+    exit 130). Standard library only, so that the ``mfdiag`` command sets it before its
+    first heavy import."""
+    import signal
+
+    for name in ("SIGTERM", "SIGHUP"):  # SIGHUP is not on every platform
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), _stop)

@@ -134,7 +134,7 @@ def test_a_stop_inside_a_finalizer_is_delivered_again(capsys: pytest.CaptureFixt
 
     import signal
 
-    from mfdiag.cli import _stop
+    from mfdiag.exits import _stop
 
     old, sys.unraisablehook = sys.unraisablehook, _unraisable
     old_term = signal.signal(signal.SIGTERM, _stop)  # as main() sets it
@@ -205,6 +205,35 @@ def _children(pid: int) -> list[int]:
     """The child processes of ``pid`` (Linux /proc; empty elsewhere)."""
     task = Path(f"/proc/{pid}/task/{pid}/children")
     return [int(c) for c in task.read_text().split()] if task.exists() else []
+
+
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
+def test_a_stop_during_start_up_is_one_line_and_exit_130(signame: str, tmp_path: Path) -> None:
+    """A stop while the command line is still importing (typer, pydantic, numpy: its
+    first 0.3 s or so) ends as a stop anywhere else does, one line and exit 130, not with
+    a traceback (Ctrl-C) or a death by the signal (SIGTERM, exit 143). It is sent as soon
+    as numpy's core library is mapped (/proc/PID/maps), in the middle of those imports."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("reads /proc")
+    rep = subprocess.Popen(
+        [sys.executable, "-m", "mfdiag", "simulate", "--out", str(tmp_path / "s"), "--quiet"],
+        stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )  # fmt: skip
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        if "_multiarray_umath" in Path(f"/proc/{rep.pid}/maps").read_text():
+            break
+        time.sleep(0.001)
+    rep.send_signal(getattr(signal, signame))
+    _, err = rep.communicate(timeout=60)
+    assert rep.returncode == 130, err
+    assert err.strip() == "mfdiag: interrupted; rerun the command"
 
 
 def test_version_and_python_m() -> None:

@@ -11,23 +11,18 @@ from typing import Any
 
 from mfdiag.cli import data, run, study  # noqa: F401 - each registers its commands
 from mfdiag.cli._app import app
-from mfdiag.exits import EXIT_INTERRUPTED
+from mfdiag.exits import EXIT_INTERRUPTED, stop_as_interrupt
 
 __all__ = ["app", "main"]
-
-
-def _stop(signum: int, _frame: object) -> None:
-    """SIGTERM and SIGHUP stop a command as Ctrl-C does: valid outputs, exit 130."""
-    raise KeyboardInterrupt
 
 
 def _unraisable(hook: Any) -> None:
     """A stop (Ctrl-C, SIGTERM, SIGHUP) that lands while a finalizer runs (``__del__``:
     LLVM's, while numba loads machine code) ends that finalizer only, and Python would
     print it as an ignored exception: deliver it again instead, quietly, as a SIGTERM
-    (always :func:`_stop` here, where SIGINT may be ignored) from a helper thread 50 ms
-    later, so that it reaches the command once the finalizer is over (should it land in
-    another, this runs again)."""
+    (always a stop here, :func:`mfdiag.exits.stop_as_interrupt`, where SIGINT may be
+    ignored) from a helper thread 50 ms later, so that it reaches the command once the
+    finalizer is over (should it land in another, this runs again)."""
     if isinstance(hook.exc_value, KeyboardInterrupt):
         import _thread
         import signal
@@ -41,14 +36,10 @@ def _unraisable(hook: Any) -> None:
 
 
 def main() -> None:
-    import signal
-
     from mfdiag.pipeline import lfd
 
     lfd.NUMBA_BLAS = False  # this process compiles LFD's kernels only
-    for name in ("SIGTERM", "SIGHUP"):  # SIGHUP is not on every platform
-        if hasattr(signal, name):
-            signal.signal(getattr(signal, name), _stop)
+    stop_as_interrupt()  # set already by the command's entry (mfdiag.__main__)
     sys.unraisablehook = _unraisable
     try:
         app()
