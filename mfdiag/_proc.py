@@ -39,7 +39,8 @@ def run_jobs(
 ) -> Iterator[tuple[int, Any]]:  # fmt: skip
     """``(i, fn(*jobs[i]))`` as each job finishes: here, one after the other (``workers``
     <= 1), on a process pool whose workers die with us, or on a Dask ``client``. An error
-    in a job is raised here and cancels the jobs not started. ``preload``: modules this
+    in a job is raised here and cancels the jobs not started; a stop (KeyboardInterrupt)
+    also ends the jobs running on the pool. ``preload``: modules this
     process imports, or functions it calls, before a pool forks (what every job loads),
     which the workers then inherit instead of each loading them (one load alone is also
     faster than two side by side: LFD's compiled recursions, docs/datasets.md)."""
@@ -67,7 +68,19 @@ def run_jobs(
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in done:
                     yield pending.pop(fut), fut.result()
-        except BaseException:
+        except BaseException as exc:
             for fut in pending:
                 fut.cancel()
+            if isinstance(exc, KeyboardInterrupt):
+                _kill_workers(pool)
             raise
+
+
+def _kill_workers(pool: ProcessPoolExecutor) -> None:
+    """End a pool's workers at once on a stop (Ctrl-C, or SIGTERM sent to this process
+    alone, which they would not see): waiting for their running jobs took as long as a job
+    (5 s on a grid of 4,000 steps). A job's files are written under ``.tmp`` names and its
+    marker last, so a rerun redoes the jobs cut short and removes what they left; killed,
+    they print nothing."""
+    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        proc.kill()

@@ -329,3 +329,40 @@ def test_pool_workers_die_with_a_killed_run(tmp_path: Path) -> None:
     assert alive == []
     assert subprocess.run(cmd, stderr=subprocess.DEVNULL).returncode == 0
     assert validate(tmp_path / "out") == []
+
+
+def test_a_stop_ends_the_pool_s_running_jobs_at_once(tmp_path: Path) -> None:
+    """SIGTERM sent to the parent alone (a service manager's stop) reaches it as a stop,
+    and its pool workers, which never see it, are ended with their jobs rather than
+    awaited: jobs of 60 s, the parent out within the 30 s allowed, exit 130, no worker
+    left. (`datasets generate` and `diagnose` write a job's files under .tmp names and its
+    marker last, so a rerun redoes what was cut short: the resume tests above.)"""
+    if not sys.platform.startswith("linux"):
+        pytest.skip("reads /proc")
+    script = (
+        "import sys, time\n"
+        "from mfdiag._proc import run_jobs\n"
+        "from mfdiag.exits import stop_as_interrupt\n"
+        "stop_as_interrupt()\n"
+        "try:\n"
+        "    for _ in run_jobs(time.sleep, [(60,)] * 3, workers=2):\n"
+        "        pass\n"
+        "except KeyboardInterrupt:\n"
+        "    sys.exit(130)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script], stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    children: list[int] = []
+    while time.monotonic() < deadline and len(children) < 2:
+        task = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+        children = [int(c) for c in task.read_text().split()] if task.exists() else []
+        time.sleep(0.05)
+    assert len(children) >= 2, "the pool did not start"
+    time.sleep(0.5)  # the jobs running
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert err == ""
+    alive = [c for c in children if Path(f"/proc/{c}").exists()
+             and "zombie" not in Path(f"/proc/{c}/status").read_text().lower()]  # fmt: skip
+    assert alive == []
