@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 import pyarrow.parquet as pq
@@ -205,6 +206,87 @@ def _children(pid: int) -> list[int]:
     """The child processes of ``pid`` (Linux /proc; empty elsewhere)."""
     task = Path(f"/proc/{pid}/task/{pid}/children")
     return [int(c) for c in task.read_text().split()] if task.exists() else []
+
+
+def test_several_logs_replay_each_as_alone(sim: Path, tmp_path: Path) -> None:
+    """`mfdiag replay A B C D` replays each log into OUT/<its path below the logs' common
+    folder, without its extension>, the same bytes as a replay of it alone; a damaged log
+    (C, cut) and a missing one (D) do not stop the others: each says its one line, the
+    summary names them, and the exit code is the largest of theirs (4)."""
+    from mfdiag.replay.outputs import DIAGNOSIS_FILES
+
+    (tmp_path / "fleet" / "r1").mkdir(parents=True)
+    a, b = tmp_path / "fleet" / "r1" / "log.mcap", tmp_path / "fleet" / "b.parquet"
+    cut = tmp_path / "fleet" / "cut.mcap"
+    a.write_bytes((sim / "log.mcap").read_bytes())
+    b.write_bytes((sim / "log.parquet").read_bytes())
+    cut.write_bytes((sim / "log.mcap").read_bytes()[:30000])
+    missing = tmp_path / "fleet" / "nope.mcap"
+    code, _, err = run("replay", str(a), str(b), str(cut), str(missing), "--out",
+                       str(tmp_path / "all"), "--detector", "mf-dsmo")  # fmt: skip
+    assert code == 4, err
+    lines = err.strip().splitlines()
+    assert sum("log cut at byte" in x for x in lines) == 1
+    assert sum(f"{missing}: no such file" in x for x in lines) == 1
+    assert lines[-1].startswith("mfdiag replay: 2 of 4 logs diagnosed completely")
+    assert f"{cut} (exit 4)" in lines[-1] and f"{missing} (exit 3)" in lines[-1]
+    assert "Traceback" not in err
+    for log, sub in ((a, "r1/log"), (b, "b"), (cut, "cut")):
+        alone = tmp_path / f"alone-{log.stem}"
+        run("replay", str(log), "--out", str(alone), "--detector", "mf-dsmo")
+        for name in (*DIAGNOSIS_FILES, "metrics.json"):
+            assert (tmp_path / "all" / sub / name).read_bytes() == (alone / name).read_bytes()
+    assert not (tmp_path / "all" / "nope").exists()
+
+
+def test_several_logs_refuse_what_takes_one(sim: Path, tmp_path: Path) -> None:
+    """--json, --follow and --rate take one log; two logs that would write to one folder
+    (log.mcap and log.parquet beside it) are refused before anything is written."""
+    logs = [str(sim / "log.mcap"), str(sim / "log.parquet")]
+    for flag in (["--json"], ["--follow"], ["--rate", "2"]):
+        code, _, err = run("replay", logs[0], logs[0], *flag, "--out", str(tmp_path / "o"))
+        assert code == 2 and f"{flag[0]} takes one log, not 2" in err
+    code, _, err = run("replay", *logs, "--out", str(tmp_path / "o"))
+    assert code == 2 and "would both write to" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_stop_in_the_second_of_three_logs(sim: Path, tmp_path: Path) -> None:
+    """A stop while the second of three logs replays: the first is complete, the second's
+    outputs hold the steps replayed and say so, the third is not started; one line, exit
+    130. (The engine stops as on Ctrl-C: an interrupt raised after its 100th step.)"""
+    import mfdiag.replay.engine as engine
+
+    real = engine.replay
+    calls = []
+
+    def stopping(source: Any, out: Path, opts: Any, on_progress: Any = None) -> Any:
+        calls.append(out)
+        if len(calls) != 2:
+            return real(source, out, opts, on_progress)
+
+        def tick(done: int) -> None:
+            if done >= 100:
+                raise KeyboardInterrupt
+
+        return real(source, out, opts, tick)
+
+    logs = [tmp_path / f"{name}.mcap" for name in ("a", "b", "c")]
+    for log in logs:
+        log.write_bytes((sim / "log.mcap").read_bytes())
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(engine, "replay", stopping)
+        code, _, err = run("replay", *map(str, logs), "--out", str(tmp_path / "o"), "--quiet")
+    assert code == 130, err
+    m = json.loads((tmp_path / "o" / "b" / "metrics.json").read_text())
+    assert m["stopped_by"] == "interrupted" and 0 < m["steps"] < 300
+    assert err.strip().splitlines() == [
+        f"mfdiag replay: {logs[1]}: interrupted after {m['steps']} steps; outputs in "
+        f"{tmp_path / 'o' / 'b'} are complete up to there; 1 of the 3 logs done before it, "
+        "the rest not started"
+    ]
+    assert json.loads((tmp_path / "o" / "a" / "metrics.json").read_text())["complete"]
+    assert not (tmp_path / "o" / "c").exists()
 
 
 @pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])

@@ -43,10 +43,10 @@ from mfdiag.cli._app import (
     _summary,
     app,
 )
-from mfdiag.exits import EXIT_INTERRUPTED, EXIT_USAGE
+from mfdiag.exits import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_USAGE
 
 if TYPE_CHECKING:
-    pass
+    from mfdiag.replay.engine import ReplayOptions
 
 
 @app.command()
@@ -130,7 +130,15 @@ def simulate(
 
 @app.command()
 def replay(
-    log: Annotated[Path, typer.Argument(help="An MCAP, Parquet or CSV log.")],
+    logs: Annotated[
+        list[Path],
+        typer.Argument(
+            metavar="LOG",
+            help="An MCAP, Parquet or CSV log, or several: one after the other in this "
+            "process, each into OUT/<its path below the logs' common folder, without its "
+            "extension>/.",
+        ),
+    ],
     out: Annotated[Path, typer.Option(help="Directory for the diagnosis files.")] = Path(
         "replay-out"
     ),
@@ -174,10 +182,8 @@ def replay(
     time_field: TimeFieldOption = None,
     params: ParamsOption = None,
 ) -> None:
-    """Diagnose a log sample by sample: alarms, fault estimates and metrics."""
-    from mfdiag.logs import LogError, open_log
+    """Diagnose a log (or several) sample by sample: alarms, fault estimates and metrics."""
     from mfdiag.replay.engine import ReplayOptions
-    from mfdiag.replay.engine import replay as run_replay
 
     try:
         opts = ReplayOptions(
@@ -195,12 +201,69 @@ def replay(
                     (fault, faulty), time_field)  # fmt: skip
     mp = _mapping("replay", mapping, u, y, reference, agents, (topology, pinned), cols)
     show = not quiet and sys.stderr.isatty()
+    if len(logs) == 1:
+        code = _replay_log(logs[0], out, opts, mp, show, quiet, as_json, follow, idle_timeout)
+        if code:
+            raise typer.Exit(code)
+        return
+    for flag, given in (("--follow", follow), ("--rate", rate is not None), ("--json", as_json)):
+        if given:
+            raise _fail("replay", f"{flag} takes one log, not {len(logs)}", EXIT_USAGE)
+    codes: list[int] = []
+    for log, log_out in zip(logs, _outs(logs, out), strict=True):
+        rest = f"; {len(codes)} of the {len(logs)} logs done before it, the rest not started"
+        codes.append(_replay_log(log, log_out, opts, mp, show, quiet, tag=f"{log}: ", rest=rest))
+        if codes[-1] == EXIT_INTERRUPTED:
+            raise typer.Exit(EXIT_INTERRUPTED)
+    if not quiet:
+        bad = [f"{log} (exit {c})" for log, c in zip(logs, codes, strict=True) if c]
+        typer.echo(f"mfdiag replay: {len(logs) - len(bad)} of {len(logs)} logs diagnosed "
+                   f"completely into {out}" + (f"; not: {', '.join(bad)}" if bad else ""),
+                   err=True)  # fmt: skip
+    if max(codes):
+        raise typer.Exit(max(codes))
+
+
+def _outs(logs: list[Path], out: Path) -> list[Path]:
+    """Each log's output directory: ``out`` / its path below the logs' common folder,
+    without its extension; a usage error where two would share one."""
+    import os
+
+    paths = [log.resolve() for log in logs]
+    base = Path(os.path.commonpath([p.parent for p in paths]))
+    outs = [out / p.relative_to(base).with_suffix("") for p in paths]
+    seen: dict[Path, Path] = {}
+    for log, o in zip(logs, outs, strict=True):
+        if o in seen:
+            raise _fail("replay", f"{seen[o]} and {log} would both write to {o}; give the logs "
+                        "distinct names", EXIT_USAGE)  # fmt: skip
+        seen[o] = log
+    return outs
+
+
+def _replay_log(
+    log: Path, out: Path, opts: ReplayOptions, mp: Any, show: bool, quiet: bool,
+    as_json: bool = False, follow: bool = False, idle_timeout: float | None = None,
+    tag: str = "", rest: str = "",
+) -> int:  # fmt: skip
+    """Replay one log into ``out``, saying what the replay says (its errors and notes, each
+    after ``tag`` unless it names the log already; an interrupt's line ends with ``rest``);
+    its exit code."""
+    from mfdiag.logs import LogError, open_log
+    from mfdiag.replay.engine import replay as run_replay
+
+    def say(message: str) -> None:
+        named = message.startswith(str(log))  # a LogError's: the file, then the record
+        typer.echo(f"mfdiag replay: {'' if named else tag}{message}", err=True)
+
     try:
         source = open_log(log, mp, follow=follow, idle=idle_timeout)
     except LogError as exc:
-        raise _fail("replay", str(exc), exc.exit_code) from None
+        say(str(exc))
+        return exc.exit_code
     except KeyboardInterrupt:
-        raise _fail("replay", "interrupted before the first step", EXIT_INTERRUPTED) from None
+        say(f"interrupted before the first step{rest}")
+        return EXIT_INTERRUPTED
     try:
         if show:
             from rich.console import Console
@@ -217,12 +280,12 @@ def replay(
         else:
             result = run_replay(source, out, opts)
     except LogError as exc:  # parameters that do not fit the log: nothing written
-        raise _fail("replay", str(exc), exc.exit_code) from None
+        say(str(exc))
+        return exc.exit_code
     except OSError as exc:
-        raise _fail(
-            "replay", f"cannot write to {out}: {exc.strerror or exc}; choose another --out"
-        ) from None
-    if show:
+        say(f"cannot write to {out}: {exc.strerror or exc}; choose another --out")
+        return EXIT_BAD_INPUT
+    if show and not tag:  # a table per log only for one
         _summary(result)
     from mfdiag.pipeline.registry import get
 
@@ -230,11 +293,10 @@ def replay(
         get("detector", opts.detector).uses_graph or get("estimator", opts.estimator).uses_graph
     )
     if source.topology_source == "default" and uses_graph:
-        typer.echo(
-            "mfdiag replay: note: the log names no topology; the paper's methods used the "
+        say(
+            "note: the log names no topology; the paper's methods used the "
             "default (every agent hears every other, agent 0 pinned; metrics.json: "
             '"topology": "default"); give the real one with --topology FILE',
-            err=True,
         )
     if source.integrity != "checksums":
         what = (
@@ -242,58 +304,51 @@ def replay(
             if source.integrity == "none"
             else ("its writer's CRCs are checked where it wrote them")
         )
-        typer.echo(
-            f"mfdiag replay: note: {log.name} is not an mfdiag log: {what}, so damage that "
+        say(
+            f"note: {log.name} is not an mfdiag log: {what}, so damage that "
             'still decodes is read as data (metrics.json: "integrity": '
             f'"{source.integrity}")',
-            err=True,
         )
     online = [name for name, how in result.metrics["calibration"].items() if how == "online"]
     if online and not quiet and result.metrics["complete"]:  # an error stays one line
-        typer.echo(
-            f"mfdiag replay: note: {' and '.join(online)} calibrated online on this log's first "
+        say(
+            f"note: {' and '.join(online)} calibrated online on this log's first "
             "steps, so the false-alarm rate is only roughly the one asked (metrics.json: "
             '"calibration"); calibrate on fault-free logs (mfdiag calibrate) and pass --params',
-            err=True,
         )
     complete = result.metrics["complete"]  # an error or an interrupt stays one line
     near = _envelope_note(result.metrics)
     if near and not quiet and complete:
-        typer.echo(f"mfdiag replay: note: {near}", err=True)
+        say(f"note: {near}")
     if result.metrics["filled_messages"] and complete:
-        typer.echo(f"mfdiag replay: note: {_filled_note(result.metrics['filled_messages'])}",
-                   err=True)  # fmt: skip
+        say(f"note: {_filled_note(result.metrics['filled_messages'])}")
     if result.metrics["silent_samples"] and complete:
-        typer.echo(
-            f"mfdiag replay: note: {result.metrics['silent_samples']} agent-samples not "
+        say(
+            f"note: {result.metrics['silent_samples']} agent-samples not "
             "diagnosed: an agent's own messages were lost in more than 4 steps in a row, or "
             'before its first (metrics.json: "silent_samples"; estimates.parquet: ready '
             "false); the other agents went on, and LFD restarts an agent when it is back; the "
             "paper's methods run on its last values",
-            err=True,
         )
     if result.metrics["unaligned_messages"]:
-        typer.echo(
-            f"mfdiag replay: note: {result.metrics['unaligned_messages']} messages dropped: "
+        say(
+            f"note: {result.metrics['unaligned_messages']} messages dropped: "
             "no step within --tolerance had every agent's sample for them (metrics.json: "
             '"unaligned_messages"); after an outage (metrics.json "gaps") LFD restarts its '
             "lags and is not ready for 8 steps; the paper's methods run on across the gap",
-            err=True,
         )
     if as_json:
         sys.stdout.write(json.dumps(result.metrics, indent=2) + "\n")
     if result.error is not None:
-        raise _fail(
-            "replay",
-            f"{result.error} (outputs in {out} cover steps before it)",
-            result.error.exit_code,
-        )
+        say(f"{result.error} (outputs in {out} cover steps before it)")
+        return result.error.exit_code
     if result.interrupted:
-        raise _fail(
-            "replay",
-            f"interrupted after {result.steps} steps; outputs in {out} are complete up to there",
-            EXIT_INTERRUPTED,
+        say(
+            f"interrupted after {result.steps} steps; outputs in {out} are complete up to "
+            f"there{rest}"
         )
+        return EXIT_INTERRUPTED
+    return 0
 
 
 def _filled_note(count: int) -> str:
