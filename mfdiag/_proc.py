@@ -12,7 +12,7 @@ import importlib
 import os
 import signal
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, as_completed, wait
 from typing import Any
 
 __all__ = ["die_with_parent", "run_jobs"]
@@ -35,15 +35,18 @@ def die_with_parent() -> None:
 
 def run_jobs(
     fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], workers: int = 1, client: Any = None,
-    preload: Sequence[str | Callable[[], object]] = (),
+    preload: Sequence[str | Callable[[], object]] = (), finish: bool = False,
 ) -> Iterator[tuple[int, Any]]:  # fmt: skip
     """``(i, fn(*jobs[i]))`` as each job finishes: here, one after the other (``workers``
     <= 1), on a process pool whose workers die with us, or on a Dask ``client``. An error
-    in a job is raised here and cancels the jobs not started; a stop (KeyboardInterrupt)
-    also ends the jobs running on the pool. ``preload``: modules this
-    process imports, or functions it calls, before a pool forks (what every job loads),
-    which the workers then inherit instead of each loading them (one load alone is also
-    faster than two side by side: LFD's compiled recursions, docs/datasets.md)."""
+    in a job is raised here and cancels the jobs not started. A stop (KeyboardInterrupt)
+    cancels them too and ends the jobs running on the pool at once; with ``finish``, those
+    jobs take it as a stop of their own instead (a KeyboardInterrupt raised in ``fn``, which
+    ``fn`` handles: a replay finishes its outputs), their results are yielded, and then the
+    stop is raised. ``preload``: modules this process imports, or functions it calls,
+    before a pool forks (what every job loads), which the workers then inherit instead of
+    each loading them (one load alone is also faster than two side by side: LFD's compiled
+    recursions, docs/datasets.md)."""
     if client is not None:
         from distributed import as_completed as dask_completed
 
@@ -61,8 +64,14 @@ def run_jobs(
             importlib.import_module(load)
         else:
             load()
-    with ProcessPoolExecutor(min(workers, len(jobs)), initializer=die_with_parent) as pool:
-        pending = {pool.submit(fn, *job): i for i, job in enumerate(jobs)}
+    import multiprocessing as mp
+
+    stopping = mp.Event() if finish else None
+    with ProcessPoolExecutor(min(workers, len(jobs)), initializer=_worker,
+                             initargs=(stopping,)) as pool:  # fmt: skip
+        submit = (lambda job: pool.submit(_stoppable, fn, *job)) if finish else (
+            lambda job: pool.submit(fn, *job))  # fmt: skip
+        pending = {submit(job): i for i, job in enumerate(jobs)}
         try:
             while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -71,9 +80,77 @@ def run_jobs(
         except BaseException as exc:
             for fut in pending:
                 fut.cancel()
-            if isinstance(exc, KeyboardInterrupt):
+            if not isinstance(exc, KeyboardInterrupt):
+                raise
+            if stopping is None:
                 _kill_workers(pool)
+                raise
+            stopping.set()  # the jobs queued but not started return at once
+            _signal_workers(pool)
+            try:
+                for fut in as_completed([f for f in pending if not f.cancelled()]):
+                    if fut.exception() is None and not isinstance(fut.result(), _NotStarted):
+                        yield pending[fut], fut.result()
+            except BaseException:  # a second stop, or a worker lost: end them all
+                _kill_workers(pool)
+                raise
             raise
+
+
+class _NotStarted:
+    """What a job of a ``finish`` pool returns when the stop came before it started."""
+
+
+#: in a worker of a ``finish`` pool: the parent's stop (an Event), else None
+_STOPPING: Any = None
+
+
+def _worker(stopping: Any) -> None:
+    """A pool worker's start: it dies with its parent; in a ``finish`` pool it passes over
+    stops (Ctrl-C, SIGTERM) but while it runs a job (:func:`_stoppable`), so that one that
+    lands while it waits for work prints no traceback."""
+    global _STOPPING
+    die_with_parent()
+    _STOPPING = stopping
+    if stopping is not None:
+        _on_stop(_pass)
+
+
+def _pass(_signum: int, _frame: object) -> None:
+    """A stop passed over: a handler that does nothing, not SIG_IGN, which Python calls a
+    race (an OSError printed as a traceback) for a signal it had taken but not yet handled
+    when the handler became SIG_IGN."""
+
+
+def _on_stop(handler: Callable[[int, Any], None]) -> None:
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, handler)
+
+
+def _stoppable(fn: Callable[..., Any], *args: Any) -> Any:
+    """``fn(*args)`` in a ``finish`` pool's worker: the first stop while it runs is a
+    KeyboardInterrupt in it (later ones are ignored, so that it can finish its outputs);
+    not run at all once the parent has stopped."""
+
+    def stop(_signum: int, _frame: object) -> None:
+        _on_stop(_pass)
+        raise KeyboardInterrupt
+
+    _on_stop(stop)
+    try:
+        if _STOPPING is not None and _STOPPING.is_set():
+            return _NotStarted()
+        return fn(*args)
+    finally:
+        _on_stop(_pass)
+
+
+def _signal_workers(pool: ProcessPoolExecutor) -> None:
+    """SIGTERM to a pool's workers: a stop sent to this process alone (a service manager's
+    SIGTERM) reaches the jobs they run."""
+    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        if proc.pid is not None:
+            os.kill(proc.pid, signal.SIGTERM)
 
 
 def _kill_workers(pool: ProcessPoolExecutor) -> None:

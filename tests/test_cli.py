@@ -252,9 +252,10 @@ def test_several_logs_refuse_what_takes_one(sim: Path, tmp_path: Path) -> None:
 
 
 def test_a_stop_in_the_second_of_three_logs(sim: Path, tmp_path: Path) -> None:
-    """A stop while the second of three logs replays: the first is complete, the second's
-    outputs hold the steps replayed and say so, the third is not started; one line, exit
-    130. (The engine stops as on Ctrl-C: an interrupt raised after its 100th step.)"""
+    """A stop while the second of three logs replays (one after the other): the first is
+    complete, the second's outputs hold the steps replayed and say so, the third is not
+    started; its line and the count, exit 130. (The engine stops as on Ctrl-C: an interrupt
+    raised after its 100th step.)"""
     import mfdiag.replay.engine as engine
 
     real = engine.replay
@@ -276,17 +277,77 @@ def test_a_stop_in_the_second_of_three_logs(sim: Path, tmp_path: Path) -> None:
         log.write_bytes((sim / "log.mcap").read_bytes())
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(engine, "replay", stopping)
-        code, _, err = run("replay", *map(str, logs), "--out", str(tmp_path / "o"), "--quiet")
+        code, _, err = run("replay", *map(str, logs), "--out", str(tmp_path / "o"), "--quiet",
+                           "--workers", "1")  # fmt: skip
     assert code == 130, err
     m = json.loads((tmp_path / "o" / "b" / "metrics.json").read_text())
     assert m["stopped_by"] == "interrupted" and 0 < m["steps"] < 300
     assert err.strip().splitlines() == [
         f"mfdiag replay: {logs[1]}: interrupted after {m['steps']} steps; outputs in "
-        f"{tmp_path / 'o' / 'b'} are complete up to there; 1 of the 3 logs done before it, "
-        "the rest not started"
+        f"{tmp_path / 'o' / 'b'} are complete up to there",
+        "mfdiag replay: interrupted: 1 of 3 logs diagnosed completely, 1 cut short (their "
+        "outputs complete up to the stop), 1 not started; rerun for those",
     ]
     assert json.loads((tmp_path / "o" / "a" / "metrics.json").read_text())["complete"]
     assert not (tmp_path / "o" / "c").exists()
+
+
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGINT"])
+def test_a_stop_to_several_logs_on_two_workers(tmp_path: Path, signame: str) -> None:
+    """SIGTERM to `mfdiag replay A B C D --workers 2` alone (a service manager's stop), or
+    SIGINT to its whole process group (a terminal's Ctrl-C), while A and B replay: the
+    workers' replays take it as a stop of their own (their outputs complete up to it and
+    marked so, no .tmp file), C and D are not started, no worker is left, and the command
+    says each log's line and the count, exit 130, no traceback."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("reads /proc")
+    assert run("simulate", "--out", str(tmp_path / "s"), "--steps", "20000", "--quiet")[0] == 0
+    logs = [tmp_path / f"{name}.mcap" for name in "abcd"]
+    for log in logs:
+        log.write_bytes((tmp_path / "s" / "log.mcap").read_bytes())
+    rep = subprocess.Popen(
+        [sys.executable, "-m", "mfdiag", "replay", *map(str, logs), "--out", str(tmp_path / "o"),
+         "--workers", "2", "--quiet"],
+        stderr=subprocess.PIPE, text=True, start_new_session=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )  # fmt: skip
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and len(_children(rep.pid)) < 2:
+        time.sleep(0.05)
+    children = _children(rep.pid)
+    assert len(children) >= 2, "the pool did not start"
+    while time.monotonic() < deadline and not all(  # the last output file a replay opens
+        (tmp_path / "o" / x / "diagnosis.mcap.tmp").exists() for x in "ab"
+    ):
+        time.sleep(0.05)
+    time.sleep(0.2)  # replaying
+    if signame == "SIGTERM":
+        rep.send_signal(signal.SIGTERM)
+    else:
+        os.killpg(rep.pid, signal.SIGINT)
+    _, err = rep.communicate(timeout=60)
+    assert rep.returncode == 130, err
+    lines = err.strip().splitlines()
+    assert "Traceback" not in err and len(lines) == 3, err
+    assert lines[-1] == ("mfdiag replay: interrupted: 0 of 4 logs diagnosed completely, 2 cut "
+                         "short (their outputs complete up to the stop), 2 not started; rerun "
+                         "for those")  # fmt: skip
+    for x in "ab":
+        m = json.loads((tmp_path / "o" / x / "metrics.json").read_text())
+        assert m["stopped_by"] == "interrupted" and m["steps"] < 20000
+        assert any(f"{x}.mcap: interrupted after {m['steps']} steps" in line for line in lines)
+    assert not list((tmp_path / "o").rglob("*.tmp"))
+    assert not (tmp_path / "o" / "c").exists() and not (tmp_path / "o" / "d").exists()
+    time.sleep(0.2)
+    alive = [c for c in children if os.path.exists(f"/proc/{c}")
+             and "zombie" not in Path(f"/proc/{c}/status").read_text().lower()]  # fmt: skip
+    assert alive == []
 
 
 @pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])

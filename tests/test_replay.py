@@ -1126,3 +1126,24 @@ def test_the_background_writer_writes_the_bytes_of_the_foreground_one(
     w.write({**blocks[0], "alarm": blocks[0]["alarm"][:, :2]})  # the child's writer fails on it
     with pytest.raises(OSError, match="alarm expected length"):
         w.close()
+
+
+def test_a_stop_while_the_outputs_open_leaves_none(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A stop landing while the diagnosis writer opens its files (the second Parquet file
+    here, the first already created) leaves no .tmp file behind."""
+    import pyarrow.parquet as pq
+
+    real, opened = pq.ParquetWriter, []
+
+    def second_stops(*args: object, **kwargs: object) -> object:
+        opened.append(args[0])
+        if len(opened) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pq, "ParquetWriter", second_stops)
+    with pytest.raises(KeyboardInterrupt):
+        DiagnosisWriter(tmp_path, 3, "lfd", {"mfdiag_version": "test"})
+    assert len(opened) == 2 and list(tmp_path.iterdir()) == []

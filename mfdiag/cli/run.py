@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -41,6 +42,7 @@ from mfdiag.cli._app import (
     _runs_progress,
     _scenario,
     _summary,
+    _workers,
     app,
 )
 from mfdiag.exits import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_USAGE
@@ -181,6 +183,13 @@ def replay(
     tolerance: ToleranceOption = None,
     time_field: TimeFieldOption = None,
     params: ParamsOption = None,
+    workers: Annotated[
+        int,
+        typer.Option(
+            help="With several logs: worker processes (default 0: all cores; 1: one "
+            "after the other in this process)."
+        ),
+    ] = 0,
 ) -> None:
     """Diagnose a log (or several) sample by sample: alarms, fault estimates and metrics."""
     from mfdiag.replay.engine import ReplayOptions
@@ -202,26 +211,65 @@ def replay(
     mp = _mapping("replay", mapping, u, y, reference, agents, (topology, pinned), cols)
     show = not quiet and sys.stderr.isatty()
     if len(logs) == 1:
-        code = _replay_log(logs[0], out, opts, mp, show, quiet, as_json, follow, idle_timeout)
+        code, lines = _replay_log(logs[0], out, opts, mp, show, quiet, as_json, follow,
+                                  idle_timeout)  # fmt: skip
+        for line in lines:
+            typer.echo(line, err=True)
         if code:
             raise typer.Exit(code)
         return
     for flag, given in (("--follow", follow), ("--rate", rate is not None), ("--json", as_json)):
         if given:
             raise _fail("replay", f"{flag} takes one log, not {len(logs)}", EXIT_USAGE)
-    codes: list[int] = []
-    for log, log_out in zip(logs, _outs(logs, out), strict=True):
-        rest = f"; {len(codes)} of the {len(logs)} logs done before it, the rest not started"
-        codes.append(_replay_log(log, log_out, opts, mp, show, quiet, tag=f"{log}: ", rest=rest))
-        if codes[-1] == EXIT_INTERRUPTED:
-            raise typer.Exit(EXIT_INTERRUPTED)
+    _replay_logs(logs, _outs(logs, out), out, opts, mp, show, quiet, _workers(workers))
+
+
+def _replay_logs(
+    logs: list[Path], outs: list[Path], out: Path, opts: ReplayOptions, mp: Any, show: bool,
+    quiet: bool, workers: int,
+) -> None:  # fmt: skip
+    """Several logs, each its own replay, ``workers`` at a time (on a pool whose jobs take
+    a stop as a replay does, :func:`mfdiag._proc.run_jobs`); the summary line, and the
+    largest of their exit codes."""
+    import dataclasses
+
+    from mfdiag._proc import run_jobs
+    from mfdiag.pipeline.registry import loads
+
+    workers = min(workers, len(logs))
+    if workers > 1:  # a core for each log: no background writer beside it
+        opts, show = dataclasses.replace(opts, background_writer=False), False
+    jobs = [(log, o, opts, mp, show, quiet, False, False, None, f"{log}: ")
+            for log, o in zip(logs, outs, strict=True)]  # fmt: skip
+    preload: tuple[str | Callable[[], object], ...] = (
+        "mfdiag.replay.engine",
+        *loads([("detector", opts.detector), ("estimator", opts.estimator)]),
+    )
+    codes: dict[int, int] = {}
+    try:
+        for i, (code, lines) in run_jobs(_replay_log, jobs, workers, preload=preload,
+                                         finish=True):  # fmt: skip
+            for line in lines:  # each log's at once, as it finishes
+                typer.echo(line, err=True)
+            codes[i] = code
+            if code == EXIT_INTERRUPTED and workers == 1:  # the replay took the stop
+                raise KeyboardInterrupt
+    except KeyboardInterrupt:
+        cut = sum(c == EXIT_INTERRUPTED for c in codes.values())
+        raise _fail(
+            "replay",
+            f"interrupted: {sum(c == 0 for c in codes.values())} of {len(logs)} logs diagnosed "
+            f"completely, {cut} cut short (their outputs complete up to the stop), "
+            f"{len(logs) - len(codes)} not started; rerun for those",
+            EXIT_INTERRUPTED,
+        ) from None
     if not quiet:
-        bad = [f"{log} (exit {c})" for log, c in zip(logs, codes, strict=True) if c]
+        bad = [f"{logs[i]} (exit {c})" for i, c in sorted(codes.items()) if c]
         typer.echo(f"mfdiag replay: {len(logs) - len(bad)} of {len(logs)} logs diagnosed "
                    f"completely into {out}" + (f"; not: {', '.join(bad)}" if bad else ""),
                    err=True)  # fmt: skip
-    if max(codes):
-        raise typer.Exit(max(codes))
+    if max(codes.values()):
+        raise typer.Exit(max(codes.values()))
 
 
 def _outs(logs: list[Path], out: Path) -> list[Path]:
@@ -244,26 +292,27 @@ def _outs(logs: list[Path], out: Path) -> list[Path]:
 def _replay_log(
     log: Path, out: Path, opts: ReplayOptions, mp: Any, show: bool, quiet: bool,
     as_json: bool = False, follow: bool = False, idle_timeout: float | None = None,
-    tag: str = "", rest: str = "",
-) -> int:  # fmt: skip
-    """Replay one log into ``out``, saying what the replay says (its errors and notes, each
-    after ``tag`` unless it names the log already; an interrupt's line ends with ``rest``);
-    its exit code."""
+    tag: str = "",
+) -> tuple[int, list[str]]:  # fmt: skip
+    """Replay one log into ``out``: its exit code, and the lines the replay says (its error
+    and notes, each after ``tag`` unless it names the log already), for stderr."""
     from mfdiag.logs import LogError, open_log
     from mfdiag.replay.engine import replay as run_replay
 
+    lines: list[str] = []
+
     def say(message: str) -> None:
         named = message.startswith(str(log))  # a LogError's: the file, then the record
-        typer.echo(f"mfdiag replay: {'' if named else tag}{message}", err=True)
+        lines.append(f"mfdiag replay: {'' if named else tag}{message}")
 
     try:
         source = open_log(log, mp, follow=follow, idle=idle_timeout)
     except LogError as exc:
         say(str(exc))
-        return exc.exit_code
+        return exc.exit_code, lines
     except KeyboardInterrupt:
-        say(f"interrupted before the first step{rest}")
-        return EXIT_INTERRUPTED
+        say("interrupted before the first step")
+        return EXIT_INTERRUPTED, lines
     try:
         if show:
             from rich.console import Console
@@ -281,10 +330,13 @@ def _replay_log(
             result = run_replay(source, out, opts)
     except LogError as exc:  # parameters that do not fit the log: nothing written
         say(str(exc))
-        return exc.exit_code
+        return exc.exit_code, lines
+    except KeyboardInterrupt:  # while its output files were opened: none is left
+        say("interrupted before the first step")
+        return EXIT_INTERRUPTED, lines
     except OSError as exc:
         say(f"cannot write to {out}: {exc.strerror or exc}; choose another --out")
-        return EXIT_BAD_INPUT
+        return EXIT_BAD_INPUT, lines
     if show and not tag:  # a table per log only for one
         _summary(result)
     from mfdiag.pipeline.registry import get
@@ -341,14 +393,11 @@ def _replay_log(
         sys.stdout.write(json.dumps(result.metrics, indent=2) + "\n")
     if result.error is not None:
         say(f"{result.error} (outputs in {out} cover steps before it)")
-        return result.error.exit_code
+        return result.error.exit_code, lines
     if result.interrupted:
-        say(
-            f"interrupted after {result.steps} steps; outputs in {out} are complete up to "
-            f"there{rest}"
-        )
-        return EXIT_INTERRUPTED
-    return 0
+        say(f"interrupted after {result.steps} steps; outputs in {out} are complete up to there")
+        return EXIT_INTERRUPTED, lines
+    return 0, lines
 
 
 def _filled_note(count: int) -> str:

@@ -145,37 +145,44 @@ class DiagnosisWriter:
             metadata=pmeta,
         )  # fmt: skip
         self.tmp = {name: out / f"{name}.tmp" for name in DIAGNOSIS_FILES}
-        # page CRCs, verified by every reader that asks (pyarrow: page_checksum_verification)
-        self.est_pq = pq.ParquetWriter(
-            self.tmp["estimates.parquet"], self.est_schema, write_page_checksum=True,
-            use_dictionary=ESTIMATE_DICTIONARY,
-        )  # fmt: skip
-        self.alarm_pq = pq.ParquetWriter(
-            self.tmp["alarms.parquet"], self.alarm_schema, write_page_checksum=True
-        )
-        self.mcap_file: IO[bytes] = open(self.tmp["diagnosis.mcap"], "wb")
-        # CDR chunks in LZ4: on 2,600 steps of 1,000 agents (a scratch timing) 0.14 ms a
-        # step against zstd's 0.23, into 19.3 MB against 17.3 MB; JSON's text stays zstd
-        # (LZ4 made it 1.76x the size)
-        lz4 = encoding == "cdr"
-        w = Writer(self.mcap_file, compression=CompressionType.LZ4 if lz4 else CompressionType.ZSTD)
-        w.start(profile=PROFILE, library=f"mfdiag {__version__}")
-        w.add_metadata(METADATA_NAME, meta)
-        diag_schema, diag_enc, self._dump_diag = topic_format(
-            encoding, DIAGNOSIS_SCHEMA, DIAGNOSIS_FIELDS
-        )
-        diag = w.register_schema(*diag_schema)
-        log = w.register_schema(
-            "foxglove.Log", "jsonschema", json.dumps(FOXGLOVE_LOG_SCHEMA).encode()
-        )
-        self.diag_ch = w.register_channel(TOPIC_DIAGNOSIS, diag_enc, diag)
-        self.alarm_ch = w.register_channel(TOPIC_ALARMS, "json", log)
-        self.mcap = w
-        self._alarm_prev = np.zeros(n, dtype=bool)
-        self._silent_prev = np.zeros(n, dtype=bool)
-        self.off_delay = OFF_DELAY
-        # agent -> (k, t_ns, |r|, threshold) of its last clear, in the order of k
-        self._clearing: OrderedDict[int, tuple[int, int, float, float]] = OrderedDict()
+        try:  # a stop (or an error) while the files are opened leaves none of them
+            # page CRCs, verified by every reader that asks (pyarrow: page_checksum_verification)
+            self.est_pq = pq.ParquetWriter(
+                self.tmp["estimates.parquet"], self.est_schema, write_page_checksum=True,
+                use_dictionary=ESTIMATE_DICTIONARY,
+            )  # fmt: skip
+            self.alarm_pq = pq.ParquetWriter(
+                self.tmp["alarms.parquet"], self.alarm_schema, write_page_checksum=True
+            )
+            self.mcap_file: IO[bytes] = open(self.tmp["diagnosis.mcap"], "wb")
+            # CDR chunks in LZ4: on 2,600 steps of 1,000 agents (a scratch timing) 0.14 ms a
+            # step against zstd's 0.23, into 19.3 MB against 17.3 MB; JSON's text stays zstd
+            # (LZ4 made it 1.76x the size)
+            lz4 = encoding == "cdr"
+            w = Writer(
+                self.mcap_file, compression=CompressionType.LZ4 if lz4 else CompressionType.ZSTD
+            )
+            w.start(profile=PROFILE, library=f"mfdiag {__version__}")
+            w.add_metadata(METADATA_NAME, meta)
+            diag_schema, diag_enc, self._dump_diag = topic_format(
+                encoding, DIAGNOSIS_SCHEMA, DIAGNOSIS_FIELDS
+            )
+            diag = w.register_schema(*diag_schema)
+            log = w.register_schema(
+                "foxglove.Log", "jsonschema", json.dumps(FOXGLOVE_LOG_SCHEMA).encode()
+            )
+            self.diag_ch = w.register_channel(TOPIC_DIAGNOSIS, diag_enc, diag)
+            self.alarm_ch = w.register_channel(TOPIC_ALARMS, "json", log)
+            self.mcap = w
+            self._alarm_prev = np.zeros(n, dtype=bool)
+            self._silent_prev = np.zeros(n, dtype=bool)
+            self.off_delay = OFF_DELAY
+            # agent -> (k, t_ns, |r|, threshold) of its last clear, in the order of k
+            self._clearing: OrderedDict[int, tuple[int, int, float, float]] = OrderedDict()
+        except BaseException:
+            for path in self.tmp.values():
+                path.unlink(missing_ok=True)
+            raise
 
     def write(self, b: Block) -> None:
         """Write one block: a Parquet row group, its MCAP messages and its alarm events."""
