@@ -69,9 +69,8 @@ def run_jobs(
     stopping = mp.Event() if finish else None
     with ProcessPoolExecutor(min(workers, len(jobs)), initializer=_worker,
                              initargs=(stopping,)) as pool:  # fmt: skip
-        submit = (lambda job: pool.submit(_stoppable, fn, *job)) if finish else (
-            lambda job: pool.submit(fn, *job))  # fmt: skip
-        pending = {submit(job): i for i, job in enumerate(jobs)}
+        call = (_stoppable, fn) if finish else (fn,)
+        pending = {pool.submit(*call, *job): i for i, job in enumerate(jobs)}
         try:
             while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -150,7 +149,10 @@ def _signal_workers(pool: ProcessPoolExecutor) -> None:
     SIGTERM) reaches the jobs they run."""
     for proc in list((getattr(pool, "_processes", None) or {}).values()):
         if proc.pid is not None:
-            os.kill(proc.pid, signal.SIGTERM)
+            try:
+                os.kill(proc.pid, signal.SIGTERM)
+            except ProcessLookupError:  # ended already
+                pass
 
 
 def _kill_workers(pool: ProcessPoolExecutor) -> None:

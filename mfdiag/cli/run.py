@@ -136,9 +136,8 @@ def replay(
         list[Path],
         typer.Argument(
             metavar="LOG",
-            help="An MCAP, Parquet or CSV log, or several: one after the other in this "
-            "process, each into OUT/<its path below the logs' common folder, without its "
-            "extension>/.",
+            help="An MCAP, Parquet or CSV log, or several (on --workers processes), each "
+            "into OUT/<its path below the logs' common folder, without its extension>/.",
         ),
     ],
     out: Annotated[Path, typer.Option(help="Directory for the diagnosis files.")] = Path(

@@ -174,15 +174,15 @@ class DiagnosisWriter:
             self.diag_ch = w.register_channel(TOPIC_DIAGNOSIS, diag_enc, diag)
             self.alarm_ch = w.register_channel(TOPIC_ALARMS, "json", log)
             self.mcap = w
-            self._alarm_prev = np.zeros(n, dtype=bool)
-            self._silent_prev = np.zeros(n, dtype=bool)
-            self.off_delay = OFF_DELAY
-            # agent -> (k, t_ns, |r|, threshold) of its last clear, in the order of k
-            self._clearing: OrderedDict[int, tuple[int, int, float, float]] = OrderedDict()
         except BaseException:
             for path in self.tmp.values():
                 path.unlink(missing_ok=True)
             raise
+        self._alarm_prev = np.zeros(n, dtype=bool)
+        self._silent_prev = np.zeros(n, dtype=bool)
+        self.off_delay = OFF_DELAY
+        # agent -> (k, t_ns, |r|, threshold) of its last clear, in the order of k
+        self._clearing: OrderedDict[int, tuple[int, int, float, float]] = OrderedDict()
 
     def write(self, b: Block) -> None:
         """Write one block: a Parquet row group, its MCAP messages and its alarm events."""
