@@ -8,7 +8,6 @@ those ``estimates.parquet`` would hold for the same data, bit for bit (a test).
 
 from __future__ import annotations
 
-import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -98,6 +97,8 @@ def diagnose(
         )
     except (ConfigError, ValueError) as exc:
         raise ValueError(str(exc)) from None
+    import tempfile
+
     with tempfile.TemporaryDirectory(prefix="mfdiag-") as tmp:
         log = Path(tmp) / "frame.parquet"
         keep = [cols[r] for r in ("time", "agent", "u", "y")]
