@@ -140,9 +140,10 @@ def replay(
             "into OUT/<its path below the logs' common folder, without its extension>/.",
         ),
     ],
-    out: Annotated[Path, typer.Option(help="Directory for the diagnosis files.")] = Path(
-        "replay-out"
-    ),
+    out: Annotated[
+        Path,
+        typer.Option(help="Directory for the diagnosis files (of several logs: a folder each)."),
+    ] = Path("replay-out"),
     detector: Annotated[Detector, typer.Option(help=DETECTOR_HELP)] = "lfd",
     estimator: Annotated[Estimator, typer.Option(help=ESTIMATOR_HELP)] = "lfd",
     start: Annotated[int, typer.Option(help="First step of the log to diagnose.")] = 0,
