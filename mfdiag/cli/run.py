@@ -221,12 +221,12 @@ def replay(
     for flag, given in (("--follow", follow), ("--rate", rate is not None), ("--json", as_json)):
         if given:
             raise _fail("replay", f"{flag} takes one log, not {len(logs)}", EXIT_USAGE)
-    _replay_logs(logs, _outs(logs, out), out, opts, mp, show, quiet, _workers(workers))
+    _replay_logs(logs, _outs(logs, out), out, opts, mp, quiet, _workers(workers))
 
 
 def _replay_logs(
-    logs: list[Path], outs: list[Path], out: Path, opts: ReplayOptions, mp: Any, show: bool,
-    quiet: bool, workers: int,
+    logs: list[Path], outs: list[Path], out: Path, opts: ReplayOptions, mp: Any, quiet: bool,
+    workers: int,
 ) -> None:  # fmt: skip
     """Several logs, each its own replay, ``workers`` at a time (on a pool whose jobs take
     a stop as a replay does, :func:`mfdiag._proc.run_jobs`); the summary line, and the
@@ -238,8 +238,9 @@ def _replay_logs(
 
     workers = min(workers, len(logs))
     if workers > 1:  # a core for each log: no background writer beside it
-        opts, show = dataclasses.replace(opts, background_writer=False), False
-    jobs = [(log, o, opts, mp, show, quiet, False, False, None, f"{log}: ")
+        opts = dataclasses.replace(opts, background_writer=False)
+    # a bar (or a line) per log done, not one per log's steps
+    jobs = [(log, o, opts, mp, False, quiet, False, False, None, f"{log}: ")
             for log, o in zip(logs, outs, strict=True)]  # fmt: skip
     preload: tuple[str | Callable[[], object], ...] = (
         "mfdiag.replay.engine",
@@ -247,13 +248,16 @@ def _replay_logs(
     )
     codes: dict[int, int] = {}
     try:
-        for i, (code, lines) in run_jobs(_replay_log, jobs, workers, preload=preload,
-                                         finish=True):  # fmt: skip
-            for line in lines:  # each log's at once, as it finishes
-                typer.echo(line, err=True)
-            codes[i] = code
-            if code == EXIT_INTERRUPTED and workers == 1:  # the replay took the stop
-                raise KeyboardInterrupt
+        with _runs_progress("replay", quiet) as tick:
+            for i, (code, lines) in run_jobs(_replay_log, jobs, workers, preload=preload,
+                                             finish=True):  # fmt: skip
+                for line in lines:  # each log's at once, as it finishes
+                    typer.echo(line, err=True)
+                codes[i] = code
+                if tick is not None:
+                    tick(len(codes) - 1, len(logs), str(logs[i]))
+                if code == EXIT_INTERRUPTED and workers == 1:  # the replay took the stop
+                    raise KeyboardInterrupt
     except KeyboardInterrupt:
         cut = sum(c == EXIT_INTERRUPTED for c in codes.values())
         raise _fail(
