@@ -772,7 +772,8 @@ def _set(s: LFDState, c: LFDParams, ready_from: int) -> None:
 
 def _warm_needs(p: LFDParams, held: int) -> int:
     """The samples of the current stretch that end the online warm-up, ``held`` samples
-    being kept from stretches before a gap: ``warmup`` in all, ``MIN_SAMPLES`` in this one."""
+    being kept from stretches before a gap: ``warmup`` in all, and at least ``MIN_SAMPLES``
+    in this one."""
     return max(p.warmup - held, MIN_SAMPLES)
 
 
