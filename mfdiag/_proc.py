@@ -147,7 +147,7 @@ def _stoppable(fn: Callable[..., Any], *args: Any) -> Any:
 def _signal_workers(pool: ProcessPoolExecutor) -> None:
     """SIGTERM to a pool's workers: a stop sent to this process alone (a service manager's
     SIGTERM) reaches the jobs they run."""
-    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+    for proc in _processes(pool):
         if proc.pid is not None:
             try:
                 os.kill(proc.pid, signal.SIGTERM)
@@ -161,5 +161,11 @@ def _kill_workers(pool: ProcessPoolExecutor) -> None:
     (5 s on a grid of 4,000 steps). A job's files are written under ``.tmp`` names and its
     marker last, so a rerun redoes the jobs cut short and removes what they left; killed,
     they print nothing."""
-    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+    for proc in _processes(pool):
         proc.kill()
+
+
+def _processes(pool: ProcessPoolExecutor) -> list[Any]:
+    """A pool's worker processes (``concurrent.futures`` keeps them in a private
+    attribute; none if a Python version does not)."""
+    return list((getattr(pool, "_processes", None) or {}).values())
