@@ -23,7 +23,7 @@ import numpy as np
 
 from mfdiag import __version__
 from mfdiag._config import ConfigError, to_dict
-from mfdiag._io import atomic, write_text
+from mfdiag._io import atomic, sha256_of, write_text
 from mfdiag._proc import run_jobs
 from mfdiag.datasets.generate import (
     PRELOAD,
@@ -31,7 +31,6 @@ from mfdiag.datasets.generate import (
     read_json,
     read_manifest,
     scenario_of,
-    sha256_of,
     task_done,
     task_of,
 )

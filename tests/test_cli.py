@@ -239,6 +239,51 @@ def test_several_logs_replay_each_as_alone(sim: Path, tmp_path: Path) -> None:
     assert not (tmp_path / "all" / "nope").exists()
 
 
+def test_several_logs_rerun_replays_only_what_is_not_done(sim: Path, tmp_path: Path) -> None:
+    """Each log diagnosed completely among several gets OUT/<it>/done.json (its run key and
+    its outputs' checksums); a rerun (here one after the other, the first on 2 workers)
+    skips the logs whose marker stands, and replays a log that changed (its time), whose
+    outputs were damaged, or under other options."""
+    logs = [tmp_path / f"{name}.mcap" for name in ("a", "b", "c")]
+    for log in logs:
+        log.write_bytes((sim / "log.mcap").read_bytes())
+    out = tmp_path / "o"
+    cmd = ("replay", *map(str, logs), "--out", str(out), "--workers", "1", "--detector", "mf-dsmo")
+    code, _, err = run(*cmd[:-3], "2", *cmd[-2:])  # the markers written on a pool
+    assert code == 0 and "before" not in err, err
+    first = {p: p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+    marker = json.loads((out / "a" / "done.json").read_text())
+    assert [f["path"] for f in marker["files"]] == [
+        "estimates.parquet", "alarms.parquet", "diagnosis.mcap", "metrics.json",
+    ]  # fmt: skip
+    code, _, err = run(*cmd)
+    assert code == 0
+    assert err.strip().splitlines() == [
+        f"mfdiag replay: 3 of 3 logs were diagnosed before into {out} (each folder's "
+        "done.json: the same log, options and outputs); replaying the other 0",
+        f"mfdiag replay: 3 of 3 logs diagnosed completely into {out} (3 of them before this run)",
+    ]
+    import os
+
+    st = logs[1].stat()
+    os.utime(logs[1], ns=(st.st_atime_ns, st.st_mtime_ns + 1))  # b rewritten in place
+    est = out / "c" / "estimates.parquet"
+    est.write_bytes(est.read_bytes()[:-1] + b"!")  # c's outputs damaged
+    code, _, err = run(*cmd)
+    assert code == 0
+    assert "1 of 3 logs were diagnosed before" in err and "(1 of them before this run)" in err
+    assert sum(f"{log}: note" in err for log in logs[1:]) >= 2 and f"{logs[0]}: " not in err
+    again = {p: p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+    assert (
+        json.loads(again.pop(out / "b" / "done.json"))["run"]
+        != json.loads(first.pop(out / "b" / "done.json"))["run"]
+    )  # b's key holds its time
+    assert again == first  # the same outputs again, c's whole
+    code, _, err = run(*cmd[:-1], "lfd")  # other options: every log again
+    assert code == 0 and "before" not in err
+    assert json.loads((out / "a" / "metrics.json").read_text())["detector"] == "lfd"
+
+
 def test_several_logs_refuse_what_takes_one(sim: Path, tmp_path: Path) -> None:
     """--json, --follow and --rate take one log; two logs that would write to one folder
     (log.mcap and log.parquet beside it) are refused before anything is written."""
@@ -290,6 +335,11 @@ def test_a_stop_in_the_second_of_three_logs(sim: Path, tmp_path: Path) -> None:
     ]
     assert json.loads((tmp_path / "o" / "a" / "metrics.json").read_text())["complete"]
     assert not (tmp_path / "o" / "c").exists()
+    assert (tmp_path / "o" / "a" / "done.json").exists()
+    assert not (tmp_path / "o" / "b" / "done.json").exists()
+    code, _, err = run("replay", *map(str, logs), "--out", str(tmp_path / "o"), "--workers", "1")
+    assert code == 0 and "1 of 3 logs were diagnosed before" in err, err
+    assert json.loads((tmp_path / "o" / "b" / "metrics.json").read_text())["steps"] == 300
 
 
 @pytest.mark.parametrize("signame", ["SIGTERM", "SIGINT"])

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
+from mfdiag._io import write_text
 from mfdiag.cli._app import (
     DETECTOR_HELP,
     ESTIMATOR_HELP,
@@ -137,7 +138,8 @@ def replay(
         typer.Argument(
             metavar="LOG",
             help="An MCAP, Parquet or CSV log, or several (on --workers processes), each "
-            "into OUT/<its path below the logs' common folder, without its extension>/.",
+            "into OUT/<its path below the logs' common folder, without its extension>/; a "
+            "rerun of several skips those done before (their done.json).",
         ),
     ],
     out: Annotated[
@@ -230,32 +232,41 @@ def _replay_logs(
 ) -> None:  # fmt: skip
     """Several logs, each its own replay, ``workers`` at a time (on a pool whose jobs take
     a stop as a replay does, :func:`mfdiag._proc.run_jobs`); the summary line, and the
-    largest of their exit codes."""
+    largest of their exit codes. A log whose folder's done-marker stands (the same log,
+    options and outputs: :func:`_run_key`) is not replayed again."""
     import dataclasses
 
+    from mfdiag._io import marker_holds
     from mfdiag._proc import run_jobs
     from mfdiag.pipeline.registry import loads
 
-    workers = min(workers, len(logs))
+    keys = [_run_key(log, opts, mp) for log in logs]
+    before = {i for i, (o, key) in enumerate(zip(outs, keys, strict=True))
+              if key is not None and marker_holds(o, o / DONE, {"run": key})}  # fmt: skip
+    todo = [i for i in range(len(logs)) if i not in before]
+    if before and not quiet:
+        typer.echo(f"mfdiag replay: {len(before)} of {len(logs)} logs were diagnosed before "
+                   f"into {out} (each folder's {DONE}: the same log, options and outputs); "
+                   f"replaying the other {len(todo)}", err=True)  # fmt: skip
+    workers = min(workers, max(len(todo), 1))
     if workers > 1:  # a core for each log: no background writer beside it
         opts = dataclasses.replace(opts, background_writer=False)
     # a bar (or a line) per log done, not one per log's steps
-    jobs = [(log, o, opts, mp, False, quiet, False, False, None, f"{log}: ")
-            for log, o in zip(logs, outs, strict=True)]  # fmt: skip
+    jobs = [(logs[i], outs[i], keys[i], opts, mp, quiet, f"{logs[i]}: ") for i in todo]
     preload: tuple[str | Callable[[], object], ...] = (
         "mfdiag.replay.engine",
         *loads([("detector", opts.detector), ("estimator", opts.estimator)]),
     )
-    codes: dict[int, int] = {}
+    codes: dict[int, int] = dict.fromkeys(before, 0)
     try:
         with _runs_progress("replay", quiet) as tick:
-            for i, (code, lines) in run_jobs(_replay_log, jobs, workers, preload=preload,
+            for j, (code, lines) in run_jobs(_replay_marked, jobs, workers, preload=preload,
                                              finish=True):  # fmt: skip
                 for line in lines:  # each log's at once, as it finishes
                     typer.echo(line, err=True)
-                codes[i] = code
+                codes[todo[j]] = code
                 if tick is not None:
-                    tick(len(codes) - 1, len(logs), str(logs[i]))
+                    tick(len(codes) - len(before) - 1, len(todo), str(logs[todo[j]]))
                 if code == EXIT_INTERRUPTED and workers == 1:  # the replay took the stop
                     raise KeyboardInterrupt
     except KeyboardInterrupt:
@@ -263,17 +274,82 @@ def _replay_logs(
         raise _fail(
             "replay",
             f"interrupted: {sum(c == 0 for c in codes.values())} of {len(logs)} logs diagnosed "
-            f"completely, {cut} cut short (their outputs complete up to the stop), "
-            f"{len(logs) - len(codes)} not started; rerun for those",
+            f"completely{_before(before)}, {cut} cut short (their outputs complete up to the "
+            f"stop), {len(logs) - len(codes)} not started; rerun for those",
             EXIT_INTERRUPTED,
         ) from None
     if not quiet:
         bad = [f"{logs[i]} (exit {c})" for i, c in sorted(codes.items()) if c]
         typer.echo(f"mfdiag replay: {len(logs) - len(bad)} of {len(logs)} logs diagnosed "
-                   f"completely into {out}" + (f"; not: {', '.join(bad)}" if bad else ""),
-                   err=True)  # fmt: skip
+                   f"completely into {out}{_before(before)}"
+                   + (f"; not: {', '.join(bad)}" if bad else ""), err=True)  # fmt: skip
     if max(codes.values()):
         raise typer.Exit(max(codes.values()))
+
+
+def _before(before: set[int]) -> str:
+    return f" ({len(before)} of them before this run)" if before else ""
+
+
+#: a log's folder, once a replay of several logs has diagnosed it completely: its run key
+#: and the checksums of its outputs, written last (docs/files.md)
+DONE = "done.json"
+
+
+def _run_key(log: Path, opts: ReplayOptions, mp: Any) -> str | None:
+    """What the outputs of ``log``'s replay depend on, hashed: mfdiag's version, the log
+    (its resolved path, size and modification time), the replay's options (but the
+    writer's process: it writes the same bytes) and the mapping (a CSV topology by its
+    bytes); None for a log that cannot be looked at (its replay says why)."""
+    import dataclasses
+    import hashlib
+
+    from mfdiag import __version__
+    from mfdiag._config import to_dict
+    from mfdiag._io import sha256_of
+    from mfdiag.pipeline.topology import Topology
+
+    def plain(v: Any) -> Any:  # the mapping's topology by its edges
+        return v.to_dict() if isinstance(v, Topology) else str(v)
+
+    try:
+        st = log.stat()
+        csv = mp.topology_csv
+        body = {
+            "mfdiag_version": __version__,
+            "log": [str(log.resolve()), st.st_size, st.st_mtime_ns],
+            "options": {k: v for k, v in to_dict(opts).items() if k != "background_writer"},
+            "mapping": {f.name: getattr(mp, f.name) for f in dataclasses.fields(mp)},
+            "topology_csv": None if csv is None else sha256_of(Path(csv[0])),
+        }
+    except OSError:
+        return None
+    text = json.dumps(body, sort_keys=True, default=plain)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _replay_marked(
+    log: Path, out: Path, key: str | None, opts: ReplayOptions, mp: Any, quiet: bool, tag: str
+) -> tuple[int, list[str]]:
+    """:func:`_replay_log` of one of several logs; once it is diagnosed completely, its
+    done-marker (:data:`DONE`)."""
+    from mfdiag._io import sha256_of
+    from mfdiag.replay.outputs import DIAGNOSIS_FILES
+
+    code, lines = _replay_log(log, out, opts, mp, False, quiet, tag=tag)
+    if code == 0 and key is not None:
+        try:
+            files = [{"path": name, "sha256": sha256_of(out / name)}
+                     for name in (*DIAGNOSIS_FILES, "metrics.json")]  # fmt: skip
+            marker = {"run": key, "log": str(log), "files": files}
+            write_text(out / DONE, json.dumps(marker, indent=2) + "\n")
+        except KeyboardInterrupt:  # its outputs are whole, but unmarked: a rerun redoes it
+            lines.append(
+                f"mfdiag replay: {tag}interrupted while its outputs in {out} were being "
+                "checksummed; they are complete, but a rerun replays it again"
+            )
+            return EXIT_INTERRUPTED, lines
+    return code, lines
 
 
 def _outs(logs: list[Path], out: Path) -> list[Path]:

@@ -26,7 +26,7 @@ import numpy as np
 
 from mfdiag import __version__
 from mfdiag._config import ConfigError, check_keys, load_toml
-from mfdiag._io import atomic, write_text
+from mfdiag._io import atomic, marker_holds, sha256_of, write_text
 from mfdiag._proc import run_jobs
 from mfdiag.datasets.faults import FAULT_KINDS, Fault, FaultEntry
 from mfdiag.datasets.plant import PlantParams
@@ -352,14 +352,6 @@ def _write_mcap(out: Path, scs: list[Scenario], task: Task, arr: dict[str, Any],
         w.close()
 
 
-def sha256_of(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def generate(
     spec: GridSpec,
     out: Path,
@@ -425,23 +417,7 @@ def task_done(out: Path, marker: Path, required: tuple[str, ...] = ()) -> bool:
     task ID, holds the ``required`` keys, and every file it lists is there with its
     checksum. A task whose marker or files are damaged or gone is run again (it writes the
     same bytes); its marker is removed first."""
-    if not marker.exists():
-        return False
-    try:
-        data = json.loads(marker.read_text(encoding="utf-8"))
-        ok = (
-            data["task"] == marker.stem
-            and all(key in data for key in required)
-            and all(
-                (out / f["path"]).is_file() and sha256_of(out / f["path"]) == f["sha256"]
-                for f in data["files"]
-            )
-        )
-    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError):
-        ok = False
-    if not ok:
-        marker.unlink()
-    return ok
+    return marker_holds(out, marker, {"task": marker.stem}, required)
 
 
 def _finish(spec: GridSpec, out: Path, every: list[Task]) -> dict[str, Any]:
