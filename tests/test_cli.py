@@ -243,7 +243,7 @@ def test_several_logs_rerun_replays_only_what_is_not_done(sim: Path, tmp_path: P
     """Each log diagnosed completely among several gets OUT/<it>/done.json (its run key and
     its outputs' checksums); a rerun (here one after the other, the first on 2 workers)
     skips the logs whose marker stands, and replays a log that changed (its time), whose
-    outputs were damaged, or under other options."""
+    outputs were damaged, or under other options. Each kind of note is said once."""
     logs = [tmp_path / f"{name}.mcap" for name in ("a", "b", "c")]
     for log in logs:
         log.write_bytes((sim / "log.mcap").read_bytes())
@@ -251,6 +251,16 @@ def test_several_logs_rerun_replays_only_what_is_not_done(sim: Path, tmp_path: P
     cmd = ("replay", *map(str, logs), "--out", str(out), "--workers", "1", "--detector", "mf-dsmo")
     code, _, err = run(*cmd[:-3], "2", *cmd[-2:])  # the markers written on a pool
     assert code == 0 and "before" not in err, err
+    # each kind of note once, after the logs' lines, not once per log
+    lines = err.strip().splitlines()
+    assert sorted(x.split("] ")[1] for x in lines[:3]) == [
+        f"{log} (notes: calibration, envelope)" for log in logs
+    ]  # a line per log, in the order they finished, naming its notes
+    notes = [x for x in lines if "note" in x and not x.startswith("[")]
+    assert len(notes) == 2 and all(
+        x.startswith("mfdiag replay: note on 3 of 3 logs (") for x in notes
+    )
+    assert "(calibration), as on" in notes[0] and "(envelope), as on" in notes[1]
     first = {p: p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
     marker = json.loads((out / "a" / "done.json").read_text())
     assert [f["path"] for f in marker["files"]] == [
@@ -272,7 +282,8 @@ def test_several_logs_rerun_replays_only_what_is_not_done(sim: Path, tmp_path: P
     code, _, err = run(*cmd)
     assert code == 0
     assert "1 of 3 logs were diagnosed before" in err and "(1 of them before this run)" in err
-    assert sum(f"{log}: note" in err for log in logs[1:]) >= 2 and f"{logs[0]}: " not in err
+    assert f"] {logs[1]} (notes" in err and f"] {logs[2]} (notes" in err
+    assert f"] {logs[0]}" not in err  # a's marker stood
     again = {p: p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
     assert (
         json.loads(again.pop(out / "b" / "done.json"))["run"]

@@ -6,7 +6,7 @@ import json
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any, TypeAlias
 
 import typer
 
@@ -215,8 +215,8 @@ def replay(
     if len(logs) == 1:
         code, lines = _replay_log(logs[0], out, opts, mp, show, quiet, as_json, follow,
                                   idle_timeout)  # fmt: skip
-        for line in lines:
-            typer.echo(line, err=True)
+        for kind, line in lines:
+            typer.echo(f"mfdiag replay: note: {line}" if kind else line, err=True)
         if code:
             raise typer.Exit(code)
         return
@@ -258,18 +258,26 @@ def _replay_logs(
         *loads([("detector", opts.detector), ("estimator", opts.estimator)]),
     )
     codes: dict[int, int] = dict.fromkeys(before, 0)
+    noted: dict[str, list[tuple[Path, str]]] = {}  # a note's kind: the logs it was said of
     try:
         with _runs_progress("replay", quiet) as tick:
             for j, (code, lines) in run_jobs(_replay_marked, jobs, workers, preload=preload,
                                              finish=True):  # fmt: skip
-                for line in lines:  # each log's at once, as it finishes
-                    typer.echo(line, err=True)
+                log = logs[todo[j]]
+                for kind, line in lines:  # each log's errors at once, as it finishes
+                    if kind:
+                        noted.setdefault(kind, []).append((log, line))
+                    else:
+                        typer.echo(line, err=True)
                 codes[todo[j]] = code
                 if tick is not None:
-                    tick(len(codes) - len(before) - 1, len(todo), str(logs[todo[j]]))
+                    kinds = [kind for kind, _ in lines if kind]
+                    tick(len(codes) - len(before) - 1, len(todo),
+                         f"{log} (notes: {', '.join(kinds)})" if kinds else str(log))  # fmt: skip
                 if code == EXIT_INTERRUPTED and workers == 1:  # the replay took the stop
                     raise KeyboardInterrupt
     except KeyboardInterrupt:
+        _say_notes(noted, len(logs))
         cut = sum(c == EXIT_INTERRUPTED for c in codes.values())
         raise _fail(
             "replay",
@@ -278,6 +286,7 @@ def _replay_logs(
             f"stop), {len(logs) - len(codes)} not started; rerun for those",
             EXIT_INTERRUPTED,
         ) from None
+    _say_notes(noted, len(logs))
     if not quiet:
         bad = [f"{logs[i]} (exit {c})" for i, c in sorted(codes.items()) if c]
         typer.echo(f"mfdiag replay: {len(logs) - len(bad)} of {len(logs)} logs diagnosed "
@@ -289,6 +298,20 @@ def _replay_logs(
 
 def _before(before: set[int]) -> str:
     return f" ({len(before)} of them before this run)" if before else ""
+
+
+#: what a replay says for stderr, in order: (kind, text), kind "" for an error or a stop
+#: (the whole line), else a note's (the metrics.json key it explains) with its text
+Said: TypeAlias = list[tuple[str, str]]
+
+
+def _say_notes(noted: dict[str, list[tuple[Path, str]]], n_logs: int) -> None:
+    """Each kind of note said of several logs, once: how many logs, and the first's text
+    (each log's own figures are in its metrics.json)."""
+    for kind, said in noted.items():
+        log, text = said[0]
+        typer.echo(f"mfdiag replay: note on {len(said)} of {n_logs} logs ({kind}), as on "
+                   f"{log}: {text}", err=True)  # fmt: skip
 
 
 #: a log's folder, once a replay of several logs has diagnosed it completely: its run key
@@ -330,7 +353,7 @@ def _run_key(log: Path, opts: ReplayOptions, mp: Any) -> str | None:
 
 def _replay_marked(
     log: Path, out: Path, key: str | None, opts: ReplayOptions, mp: Any, quiet: bool, tag: str
-) -> tuple[int, list[str]]:
+) -> tuple[int, Said]:
     """:func:`_replay_log` of one of several logs; once it is diagnosed completely, its
     done-marker (:data:`DONE`)."""
     from mfdiag._io import sha256_of
@@ -344,10 +367,10 @@ def _replay_marked(
             marker = {"run": key, "log": str(log), "files": files}
             write_text(out / DONE, json.dumps(marker, indent=2) + "\n")
         except KeyboardInterrupt:  # its outputs are whole, but unmarked: a rerun redoes it
-            lines.append(
-                f"mfdiag replay: {tag}interrupted while its outputs in {out} were being "
+            lines.append((
+                "", f"mfdiag replay: {tag}interrupted while its outputs in {out} were being "
                 "checksummed; they are complete, but a rerun replays it again"
-            )
+            ))  # fmt: skip
             return EXIT_INTERRUPTED, lines
     return code, lines
 
@@ -373,17 +396,21 @@ def _replay_log(
     log: Path, out: Path, opts: ReplayOptions, mp: Any, show: bool, quiet: bool,
     as_json: bool = False, follow: bool = False, idle_timeout: float | None = None,
     tag: str = "",
-) -> tuple[int, list[str]]:  # fmt: skip
-    """Replay one log into ``out``: its exit code, and the lines the replay says (its error
-    and notes, each after ``tag`` unless it names the log already), for stderr."""
+) -> tuple[int, Said]:  # fmt: skip
+    """Replay one log into ``out``: its exit code, and what the replay says for stderr
+    (:data:`Said`: its error, each after ``tag`` unless it names the log already, and its
+    notes)."""
     from mfdiag.logs import LogError, open_log
     from mfdiag.replay.engine import replay as run_replay
 
-    lines: list[str] = []
+    lines: Said = []
 
     def say(message: str) -> None:
         named = message.startswith(str(log))  # a LogError's: the file, then the record
-        lines.append(f"mfdiag replay: {'' if named else tag}{message}")
+        lines.append(("", f"mfdiag replay: {'' if named else tag}{message}"))
+
+    def note(kind: str, text: str) -> None:
+        lines.append((kind, text))
 
     try:
         source = open_log(log, mp, follow=follow, idle=idle_timeout)
@@ -425,8 +452,9 @@ def _replay_log(
         get("detector", opts.detector).uses_graph or get("estimator", opts.estimator).uses_graph
     )
     if source.topology_source == "default" and uses_graph:
-        say(
-            "note: the log names no topology; the paper's methods used the "
+        note(
+            "topology",
+            "the log names no topology; the paper's methods used the "
             "default (every agent hears every other, agent 0 pinned; metrics.json: "
             '"topology": "default"); give the real one with --topology FILE',
         )
@@ -436,35 +464,39 @@ def _replay_log(
             if source.integrity == "none"
             else ("its writer's CRCs are checked where it wrote them")
         )
-        say(
-            f"note: {log.name} is not an mfdiag log: {what}, so damage that "
+        note(
+            "integrity",
+            f"{log.name} is not an mfdiag log: {what}, so damage that "
             'still decodes is read as data (metrics.json: "integrity": '
             f'"{source.integrity}")',
         )
     online = [name for name, how in result.metrics["calibration"].items() if how == "online"]
     if online and not quiet and result.metrics["complete"]:  # an error stays one line
-        say(
-            f"note: {' and '.join(online)} calibrated online on this log's first "
+        note(
+            "calibration",
+            f"{' and '.join(online)} calibrated online on this log's first "
             "steps, so the false-alarm rate is only roughly the one asked (metrics.json: "
             '"calibration"); calibrate on fault-free logs (mfdiag calibrate) and pass --params',
         )
     complete = result.metrics["complete"]  # an error or an interrupt stays one line
     near = _envelope_note(result.metrics)
     if near and not quiet and complete:
-        say(f"note: {near}")
+        note("envelope", near)
     if result.metrics["filled_messages"] and complete:
-        say(f"note: {_filled_note(result.metrics['filled_messages'])}")
+        note("filled_messages", _filled_note(result.metrics["filled_messages"]))
     if result.metrics["silent_samples"] and complete:
-        say(
-            f"note: {result.metrics['silent_samples']} agent-samples not "
+        note(
+            "silent_samples",
+            f"{result.metrics['silent_samples']} agent-samples not "
             "diagnosed: an agent's own messages were lost in more than 4 steps in a row, or "
             'before its first (metrics.json: "silent_samples"; estimates.parquet: ready '
             "false); the other agents went on, and LFD restarts an agent when it is back; the "
             "paper's methods run on its last values",
         )
     if result.metrics["unaligned_messages"]:
-        say(
-            f"note: {result.metrics['unaligned_messages']} messages dropped: "
+        note(
+            "unaligned_messages",
+            f"{result.metrics['unaligned_messages']} messages dropped: "
             "no step within --tolerance had every agent's sample for them (metrics.json: "
             '"unaligned_messages"); after an outage (metrics.json "gaps") LFD restarts its '
             "lags and is not ready for 8 steps; the paper's methods run on across the gap",
