@@ -295,6 +295,32 @@ def test_several_logs_rerun_replays_only_what_is_not_done(sim: Path, tmp_path: P
     assert json.loads((out / "a" / "metrics.json").read_text())["detector"] == "lfd"
 
 
+def test_a_small_log_is_written_without_a_writer_process(sim: Path, tmp_path: Path) -> None:
+    """A log under SMALL_LOG bytes is replayed with its outputs written in the replay's
+    process (forking the writer cost more than it saved), a larger one (here: the limit
+    lowered) with the forked writer; the same bytes either way."""
+    import mfdiag.cli.run as cli_run
+    import mfdiag.replay.engine as engine
+    from mfdiag.replay.outputs import DIAGNOSIS_FILES
+
+    real, used = engine.replay, []
+
+    def spy(source: Any, out: Path, opts: Any, on_progress: Any = None) -> Any:
+        used.append(opts.background_writer)
+        return real(source, out, opts, on_progress)
+
+    log = sim / "log.mcap"
+    assert log.stat().st_size < cli_run.SMALL_LOG
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(engine, "replay", spy)
+        assert run("replay", str(log), "--out", str(tmp_path / "a"), "--quiet")[0] == 0
+        mp.setattr(cli_run, "SMALL_LOG", 0)
+        assert run("replay", str(log), "--out", str(tmp_path / "b"), "--quiet")[0] == 0
+    assert used == [False, True]
+    for name in (*DIAGNOSIS_FILES, "metrics.json"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+
+
 def test_several_logs_refuse_what_takes_one(sim: Path, tmp_path: Path) -> None:
     """--json, --follow and --rate take one log; two logs that would write to one folder
     (log.mcap and log.parquet beside it) are refused before anything is written."""

@@ -400,6 +400,8 @@ def _replay_log(
     """Replay one log into ``out``: its exit code, and what the replay says for stderr
     (:data:`Said`: its error, each after ``tag`` unless it names the log already, and its
     notes)."""
+    import dataclasses
+
     from mfdiag.logs import LogError, open_log
     from mfdiag.replay.engine import replay as run_replay
 
@@ -412,6 +414,8 @@ def _replay_log(
     def note(kind: str, text: str) -> None:
         lines.append((kind, text))
 
+    if not follow and _small(log):  # forking the writer would cost more than it saves
+        opts = dataclasses.replace(opts, background_writer=False)
     try:
         source = open_log(log, mp, follow=follow, idle=idle_timeout)
     except LogError as exc:
@@ -510,6 +514,18 @@ def _replay_log(
         say(f"interrupted after {result.steps} steps; outputs in {out} are complete up to there")
         return EXIT_INTERRUPTED, lines
     return 0, lines
+
+
+#: a log file smaller than this is replayed with its outputs written in the replay's own
+#: process, not a forked writer: about 3,000 steps of 3 agents in JSON (README, "Speed")
+SMALL_LOG = 512 * 1024
+
+
+def _small(log: Path) -> bool:
+    try:
+        return log.stat().st_size < SMALL_LOG
+    except OSError:  # its replay says why
+        return False
 
 
 def _filled_note(count: int) -> str:
