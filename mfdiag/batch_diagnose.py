@@ -275,13 +275,16 @@ def _axis(name: str, v: Any) -> Any:
 
 
 def _means(rows: list[dict[str, Any]], opts: ReplayOptions) -> dict[str, Any]:
-    """Each method's mean of each metric over the rows where it is defined, and the count
-    of rows it is defined on."""
+    """Each method's mean and median of each metric over the rows where it is defined, and
+    the count of rows it is defined on. The median beside the mean: a few runs far off (a
+    stuck sensor's closed loop running away, its fault in the hundreds) move a mean over
+    every fault kind by orders of magnitude, not the median."""
     out: dict[str, Any] = {}
     for method, metrics in ((opts.detector, DETECTION), (opts.estimator, ESTIMATION)):
         for m in metrics:
             vals = [r.get(f"{method}.{m}") for r in rows]
             got = [float(v) for v in vals if v is not None]
             out.setdefault(method, {})[m] = round(float(np.mean(got)), 6) if got else None
+            out[method][f"{m}_median"] = round(float(np.median(got)), 6) if got else None
             out[method][f"{m}_n"] = len(got)
     return out

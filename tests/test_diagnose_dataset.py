@@ -69,10 +69,16 @@ def test_each_scenario_equals_its_replay(
                 assert (json.loads(cell) if isinstance(value, list) else cell) == value or (
                     value is None and pd.isna(cell)
                 )
-    # the scorecard's means are those of the rows
+    # the scorecard's means and medians are those of the rows
     det = opts.detector
-    far = metrics[f"{det}.false_alarm_rate"].dropna().mean()
-    assert card["overall"][det]["false_alarm_rate"] == pytest.approx(far, abs=1e-6)
+    far = metrics[f"{det}.false_alarm_rate"].dropna()
+    assert card["overall"][det]["false_alarm_rate"] == pytest.approx(far.mean(), abs=1e-6)
+    assert card["overall"][det]["false_alarm_rate_median"] == pytest.approx(far.median(), abs=1e-6)
+    rmse = metrics[f"{opts.estimator}.estimation_rmse"].dropna()
+    assert rmse.mean() != pytest.approx(rmse.median(), rel=1e-3)  # the check can tell them apart
+    assert card["overall"][opts.estimator]["estimation_rmse_median"] == pytest.approx(
+        rmse.median(), abs=1e-6
+    )
     bias = metrics.loc[metrics["fault_kind"] == "bias", f"{det}.missed_detection_rate"]
     assert card["by_axis"]["fault_kind"]["bias"][det]["missed_detection_rate"] == (
         pytest.approx(bias.mean(), abs=1e-6)
