@@ -11,13 +11,13 @@ from __future__ import annotations
 def main() -> None:
     import sys
 
-    from mfdiag.exits import EXIT_INTERRUPTED, stop_as_interrupt
+    from mfdiag.exits import EXIT_INTERRUPTED, INTERRUPTED_LINE, stop_as_interrupt
 
     stop_as_interrupt()
     try:
         from mfdiag.cli import main as command
     except KeyboardInterrupt:
-        print("mfdiag: interrupted; rerun the command", file=sys.stderr)
+        print(INTERRUPTED_LINE, file=sys.stderr)
         raise SystemExit(EXIT_INTERRUPTED) from None
     command()
 

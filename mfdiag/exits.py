@@ -11,6 +11,7 @@ __all__ = [
     "EXIT_OK",
     "EXIT_REGRESSION",
     "EXIT_USAGE",
+    "INTERRUPTED_LINE",
     "stop_as_interrupt",
 ]
 
@@ -29,6 +30,8 @@ EXIT_MISMATCH = EXIT_BAD_INPUT
 EXIT_DAMAGED_LOG = 4
 #: stopped by Ctrl-C or SIGTERM; the outputs are valid and hold every step replayed
 EXIT_INTERRUPTED = 130
+#: what a command says of a stop that lands before it runs (while it starts up)
+INTERRUPTED_LINE = "mfdiag: interrupted; rerun the command"
 
 
 def _stop(signum: int, _frame: object) -> None:

@@ -11,7 +11,7 @@ from typing import Any
 
 from mfdiag.cli import data, run, study  # noqa: F401 - each registers its commands
 from mfdiag.cli._app import app
-from mfdiag.exits import EXIT_INTERRUPTED, stop_as_interrupt
+from mfdiag.exits import EXIT_INTERRUPTED, INTERRUPTED_LINE, stop_as_interrupt
 
 __all__ = ["app", "main"]
 
@@ -57,7 +57,7 @@ def main() -> None:
 
 
 def _interrupted() -> None:
-    print("mfdiag: interrupted; rerun the command", file=sys.stderr)
+    print(INTERRUPTED_LINE, file=sys.stderr)
 
 
 def _exit(code: object) -> None:

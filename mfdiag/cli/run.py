@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Annotated, Any, TypeAlias
 
 import typer
 
-from mfdiag._io import write_text
+from mfdiag._io import marker_holds, sha256_of, write_text
 from mfdiag.cli._app import (
     DETECTOR_HELP,
     ESTIMATOR_HELP,
@@ -236,7 +236,6 @@ def _replay_logs(
     options and outputs: :func:`_run_key`) is not replayed again."""
     import dataclasses
 
-    from mfdiag._io import marker_holds
     from mfdiag._proc import run_jobs
     from mfdiag.pipeline.registry import loads
 
@@ -329,7 +328,6 @@ def _run_key(log: Path, opts: ReplayOptions, mp: Any) -> str | None:
 
     from mfdiag import __version__
     from mfdiag._config import to_dict
-    from mfdiag._io import sha256_of
     from mfdiag.pipeline.topology import Topology
 
     def plain(v: Any) -> Any:  # the mapping's topology by its edges
@@ -356,7 +354,6 @@ def _replay_marked(
 ) -> tuple[int, Said]:
     """:func:`_replay_log` of one of several logs; once it is diagnosed completely, its
     done-marker (:data:`DONE`)."""
-    from mfdiag._io import sha256_of
     from mfdiag.replay.outputs import DIAGNOSIS_FILES
 
     code, lines = _replay_log(log, out, opts, mp, False, quiet, tag=tag)

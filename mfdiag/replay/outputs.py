@@ -175,8 +175,7 @@ class DiagnosisWriter:
             self.alarm_ch = w.register_channel(TOPIC_ALARMS, "json", log)
             self.mcap = w
         except BaseException:
-            for path in self.tmp.values():
-                path.unlink(missing_ok=True)
+            self._remove_tmp()
             raise
         self._alarm_prev = np.zeros(n, dtype=bool)
         self._silent_prev = np.zeros(n, dtype=bool)
@@ -340,6 +339,9 @@ class DiagnosisWriter:
         self.est_pq.close()
         self.alarm_pq.close()
         self.mcap_file.close()
+        self._remove_tmp()
+
+    def _remove_tmp(self) -> None:
         for path in self.tmp.values():
             path.unlink(missing_ok=True)
 
